@@ -1,0 +1,26 @@
+//! samtm-bench: latency and throughput figures (see `--help`).
+
+use clap::{Parser, Subcommand};
+use samtm_benches::{infer, ipc};
+
+#[derive(Debug, Parser)]
+#[command(name = "samtm-bench", about = "samtm benchmarks, baselines measured in the same run")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Planner, policy and full control step latency (candle vs PyTorch reference).
+    Infer(infer::InferArgs),
+    /// Round-trip overhead through the service path vs UDS, TCP and gRPC.
+    Ipc(ipc::IpcArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Infer(args) => infer::run(&args),
+        Command::Ipc(args) => ipc::run(&args),
+    }
+}
