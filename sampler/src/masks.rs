@@ -1,0 +1,175 @@
+//! Mask bookkeeping: pixels grouped by label, and the per-class point allocation.
+
+use crate::config::{ClassQuota, EmptyMaskRule};
+
+/// Pixel indices grouped by label (a counting sort of the label map), reused across calls.
+#[derive(Debug, Clone)]
+pub(crate) struct PixelBuckets {
+    /// `order[start[l]..start[l + 1]]` are the row-major indices of pixels with label `l`,
+    /// in scan order.
+    pub(crate) order: Vec<u32>,
+    pub(crate) start: Vec<u32>,
+}
+
+impl PixelBuckets {
+    pub(crate) fn new() -> Self {
+        Self {
+            order: Vec::new(),
+            start: vec![0; 257],
+        }
+    }
+
+    /// Regroups the pixels of `labels` (callers guarantee `labels.len() < 2^32`).
+    pub(crate) fn fill(&mut self, labels: &[u8]) {
+        self.start.clear();
+        self.start.resize(257, 0);
+        for &l in labels {
+            self.start[usize::from(l) + 1] += 1;
+        }
+        for l in 0..256 {
+            self.start[l + 1] += self.start[l];
+        }
+        self.order.clear();
+        self.order.resize(labels.len(), 0);
+        // `start[l]` doubles as the write cursor of bucket l; restored below.
+        for (i, &l) in labels.iter().enumerate() {
+            let cursor = &mut self.start[usize::from(l)];
+            self.order[*cursor as usize] = i as u32;
+            *cursor += 1;
+        }
+        // Cursors now point at each bucket's end = next bucket's start; shift back.
+        for l in (1..257).rev() {
+            self.start[l] = self.start[l - 1];
+        }
+        self.start[0] = 0;
+    }
+
+    pub(crate) fn len(&self, label: u8) -> u32 {
+        let l = usize::from(label);
+        self.start[l + 1] - self.start[l]
+    }
+
+    pub(crate) fn bucket_mut(&mut self, label: u8) -> &mut [u32] {
+        let l = usize::from(label);
+        let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
+        &mut self.order[a..b]
+    }
+}
+
+/// How many mask points each quota class gets in this view, written to `alloc`
+/// (one entry per quota). Returns false when no class can take points (the caller then
+/// uses the grid); with [`EmptyMaskRule::Grid`] empty classes get 0 here and their slots are
+/// filled with grid points by the caller.
+pub(crate) fn allocate(
+    quotas: &[ClassQuota],
+    present: impl Fn(u8) -> bool,
+    rule: EmptyMaskRule,
+    alloc: &mut Vec<u32>,
+    remainders: &mut Vec<(u64, usize)>,
+) -> bool {
+    alloc.clear();
+    alloc.extend(
+        quotas
+            .iter()
+            .map(|q| if present(q.label) { q.count } else { 0 }),
+    );
+    let present_sum: u64 = alloc.iter().map(|&c| u64::from(c)).sum();
+    if present_sum == 0 {
+        return false;
+    }
+    if rule == EmptyMaskRule::Grid {
+        return true;
+    }
+    let total: u64 = quotas.iter().map(|q| u64::from(q.count)).sum();
+    let missing = total - present_sum;
+    if missing == 0 {
+        return true;
+    }
+    // Largest remainder: floor shares first, then one extra point to the largest fractional
+    // parts, ties to the earlier class.
+    remainders.clear();
+    let mut given = 0u64;
+    for (i, a) in alloc.iter_mut().enumerate() {
+        if *a == 0 {
+            continue;
+        }
+        let num = missing * u64::from(*a);
+        let share = num / present_sum;
+        given += share;
+        remainders.push((num % present_sum, i));
+        *a += share as u32;
+    }
+    remainders.sort_by(|x, y| y.0.cmp(&x.0).then(x.1.cmp(&y.1)));
+    for &(_, i) in remainders.iter().take((missing - given) as usize) {
+        alloc[i] += 1;
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn q(label: u8, count: u32) -> ClassQuota {
+        ClassQuota {
+            name: format!("c{label}"),
+            label,
+            count,
+        }
+    }
+
+    #[test]
+    fn buckets_group_pixels_in_scan_order() {
+        let labels = [0u8, 2, 1, 2, 0, 2];
+        let mut b = PixelBuckets::new();
+        b.fill(&labels);
+        assert_eq!(b.len(0), 2);
+        assert_eq!(b.len(1), 1);
+        assert_eq!(b.len(2), 3);
+        assert_eq!(b.len(3), 0);
+        assert_eq!(b.bucket_mut(2), &[1, 3, 5]);
+        assert_eq!(b.bucket_mut(0), &[0, 4]);
+    }
+
+    #[test]
+    fn redistribution_is_proportional_and_keeps_the_total() {
+        let quotas = [q(1, 16), q(2, 8), q(3, 8)];
+        let mut alloc = Vec::new();
+        let mut rem = Vec::new();
+        // Tool absent: its 8 go 16:8 to gripper and cube -> 5.33 + 2.67 -> 5 + 3 by remainder.
+        assert!(allocate(
+            &quotas,
+            |l| l != 2,
+            EmptyMaskRule::Redistribute,
+            &mut alloc,
+            &mut rem
+        ));
+        assert_eq!(alloc, vec![21, 0, 11]);
+        // Gripper absent: 16 go equally to tool and cube.
+        assert!(allocate(
+            &quotas,
+            |l| l != 1,
+            EmptyMaskRule::Redistribute,
+            &mut alloc,
+            &mut rem
+        ));
+        assert_eq!(alloc, vec![0, 16, 16]);
+        // Nothing present: caller falls back to the grid.
+        assert!(!allocate(
+            &quotas,
+            |_| false,
+            EmptyMaskRule::Redistribute,
+            &mut alloc,
+            &mut rem
+        ));
+        // Grid rule leaves empty slots at zero.
+        assert!(allocate(
+            &quotas,
+            |l| l == 3,
+            EmptyMaskRule::Grid,
+            &mut alloc,
+            &mut rem
+        ));
+        assert_eq!(alloc, vec![0, 0, 8]);
+    }
+}
