@@ -13,3 +13,18 @@ def export_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
             continue
         out[k] = v.detach().to(torch.float32).contiguous().clone()
     return out
+
+
+def load_exported(model: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
+    """Load an exported (converter-form) state_dict: only step counters and the proprio alias may
+    be absent/extra; any other missing, unexpected or mis-shaped key is an error."""
+    tensors = {k: v for k, v in tensors.items() if not k.startswith("extra_encoder.proprio_mlp.")}
+    own = model.state_dict()
+    missing = [k for k in own if k not in tensors and not k.endswith("num_batches_tracked")]
+    unexpected = [k for k in tensors if k not in own]
+    if missing or unexpected:
+        raise KeyError(f"state_dict mismatch: missing {missing[:8]}, unexpected {unexpected[:8]}")
+    for k, v in tensors.items():
+        if tuple(v.shape) != tuple(own[k].shape):
+            raise ValueError(f"{k}: file shape {tuple(v.shape)} != model shape {tuple(own[k].shape)}")
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in tensors.items()}, strict=False)
