@@ -1,0 +1,50 @@
+//! iceoryx2 configuration: a samtm "domain" is an iceoryx2 `global.prefix`, so services of
+//! different domains (parallel tests, several deployments) never see each other. The config
+//! is built in code and handed to every node, so no config file is looked up (and no
+//! "no config file found" warning is logged).
+
+use iceoryx2::config::Config;
+use iceoryx2::prelude::{FileName, SemanticString};
+
+/// Environment variable naming the domain when none is given explicitly.
+pub const DOMAIN_ENV: &str = "SAMTM_DOMAIN";
+
+/// Domain used when neither an argument nor `SAMTM_DOMAIN` names one.
+pub const DEFAULT_DOMAIN: &str = "samtm";
+
+/// Why a domain name is unusable.
+#[derive(Debug, thiserror::Error)]
+pub enum DomainError {
+    /// Only `[A-Za-z0-9_-]`, 1 to 32 characters.
+    #[error("invalid samtm domain {0:?}: use 1 to 32 characters of [A-Za-z0-9_-]")]
+    Invalid(String),
+}
+
+/// The file prefix of a domain: `<domain>_`.
+pub fn prefix(domain: &str) -> String {
+    format!("{domain}_")
+}
+
+/// The domain from the argument, else `SAMTM_DOMAIN`, else `DEFAULT_DOMAIN`.
+pub fn resolve(domain: Option<&str>) -> String {
+    match domain {
+        Some(d) => d.to_owned(),
+        None => std::env::var(DOMAIN_ENV).unwrap_or_else(|_| DEFAULT_DOMAIN.to_owned()),
+    }
+}
+
+/// The iceoryx2 config of a domain: defaults with `global.prefix = "<domain>_"`.
+pub fn config(domain: &str) -> Result<Config, DomainError> {
+    let valid = !domain.is_empty()
+        && domain.len() <= 32
+        && domain
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if !valid {
+        return Err(DomainError::Invalid(domain.to_owned()));
+    }
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix(domain).as_bytes())
+        .map_err(|_| DomainError::Invalid(domain.to_owned()))?;
+    Ok(config)
+}
