@@ -21,7 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from samtm_ref import PlannerDims, PolicyDims, TrackPlanner, TrackPolicy, double_grid  # noqa: E402
 from samtm_ref.config import to_dict  # noqa: E402
 from samtm_ref.export import export_state_dict  # noqa: E402
-from samtm_ref.init import balance_head_, calibrate_batchnorm_, randomize_  # noqa: E402
+from samtm_ref.init import balance_head_, calibrate_batchnorm_, randomize_, scale_output_  # noqa: E402
+from samtm_ref.rollout import TRACK_RMS, calibrate_outputs_, policy_outputs  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO / "models" / "tests" / "fixtures"
@@ -49,8 +50,6 @@ POLICY_CASES = {
     "policy_bc": dict(seed=3, policy=dict(zero_tracks=True, language_token=True), grid_points=True),
     "policy_chunk": dict(seed=4, policy=dict(chunk=4), grid_points=False),
 }
-# The last head layer is scaled so that actions are mostly inside [-1, 1] but some saturate.
-HEAD_OUT_SCALE = {"policy_atm": 1.0, "policy_bc": 1.0, "policy_chunk": 0.7}
 
 
 def images(gen, *shape):
@@ -68,6 +67,7 @@ def planner_case(gen):
         "task": torch.randn(BATCH, d.task_dim, generator=gen),
     }
     with torch.no_grad():
+        scale_output_(model.track_decoder, model(inputs["image"], inputs["points"], inputs["task"])[0], TRACK_RMS)
         tracks, recon = model(inputs["image"], inputs["points"], inputs["task"])
     spec = {"case": "planner", "planner": to_dict(d)}
     return export_state_dict(model), {**inputs, "tracks": tracks, "recon": recon}, spec
@@ -92,32 +92,10 @@ def policy_case(name, gen):
     io["task"] = torch.randn(BATCH, d.task_dim, generator=gen)
     calibrate_batchnorm_(model.image_encoders, [io[f"images_v{i}"].flatten(0, 1) for i in range(v)], gen)
     balance_head_(model)
-    with torch.no_grad():
-        model.policy_head.net[4].weight.mul_(HEAD_OUT_SCALE[name])
     model.eval()
+    calibrate_outputs_(model, io)
 
-    points = [io[f"points_v{i}"] for i in range(v)]
-    history = model.empty_history(BATCH)
-    actions, tracks = [], [[] for _ in range(v)]
-    for s in range(STEPS):
-        imgs = [io[f"images_v{i}"][s] for i in range(v)]
-        prop = [io[f"proprio_{j}"][s] for j in range(g)]
-        act, history, trk = model.step(imgs, points, prop, io["task"], history)
-        actions.append(act)
-        for i in range(v):
-            tracks[i].append(trk[:, i])
-    w = d.window
-    with torch.no_grad():
-        window = model(
-            [io[f"images_v{i}"][STEPS - w :].transpose(0, 1) for i in range(v)],
-            points,
-            [io[f"proprio_{j}"][STEPS - w :].transpose(0, 1) for j in range(g)],
-            io["task"],
-        )
-    for i in range(v):
-        io[f"tracks_v{i}"] = torch.stack(tracks[i])
-    io["actions"] = torch.stack(actions)
-    io["actions_window"] = window
+    io.update(policy_outputs(model, io))
     spec = {"case": name, "planner": to_dict(POLICY_PLANNER), "policy": to_dict(d)}
     return export_state_dict(model), io, spec
 

@@ -84,12 +84,22 @@ class PolicyDims:
             raise ValueError("shared_point_dims must be in [0, spatial_width)")
 
 
+# Keys of samtm's Rust configs that only matter for training (or that this reference handles as a
+# constraint); accepted and ignored here.
+_TRAINING_ONLY = {"dropout", "mask_ratio", "drop_path"}
+
+
 def _from_dict(cls, d: dict):
     names = {f.name for f in fields(cls)}
+    d = {k: v for k, v in d.items() if k not in _TRAINING_ONLY}
+    view_points = d.pop("view_points", None)
+    if view_points and len(set(view_points)) != 1:
+        raise ValueError(f"the reference needs the same number of points in every view, got {view_points}")
+    if view_points:
+        d["num_points"] = view_points[0]
     unknown = set(d) - names
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys: {sorted(unknown)}")
-    d = dict(d)
     if "proprio_dims" in d:
         d["proprio_dims"] = tuple(int(x) for x in d["proprio_dims"])
     return cls(**d)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import GammaLayerNorm
+from .layers import GammaLayerNorm, PlannerTransformer, PolicyTransformer
 
 EMBED_STD = 0.3
 _EMBEDDINGS = {
@@ -47,6 +47,17 @@ def randomize_(model: nn.Module, gen: torch.Generator) -> None:
         for name, p in module.named_parameters(recurse=False):
             if name in _EMBEDDINGS:
                 p.copy_(_normal(p.shape, EMBED_STD, gen))
+    # Residual branches end in a down-scaled projection (as GPT-2 does) so that the residual
+    # stream of a deep stack stays O(1) instead of growing with depth.
+    for module in model.modules():
+        if isinstance(module, PlannerTransformer):
+            outs = [lin for attn, ff in module.layers for lin in (attn.to_out[0], ff.net[3])]
+        elif isinstance(module, PolicyTransformer):
+            outs = [lin for _, attn, _, ff in module.layers for lin in (attn.output_layer[0], ff.net[3])]
+        else:
+            continue
+        for lin in outs:
+            lin.weight.mul_((2 * len(module.layers)) ** -0.5)
 
 
 @torch.no_grad()
@@ -75,3 +86,11 @@ def balance_head_(policy) -> None:
     (and in BC mode, with zero tracks, a wrong temporal stack would hide inside the tolerance)."""
     dt, d_in = policy.dims.temporal_width, policy.dims.head_in
     policy.policy_head.net[0].weight[:, :dt].mul_((d_in / dt) ** 0.5)
+
+
+@torch.no_grad()
+def scale_output_(linear: nn.Linear, produced: torch.Tensor, target_rms: float) -> None:
+    """Rescale a final Linear (weight and bias) so that what it produced gets the target RMS."""
+    rms = produced.pow(2).mean().sqrt().item()
+    linear.weight.mul_(target_rms / rms)
+    linear.bias.mul_(target_rms / rms)

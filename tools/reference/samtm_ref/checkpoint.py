@@ -1,0 +1,61 @@
+"""samtm checkpoint directories (config.json + planner.safetensors + policy.safetensors) for the
+reference: the config the converter writes, and loading one into the reference networks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from safetensors.torch import load_file
+
+from .config import PlannerDims, PolicyDims, planner_from_dict, policy_from_dict, to_dict
+from .export import load_exported
+from .planner import TrackPlanner
+from .policy import TrackPolicy
+
+FORMAT = "samtm-checkpoint"
+VERSION = 1
+ATM_VIEWS = [{"name": "agentview", "role": "external"}, {"name": "eye_in_hand", "role": "wrist"}]
+
+
+def checkpoint_config(planner: PlannerDims, policy: PolicyDims, preset: str, variant: str) -> dict:
+    """config.json of a converted ATM checkpoint: ATM feeds raw proprio and actions (identity
+    normalisation), uses the double grid on every view and executes every action (k = 1)."""
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "preset": preset,
+        "variant": variant,
+        "planner": to_dict(planner),
+        "policy": to_dict(policy),
+        "ensembling": {"period": 1, "decay": 0.0},
+        "sampling": {"mode": "grid", "points_per_view": policy.num_points},
+        "normalization": {
+            "proprio": [{"mean": [0.0] * d, "std": [1.0] * d} for d in policy.proprio_dims],
+            "action": {"mean": [0.0] * policy.action_dim, "std": [1.0] * policy.action_dim},
+        },
+        "image_size": policy.image_size,
+        "views": ATM_VIEWS[: policy.num_views],
+    }
+
+
+def read_config(ckpt_dir: Path) -> tuple[dict, PlannerDims, PolicyDims]:
+    path = Path(ckpt_dir) / "config.json"
+    cfg = json.loads(path.read_text())
+    if cfg.get("format") != FORMAT:
+        raise ValueError(f"{path}: format {cfg.get('format')!r}, expected {FORMAT!r}")
+    return cfg, planner_from_dict(cfg["planner"]), policy_from_dict(cfg["policy"])
+
+
+def load_checkpoint(ckpt_dir: Path) -> tuple[dict, TrackPlanner, TrackPolicy]:
+    """Returns (config, planner, policy), eval mode; policy.track is the same planner's weights."""
+    ckpt_dir = Path(ckpt_dir)
+    cfg, pd, qd = read_config(ckpt_dir)
+    planner = TrackPlanner(pd)
+    planner_sd = load_file(str(ckpt_dir / "planner.safetensors"))
+    load_exported(planner, planner_sd)
+    policy = TrackPolicy(qd, pd)
+    policy_sd = {k: v for k, v in load_file(str(ckpt_dir / "policy.safetensors")).items() if not k.startswith("track.")}
+    policy_sd.update({f"track.{k}": v for k, v in planner_sd.items()})
+    load_exported(policy, policy_sd)
+    return cfg, planner.eval(), policy.eval()
