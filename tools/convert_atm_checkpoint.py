@@ -2,7 +2,7 @@
 """Convert official ATM checkpoints (PyTorch state_dicts) into a samtm checkpoint directory.
 
     convert_atm_checkpoint.py --planner track_transformer.ckpt --policy policy.ckpt --out DIR
-                              [--variant atm|bc] [--force] [--trust-pickle]
+                              [--variant atm|bc] [--views N:R,N:R] [--dims JSON] [--force] [--trust-pickle]
 
 Writes DIR/config.json (preset "atm"), DIR/planner.safetensors (planner keys, no prefix) and
 DIR/policy.safetensors (policy keys without `track.*`: the planner lives in planner.safetensors).
@@ -23,14 +23,16 @@ import os
 import shutil
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
-from samtm_ref import ATM_BC_POLICY, ATM_PLANNER, ATM_POLICY, TrackPlanner, TrackPolicy  # noqa: E402
+from samtm_ref import ATM_PLANNER, ATM_POLICY, TrackPlanner, TrackPolicy  # noqa: E402
 from samtm_ref.checkpoint import checkpoint_config  # noqa: E402
+from samtm_ref.config import planner_from_dict, policy_from_dict  # noqa: E402
 
 ALIAS_PREFIX = "extra_encoder.proprio_mlp.0."
 FLOAT_DTYPES = (torch.float32, torch.bfloat16, torch.float16, torch.float64)
@@ -104,11 +106,11 @@ def check_against(expected: dict[str, torch.Tensor], got: dict[str, torch.Tensor
         raise ConversionError(f"{source} does not match the ATM architecture:\n  {shown}{more}")
 
 
-def convert(planner_path: Path | None, policy_path: Path, variant: str, trust_pickle: bool):
-    pol_dims = ATM_BC_POLICY if variant == "bc" else ATM_POLICY
+def convert(planner_path: Path | None, policy_path: Path, planner_dims, pol_dims, trust_pickle: bool):
+    """Returns (planner tensors, policy tensors without track.*), checked against the dimensions."""
     with torch.device("meta"):  # shapes only, no memory
-        ref_planner = TrackPlanner(ATM_PLANNER).state_dict()
-        ref_policy = TrackPolicy(pol_dims, ATM_PLANNER).state_dict()
+        ref_planner = TrackPlanner(planner_dims).state_dict()
+        ref_policy = TrackPolicy(pol_dims, planner_dims).state_dict()
     last_group = f"extra_encoder.encoders.{len(pol_dims.proprio_dims) - 1}.0."
     policy_sd = clean(load_state_dict(policy_path, trust_pickle), str(policy_path), last_group)
     embedded = {k[len("track.") :]: v for k, v in policy_sd.items() if k.startswith("track.")}
@@ -124,7 +126,22 @@ def convert(planner_path: Path | None, policy_path: Path, variant: str, trust_pi
     check_against(ref_planner, planner, source)
     if embedded and planner_path is not None:
         check_against(ref_planner, embedded, f"{policy_path} (track.*)")
-    return planner, policy_only, pol_dims
+    return planner, policy_only
+
+
+def dims_for(variant: str, dims_json: Path | None):
+    """ATM's dimensions, or those of a JSON file with "planner" and "policy" objects (spec.json
+    keys) for ATM-architecture models trained at other sizes; variant sets the BC switches."""
+    if dims_json is None:
+        planner, policy = ATM_PLANNER, ATM_POLICY
+    else:
+        try:
+            spec = json.loads(dims_json.read_text())
+            planner, policy = planner_from_dict(spec["planner"]), policy_from_dict(spec["policy"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ConversionError(f"--dims {dims_json}: {e}") from e
+    bc = variant == "bc"
+    return planner, replace(policy, zero_tracks=bc, language_token=bc)
 
 
 def write_dir(out: Path, planner, policy, config: dict, force: bool) -> None:
@@ -152,18 +169,38 @@ def write_dir(out: Path, planner, policy, config: dict, force: bool) -> None:
         raise
 
 
+def parse_views(text: str, num_views: int) -> list[dict]:
+    views = []
+    for item in text.split(","):
+        name, _, role = item.partition(":")
+        if not name or role not in ("external", "wrist"):
+            raise ConversionError(f"--views: {item!r} is not NAME:external or NAME:wrist")
+        views.append({"name": name, "role": role})
+    if len(views) != num_views:
+        raise ConversionError(f"--views lists {len(views)} views, the policy has {num_views}")
+    return views
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--planner", type=Path, help="official Track Transformer .ckpt (state_dict)")
     ap.add_argument("--policy", type=Path, required=True, help="official BCViLTPolicy .ckpt (state_dict)")
     ap.add_argument("--out", type=Path, required=True, help="samtm checkpoint directory to write")
     ap.add_argument("--variant", choices=("atm", "bc"), default="atm", help="bc: zero tracks + text tokens")
+    ap.add_argument(
+        "--views",
+        default="base_camera:external,hand_camera:wrist",
+        help="NAME:ROLE per view in the policy's order (ATM's data: agentview:external,eye_in_hand:wrist)",
+    )
+    ap.add_argument("--dims", type=Path, help='JSON with "planner" and "policy" dimensions (default: ATM\'s)')
     ap.add_argument("--force", action="store_true", help="replace --out if it exists")
     ap.add_argument("--trust-pickle", action="store_true", help="allow arbitrary pickled objects (trusted files only)")
     args = ap.parse_args(argv)
     try:
-        planner, policy, pol_dims = convert(args.planner, args.policy, args.variant, args.trust_pickle)
-        config = checkpoint_config(ATM_PLANNER, pol_dims, preset="atm", variant=args.variant)
+        planner_dims, pol_dims = dims_for(args.variant, args.dims)
+        views = parse_views(args.views, pol_dims.num_views)
+        planner, policy = convert(args.planner, args.policy, planner_dims, pol_dims, args.trust_pickle)
+        config = checkpoint_config(planner_dims, pol_dims, preset="atm", variant=args.variant, views=views)
         write_dir(args.out, planner, policy, config, args.force)
     except ConversionError as e:
         print(f"convert_atm_checkpoint: error: {e}", file=sys.stderr)

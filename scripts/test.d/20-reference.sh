@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # PyTorch reference checks (tools/reference): ATM parameter counts, the committed golden fixtures
-# reproduce and are sensitive to the documented quirks, and make_fixtures.py regenerates them.
+# reproduce and are sensitive to the documented quirks, the ATM checkpoint converter, and
+# make_fixtures.py regenerates the fixtures.
 # Needs the shared venv with torch (integrations/maniskill/setup --python-only); skips without it.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -11,5 +12,5 @@ if ! [ -x "$PY" ] || ! "$PY" -c "import torch, safetensors, pytest" 2>/dev/null;
   exit 0
 fi
 export OMP_NUM_THREADS=2
-"$PY" -m pytest -q -p no:cacheprovider tools/reference/test_reference.py
+"$PY" -m pytest -q -p no:cacheprovider tools/reference/test_reference.py tools/reference/test_converter.py
 "$PY" tools/reference/make_fixtures.py --check

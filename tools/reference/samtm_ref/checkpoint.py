@@ -15,27 +15,44 @@ from .policy import TrackPolicy
 
 FORMAT = "samtm-checkpoint"
 VERSION = 1
-ATM_VIEWS = [{"name": "agentview", "role": "external"}, {"name": "eye_in_hand", "role": "wrist"}]
+# The view names samtm-models' presets use (CheckpointConfig::for_preset); ATM's own data calls
+# them agentview / eye_in_hand.
+DEFAULT_VIEWS = [{"name": "base_camera", "role": "external"}, {"name": "hand_camera", "role": "wrist"}]
 
 
-def checkpoint_config(planner: PlannerDims, policy: PolicyDims, preset: str, variant: str) -> dict:
-    """config.json of a converted ATM checkpoint: ATM feeds raw proprio and actions (identity
-    normalisation), uses the double grid on every view and executes every action (k = 1)."""
+def checkpoint_config(
+    planner: PlannerDims, policy: PolicyDims, preset: str, variant: str, views: list[dict] | None = None
+) -> dict:
+    """config.json in samtm-models' `CheckpointConfig` layout (models/src/checkpoint.rs).
+
+    A converted ATM checkpoint feeds raw proprio and actions (identity normalisation), uses the
+    double grid on every view and executes every action (k = 1: period 1, decay 0)."""
+    views = views if views is not None else DEFAULT_VIEWS[: policy.num_views]
+    if len(views) != policy.num_views:
+        raise ValueError(f"{len(views)} views given for num_views {policy.num_views}")
     return {
         "format": FORMAT,
         "version": VERSION,
         "preset": preset,
         "variant": variant,
-        "planner": to_dict(planner),
-        "policy": to_dict(policy),
-        "ensembling": {"period": 1, "decay": 0.0},
-        "sampling": {"mode": "grid", "points_per_view": policy.num_points},
+        "image_size": policy.image_size,
+        "views": views,
+        "chunk": policy.chunk,
+        "ensembling": {"period": 1, "decay": 0.0 if policy.chunk == 1 else 0.01},
+        "sampling": {
+            "mode": "grid",
+            "quotas": [],
+            "points_per_view": policy.num_points,
+            "grid_roles": [],
+            "empty_mask": "redistribute",
+            "min_mask_pixels": 1,
+        },
         "normalization": {
             "proprio": [{"mean": [0.0] * d, "std": [1.0] * d} for d in policy.proprio_dims],
-            "action": {"mean": [0.0] * policy.action_dim, "std": [1.0] * policy.action_dim},
+            "actions": {"mean": [0.0] * policy.action_dim, "std": [1.0] * policy.action_dim},
         },
-        "image_size": policy.image_size,
-        "views": ATM_VIEWS[: policy.num_views],
+        "planner": to_dict(planner),
+        "policy": to_dict(policy),
     }
 
 
