@@ -1,0 +1,144 @@
+"""The client's iceoryx2 side: node, step client, `request-ready` notifier and `response-ready`
+listener, opened with exactly the settings of `samtm_shm_schemas::ports` (taken from the layout
+description), because an opener's limits must match the service's.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import time
+from typing import Any
+
+import iceoryx2 as iox2
+
+from .errors import ServiceNotFound, VersionMismatch
+from .schema import RequestHeader, ResponseHeader
+
+# Open errors that mean "not there (yet)": retried until the connect timeout.
+_NOT_THERE = ("DoesNotExist", "InsufficientPermissions", "ServiceInCorruptedState", "IsMarkedForDestruction")
+
+
+def _domain_config(layout: dict[str, Any], domain: str) -> Any:
+    prefix = layout["domain"]["iceoryx2_global_prefix"].replace("{domain}", domain)
+    config = iox2.config.default()
+    config.global_cfg.prefix = iox2.FileName.new(prefix)
+    return config
+
+
+def _service_name(layout: dict[str, Any], key: str, name: str) -> Any:
+    return iox2.ServiceName.new(layout["services"][key]["name"].replace("{name}", name))
+
+
+class Ports:
+    """Every iceoryx2 object one client holds. Single-threaded, like iceoryx2's ipc ports."""
+
+    def __init__(self, layout: dict[str, Any], name: str, domain: str, timeout: float) -> None:
+        self.layout = layout
+        self.name = name
+        self.domain = domain
+        node_name = iox2.NodeName.new(f"samtm-py-{os.getpid()}")
+        # Signal handling off: Ctrl+C must raise KeyboardInterrupt in the simulator script.
+        self.node = (
+            iox2.NodeBuilder.new()
+            .config(_domain_config(layout, domain))
+            .name(node_name)
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        deadline = time.monotonic() + timeout
+        self.step_service = self._retry(self._open_step, deadline)
+        self.request_ready = self._retry(lambda: self._open_event("request_ready"), deadline)
+        self.response_ready = self._retry(lambda: self._open_event("response_ready"), deadline)
+        self.client = (
+            self.step_service.client_builder()
+            .initial_max_slice_len(64 * 1024)
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        self.notifier = (
+            self.request_ready.notifier_builder()
+            .default_event_id(iox2.EventId.new(layout["services"]["request_ready"]["event_id"]))
+            .create()
+        )
+        self.listener = self.response_ready.listener_builder().create()
+        self.listener_id = int(self.listener.id.value)
+        # A service that is starting creates the services before its server port: wait for it.
+        while not self.server_connected():
+            if time.monotonic() > deadline:
+                raise ServiceNotFound(
+                    f"samtm service {name!r} (domain {domain!r}) exists but no server is attached"
+                )
+            time.sleep(0.02)
+
+    def _retry(self, open_fn: Any, deadline: float) -> Any:
+        while True:
+            try:
+                return open_fn()
+            except (iox2.RequestResponseOpenError, iox2.EventOpenError) as e:
+                reason = str(e)
+                if not any(r in reason for r in _NOT_THERE):
+                    raise VersionMismatch(
+                        f"samtm service {self.name!r} exists with other types or limits: {reason} "
+                        "(client and service built from different protocol versions?)"
+                    ) from e
+                if time.monotonic() > deadline:
+                    raise ServiceNotFound(
+                        f"no samtm service {self.name!r} in domain {self.domain!r} ({reason}); "
+                        "is `samtm-service serve` running with the same --name and SAMTM_DOMAIN?"
+                    ) from e
+                # A dead service's leftovers block the open: clean them, then retry.
+                self.node.try_cleanup_dead_nodes()
+                time.sleep(0.05)
+
+    def _open_step(self) -> Any:
+        s = self.layout["services"]["step"]
+        return (
+            self.node.service_builder(_service_name(self.layout, "step", self.name))
+            .request_response(iox2.Slice[ctypes.c_uint8], iox2.Slice[ctypes.c_uint8])
+            .request_header(RequestHeader)
+            .response_header(ResponseHeader)
+            .max_clients(s["max_clients"])
+            .max_servers(s["max_servers"])
+            .max_nodes(s["max_nodes"])
+            .max_active_requests_per_client(s["max_active_requests_per_client"])
+            .max_loaned_requests(s["max_loaned_requests"])
+            .max_response_buffer_size(s["max_response_buffer_size"])
+            .max_borrowed_responses_per_pending_response(s["max_borrowed_responses_per_pending_response"])
+            .open()
+        )
+
+    def _open_event(self, key: str) -> Any:
+        e = self.layout["services"]["event_settings"]
+        return (
+            self.node.service_builder(_service_name(self.layout, key, self.name))
+            .event()
+            .max_nodes(e["max_nodes"])
+            .max_listeners(e["max_listeners"])
+            .max_notifiers(e["max_notifiers"])
+            .event_id_max_value(e["event_id_max_value"])
+            .open()
+        )
+
+    def server_connected(self) -> bool:
+        """Whether a service's server port is attached now."""
+        return int(self.step_service.dynamic_config.number_of_servers) > 0
+
+    def cleanup_dead(self) -> None:
+        """Removes the ports of dead processes (a killed service) so a restarted one is seen."""
+        try:
+            self.node.try_cleanup_dead_nodes()
+        except Exception:  # noqa: BLE001 - cleanup is best effort; the caller re-checks.
+            pass
+
+    def drain(self) -> None:
+        """Forgets stale `response-ready` wake-ups (a previous, timed-out request's)."""
+        self.listener.try_wait()
+
+    def close(self) -> None:
+        """Releases the ports in reverse order of creation."""
+        for attr in ("listener", "notifier", "client"):
+            port = getattr(self, attr, None)
+            if port is not None:
+                port.delete()
+                setattr(self, attr, None)
