@@ -1,0 +1,307 @@
+"""Closed-loop evaluation of a running samtm-service in ManiSkill3 through the Python client.
+
+    evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 --service NAME --out DIR
+
+The environment is the collector's (`scene.make_env`: 128x128 external + hand camera, classes
+from `tasks/<task>.json`, pd_ee_delta_pose), observed the way the collector records episodes
+(RGB, class-label segmentation, proprio = TCP pose + finger joints). Per episode one JSON file
+`episodes/seed<NNNNNN>.json` (seed, success, steps, latency statistics), written atomically;
+finished episodes are skipped on a rerun (resumable). A service error during an episode (a
+restart, a timeout) fails that episode and the evaluation goes on with a fresh connection.
+`summary.json`: success rate with its 95% Wilson interval, simulator steps per second, client
+latency percentiles. `rollout_seed<S>.png`: frames of the first seed with the predicted tracks.
+Collection uses seeds from 0 upward; evaluation seeds default to 100000 upward (disjoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+MANISKILL = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+sys.path.insert(0, MANISKILL)
+
+import rollout_strip  # noqa: E402
+from wilson import wilson_interval  # noqa: E402
+
+DEFAULT_SEED_START = 100_000
+
+
+def log(msg: str) -> None:
+    print(f"[evaluate] {msg}", file=sys.stderr, flush=True)
+
+
+def write_json(path: str, value: dict) -> None:
+    """Atomic: a temporary file in the same folder, then rename."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def stats(values: list[float]) -> dict:
+    if not values:
+        return {"n": 0}
+    a = np.asarray(values, np.float64)
+    return {
+        "n": int(a.size),
+        "mean": round(float(a.mean()), 1),
+        "p50": round(float(np.percentile(a, 50)), 1),
+        "p95": round(float(np.percentile(a, 95)), 1),
+        "p99": round(float(np.percentile(a, 99)), 1),
+        "max": round(float(a.max()), 1),
+    }
+
+
+class Observer:
+    """The collector's observation set-up: views, class labels by name, proprio."""
+
+    def __init__(self, env, task_cfg: dict):
+        import collect
+        import scene
+
+        self.env, self.task_cfg = env, task_cfg
+        self.views = collect.VIEWS  # [(view name, role)]
+        self.proprio_names = collect.PROPRIO_NAMES
+        self._label_lut = scene.label_lut
+        self.lut = None
+
+    def reset(self) -> None:
+        # Per-scene ids can change with the scene: rebuild the label table per episode.
+        self.lut = self._label_lut(self.env, self.task_cfg)
+
+    def __call__(self, obs) -> tuple[dict, dict, np.ndarray]:
+        images, segmentation = {}, {}
+        for view, _role in self.views:
+            sd = obs["sensor_data"][view]
+            images[view] = sd["rgb"][0].cpu().numpy()
+            ids = sd["segmentation"][0, ..., 0].cpu().numpy().astype(np.int64)
+            segmentation[view] = self.lut[np.clip(ids, 0, len(self.lut) - 1)]
+        u = self.env.unwrapped
+        tcp = u.agent.tcp.pose.raw_pose[0].cpu().numpy()
+        fingers = u.agent.robot.get_qpos()[0, -2:].cpu().numpy()
+        proprio = np.concatenate([tcp, fingers]).astype(np.float32)
+        if proprio.size != len(self.proprio_names):
+            raise SystemExit(f"proprio has {proprio.size} values; the collector defines {self.proprio_names}")
+        return images, segmentation, proprio
+
+
+class Connection:
+    """The client, re-created after a service error so a restarted service is picked up."""
+
+    def __init__(self, args):
+        self.args = args
+        self.client = None
+
+    def get(self):
+        import samtm
+
+        if self.client is None:
+            self.client = samtm.Client(
+                self.args.service, timeout=self.args.timeout, domain=self.args.domain,
+                wait=self.args.wait, connect_timeout=self.args.reconnect_timeout,
+                views=dict(self.args.view_roles),
+            )
+        return self.client
+
+    def drop(self) -> None:
+        if self.client is not None:
+            try:
+                self.client.close()
+            except Exception:  # noqa: BLE001 - the service is gone anyway
+                pass
+            self.client = None
+
+
+def run_episode(env, observer: Observer, conn: Connection, seed: int, args, strip: bool) -> tuple[dict, list]:
+    """One episode; returns its record and, if `strip`, the frames for the rollout strip."""
+    import samtm
+    import torch
+
+    client = conn.get()
+    t_wall = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    observer.reset()
+    latencies, service_us, sim_s = [], [], 0.0
+    model_runs, success, steps, error, error_kind = 0, False, 0, None, None
+    frames: list = []
+    last_tracks = None
+    try:
+        for t in range(args.max_steps):
+            images, seg, proprio = observer(obs)
+            r = client.step(images=images, segmentation=seg, proprio=proprio,
+                            episode_start=(t == 0), want_tracks=strip, seed=seed)
+            latencies.append(r.latency_us)
+            service_us.append(r.timings_us["total"])
+            model_runs += int(r.model_ran)
+            action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
+            if strip:
+                if r.tracks is not None:
+                    last_tracks = (r.tracks.copy(), r.query_points.copy())
+                if t % args.strip_every == 0 and len(frames) < args.strip_frames:
+                    frames.append((t, images, last_tracks))
+            t_sim = time.perf_counter()
+            obs, _rew, terminated, truncated, info = env.step(torch.from_numpy(action)[None])
+            sim_s += time.perf_counter() - t_sim
+            steps = t + 1
+            if args.log_every and steps % args.log_every == 0:
+                log(f"seed {seed} step {steps}")
+            if bool(np.asarray(info["success"]).reshape(-1)[0]):
+                success = True
+                break
+        client.end_episode()
+    except samtm.SamtmError as e:
+        error, error_kind = str(e), type(e).__name__
+        success = False
+        log(f"seed {seed}: episode failed at step {steps}: {error_kind}: {error}")
+        conn.drop()
+    record = {
+        "seed": seed,
+        "task": args.task,
+        "success": success,
+        "steps": steps,
+        "max_steps": args.max_steps,
+        "error": error,
+        "error_kind": error_kind,
+        "model_runs": model_runs,
+        "client_latency_us": stats(latencies),
+        "service_total_us": stats(service_us),
+        "sim_seconds": round(sim_s, 3),
+        "sim_steps_per_s": round(steps / sim_s, 2) if sim_s > 0 else None,
+        "wall_seconds": round(time.perf_counter() - t_wall, 3),
+        "latencies_us": [round(x, 1) for x in latencies],
+    }
+    return record, frames
+
+
+def save_strip(path: str, frames: list, views: list) -> None:
+    rows = []
+    for v, (view, _role) in enumerate(views):
+        row = []
+        for _t, images, tracks in frames:
+            tr = qp = None
+            if tracks is not None and v < tracks[0].shape[0]:
+                tr, qp = tracks[0][v], tracks[1][v]
+            row.append(rollout_strip.draw_tracks(images[view], tr, qp))
+        rows.append(row)
+    rollout_strip.write_strip(path, rows)
+
+
+def summarise(args, records: list[dict]) -> dict:
+    n = len(records)
+    k = sum(r["success"] for r in records)
+    low, high = wilson_interval(k, n)
+    lat = [x for r in records for x in r["latencies_us"]]
+    steps = sum(r["steps"] for r in records)
+    sim = sum(r["sim_seconds"] for r in records)
+    wall = sum(r["wall_seconds"] for r in records)
+    return {
+        "task": args.task,
+        "service": args.service,
+        "seeds": [records[0]["seed"], records[-1]["seed"]] if records else [],
+        "episodes": n,
+        "successes": k,
+        "success_rate": round(k / n, 4) if n else None,
+        "wilson95": [round(low, 4), round(high, 4)],
+        "errors": sum(r["error"] is not None for r in records),
+        "steps": steps,
+        "sim_steps_per_s": round(steps / sim, 2) if sim else None,
+        "control_steps_per_s": round(steps / wall, 2) if wall else None,
+        "client_latency_us": stats(lat),
+    }
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="PullCubeTool-v1")
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--seed-start", type=int, default=DEFAULT_SEED_START,
+                   help="first seed (collection uses 0 upward; keep these disjoint)")
+    p.add_argument("--service", default="default", help="samtm-service --name")
+    p.add_argument("--domain", default=None, help="samtm domain (default $SAMTM_DOMAIN or 'samtm')")
+    p.add_argument("--out", required=True)
+    p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default: the task's limit)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for each response")
+    p.add_argument("--reconnect-timeout", type=float, default=60.0,
+                   help="seconds to wait for the service at an episode start")
+    p.add_argument("--wait", choices=["block", "poll"], default="block")
+    p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
+    p.add_argument("--strip-frames", type=int, default=10)
+    p.add_argument("--no-strip", action="store_true")
+    p.add_argument("--log-every", type=int, default=0, help="log every N steps (0: episodes only)")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.strip_every < 1:
+        p.error("--episodes and --strip-every must be >= 1")
+    if args.seed_start < DEFAULT_SEED_START:
+        log(f"warning: seeds from {args.seed_start} may overlap the collection seeds (0 upward)")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import scene
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    task_cfg = scene.load_task(args.task)
+    if not args.max_steps:
+        args.max_steps = int(REGISTERED_ENVS[args.task].max_episode_steps or 200)
+    ep_dir = os.path.join(args.out, "episodes")
+    os.makedirs(ep_dir, exist_ok=True)
+    seeds = list(range(args.seed_start, args.seed_start + args.episodes))
+    path_of = lambda s: os.path.join(ep_dir, f"seed{s:06d}.json")  # noqa: E731
+    todo = [s for s in seeds if not os.path.exists(path_of(s))]
+    strip_path = os.path.join(args.out, f"rollout_seed{seeds[0]:06d}.png")
+    log(f"{len(seeds) - len(todo)} of {len(seeds)} episodes already in {args.out}; {len(todo)} to run")
+    if todo:
+        t0 = time.time()
+        env = scene.make_env(args.task, "pd_ee_delta_pose", render=True)
+        observer = Observer(env, task_cfg)
+        args.view_roles = observer.views
+        log(f"env ready in {time.time() - t0:.1f} s; up to {args.max_steps} steps per episode")
+        conn = Connection(args)
+        done = [json.load(open(path_of(s))) for s in seeds if s not in todo]
+        for i, seed in enumerate(todo):
+            strip = seed == seeds[0] and not args.no_strip
+            try:
+                record, frames = run_episode(env, observer, conn, seed, args, strip)
+            except Exception as e:  # connect failures: the service is not there
+                import samtm
+
+                if isinstance(e, samtm.SamtmError):
+                    log(f"cannot reach the service for seed {seed}: {e}; stopping (rerun to resume)")
+                    return 2
+                raise
+            write_json(path_of(seed), record)
+            done.append(record)
+            if strip and frames:
+                save_strip(strip_path, frames, observer.views)
+            k = sum(r["success"] for r in done)
+            lat = record["client_latency_us"]
+            log(f"[{len(seeds) - len(todo) + i + 1}/{len(seeds)}] seed {seed}: "
+                f"{'success' if record['success'] else 'failure'} in {record['steps']} steps"
+                f"{' (' + record['error_kind'] + ')' if record['error'] else ''}; "
+                f"{record['sim_steps_per_s']} sim steps/s, client p50 {lat.get('p50')} us; "
+                f"so far {k}/{len(done)}")
+        conn.drop()
+        env.close()
+    records = [json.load(open(path_of(s))) for s in seeds if os.path.exists(path_of(s))]
+    summary = summarise(args, records)
+    write_json(os.path.join(args.out, "summary.json"), summary)
+    lo, hi = summary["wilson95"]
+    log(f"success {summary['successes']}/{summary['episodes']} = {summary['success_rate']:.3f} "
+        f"(95% Wilson {lo:.3f}..{hi:.3f}); {summary['sim_steps_per_s']} sim steps/s, "
+        f"{summary['control_steps_per_s']} control steps/s; client latency {summary['client_latency_us']}")
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
