@@ -118,7 +118,7 @@ fn main() -> Result<()> {
                 for (name, min) in &reqs {
                     if (name == &class.name || name == &class.prompt)
                         && !(args.external_only && vm.role != samtm_dataset::ViewRole::External)
-                        && share < *min
+                        && (visible == 0 || share < *min)
                     {
                         eprintln!(
                             "FAIL {}: view {}: {:.3} of visible {name:?} points on their mask < {min}",
