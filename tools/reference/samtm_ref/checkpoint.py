@@ -64,15 +64,26 @@ def read_config(ckpt_dir: Path) -> tuple[dict, PlannerDims, PolicyDims]:
     return cfg, planner_from_dict(cfg["planner"]), policy_from_dict(cfg["policy"])
 
 
+def _recomputed(key: str) -> bool:
+    """Fixed tensors a samtm-written checkpoint may leave out: the reference builds the same values."""
+    k = key.removeprefix("track.")
+    return k == "img_embed" or k.endswith(".norm.beta") or k == "temporal_position_encoding_fn.inv_freq"
+
+
 def load_checkpoint(ckpt_dir: Path) -> tuple[dict, TrackPlanner, TrackPolicy]:
     """Returns (config, planner, policy), eval mode; policy.track is the same planner's weights."""
     ckpt_dir = Path(ckpt_dir)
     cfg, pd, qd = read_config(ckpt_dir)
     planner = TrackPlanner(pd)
     planner_sd = load_file(str(ckpt_dir / "planner.safetensors"))
-    load_exported(planner, planner_sd)
+    load_exported(planner, planner_sd, _recomputed)
     policy = TrackPolicy(qd, pd)
     policy_sd = {k: v for k, v in load_file(str(ckpt_dir / "policy.safetensors")).items() if not k.startswith("track.")}
     policy_sd.update({f"track.{k}": v for k, v in planner_sd.items()})
-    load_exported(policy, policy_sd)
+
+    def may_lack(key: str) -> bool:
+        unused_text = not qd.language_token and key.startswith(("language_encoder_spatial.", "language_encoder_temporal."))
+        return unused_text or _recomputed(key)
+
+    load_exported(policy, policy_sd, may_lack)
     return cfg, planner.eval(), policy.eval()

@@ -15,12 +15,13 @@ def export_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
     return out
 
 
-def load_exported(model: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
-    """Load an exported (converter-form) state_dict: only step counters and the proprio alias may
-    be absent/extra; any other missing, unexpected or mis-shaped key is an error."""
+def load_exported(model: nn.Module, tensors: dict[str, torch.Tensor], may_lack=lambda key: False) -> None:
+    """Load an exported (converter-form) state_dict: step counters, the proprio alias and keys for
+    which `may_lack(key)` holds may be absent (the model keeps its own values); any other
+    missing, unexpected or mis-shaped key is an error."""
     tensors = {k: v for k, v in tensors.items() if not k.startswith("extra_encoder.proprio_mlp.")}
     own = model.state_dict()
-    missing = [k for k in own if k not in tensors and not k.endswith("num_batches_tracked")]
+    missing = [k for k in own if k not in tensors and not (k.endswith("num_batches_tracked") or may_lack(k))]
     unexpected = [k for k in tensors if k not in own]
     if missing or unexpected:
         raise KeyError(f"state_dict mismatch: missing {missing[:8]}, unexpected {unexpected[:8]}")

@@ -27,6 +27,16 @@ def sincos_2d(dim: int, grid: int) -> torch.Tensor:
     return torch.cat([col_emb, row_emb], dim=1).to(torch.float32)
 
 
+def attention(q, k, v, mask: torch.Tensor | None, head_dim: int, dropout: nn.Dropout) -> torch.Tensor:
+    """softmax(q k^T / sqrt(head_dim), masked where `mask` is False) v; fused kernel when no dropout."""
+    if not (dropout.training and dropout.p > 0):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=head_dim**-0.5)
+    attn = torch.matmul(q, k.transpose(-1, -2)) * head_dim**-0.5
+    if mask is not None:
+        attn = attn.masked_fill(~mask, float("-inf"))
+    return torch.matmul(dropout(attn.softmax(dim=-1)), v)
+
+
 class GammaLayerNorm(nn.Module):
     """LayerNorm with a learned `gamma` and a fixed zero `beta` buffer (the planner's norm)."""
 
@@ -56,12 +66,12 @@ class MultiQueryAttention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, _ = x.shape
-        q = self.to_q(self.norm(x)).reshape(b, n, self.heads, self.head_dim).transpose(1, 2)
-        k, v = self.to_kv(x).chunk(2, dim=-1)  # (b, n, d) each, shared by all heads
-        attn = torch.matmul(q, k.unsqueeze(1).transpose(-1, -2)) * self.head_dim**-0.5
-        attn = self.attn_dropout(attn.softmax(dim=-1))
-        out = torch.matmul(attn, v.unsqueeze(1))  # (b, h, n, d)
-        return self.to_out(out.transpose(1, 2).reshape(b, n, self.heads * self.head_dim))
+        # With one shared key/value head, the (token, head) query rows are independent: one
+        # (n*heads, d) x (d, n) product per sample, no per-head copies of k and v.
+        q = self.to_q(self.norm(x)).reshape(b, n * self.heads, self.head_dim)
+        k, v = self.to_kv(x).chunk(2, dim=-1)  # (b, n, d) each
+        out = attention(q, k, v, None, self.head_dim, self.attn_dropout)  # (b, n*heads, d)
+        return self.to_out(out.reshape(b, n, self.heads * self.head_dim))
 
 
 class PlannerFeedForward(nn.Module):
@@ -122,11 +132,8 @@ class FusedAttention(nn.Module):
         q, k, v = (
             t.reshape(b, n, self.heads, self.head_dim).transpose(1, 2) for t in self.qkv(x).chunk(3, dim=-1)
         )
-        attn = torch.matmul(q, k.transpose(-1, -2)) * self.head_dim**-0.5
-        if mask is not None:
-            attn = attn.masked_fill(~mask, float("-inf"))
-        attn = self.attn_dropout(attn.softmax(dim=-1))
-        out = torch.matmul(attn, v).transpose(1, 2).reshape(b, n, self.heads * self.head_dim)
+        out = attention(q, k, v, mask, self.head_dim, self.attn_dropout)
+        out = out.transpose(1, 2).reshape(b, n, self.heads * self.head_dim)
         return self.output_layer(out)
 
 
