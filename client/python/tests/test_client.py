@@ -1,0 +1,198 @@
+"""The Python client against a real samtm-service process over real shared memory."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+import samtm
+import samtm.client
+
+
+def observation(config: dict, seed: int = 0):
+    """Images and class-label maps for the checkpoint's views; labels in known rectangles."""
+    rng = np.random.default_rng(seed)
+    size = config["image_size"]
+    images, seg = {}, {}
+    for view in config["views"]:
+        images[view["name"]] = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+        labels = np.zeros((size, size), np.uint8)
+        # class 1 top-left, 2 top-right, 3 bottom-left quadrant interiors
+        q = size // 2
+        labels[4:q - 4, 4:q - 4] = 1
+        labels[4:q - 4, q + 4:size - 4] = 2
+        labels[q + 4:size - 4, 4:q - 4] = 3
+        seg[view["name"]] = labels
+    proprio = rng.standard_normal(sum(config["policy"]["proprio_dims"])).astype(np.float32)
+    return images, seg, proprio
+
+
+def connect(service, **kw) -> samtm.Client:
+    return samtm.Client(service.name, timeout=kw.pop("timeout", 10.0), domain=service.domain, **kw)
+
+
+def test_episode_steps_return_action_and_chunk(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    a_dim = checkpoint_config["policy"]["action_dim"]
+    k = checkpoint_config["chunk"]
+    with connect(service) as c:
+        for t in range(2 * k + 1):
+            r = c.step(images, seg, proprio, episode_start=(t == 0))
+            assert r.action.shape == (a_dim,) and r.action.dtype == np.float32
+            assert r.chunk.shape == (k, a_dim)
+            assert np.all(np.isfinite(r.action)) and np.all(np.isfinite(r.chunk))
+            assert r.step_index == t and r.episode_id == c.episode_id
+            assert r.period == checkpoint_config["ensembling"]["period"]
+            assert 0 <= r.chunk_row < k
+            assert r.tracks is None and r.query_points is None
+            assert not r.action.flags.writeable, "views of shared memory are read-only"
+            assert r.latency_us > 0 and r.timings_us["total"] >= 0
+
+
+def test_arrays_view_shared_memory_and_copy_keeps_them(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(service) as c:
+        r = c.step(images, seg, proprio, episode_start=True)
+        # No copy: the array's memory is the response's shared-memory slice.
+        base = r.action.base
+        while not isinstance(base, memoryview) and base is not None:
+            base = base.base
+        assert isinstance(base, memoryview)
+        kept = r.copy()
+        before = kept.chunk.copy()
+        c.step(images, seg, proprio)
+        np.testing.assert_array_equal(kept.chunk, before)
+
+
+def test_tracks_and_query_points_follow_the_masks(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    sampling = checkpoint_config["sampling"]
+    horizon = checkpoint_config["planner"]["horizon"]
+    with connect(service) as c:
+        r = c.step(images, seg, proprio, episode_start=True, want_tracks=True)
+        assert r.tracks is not None and r.query_points is not None
+        v, p, t, two = r.tracks.shape
+        assert (v, two) == (len(checkpoint_config["views"]), 2)
+        assert p == sampling["points_per_view"] and t == horizon
+        assert r.query_points.shape == (v, p, 2)
+        assert np.all(np.isfinite(r.tracks))
+        if sampling["mode"] == "masks":
+            ext = [i for i, view in enumerate(checkpoint_config["views"]) if view["role"] in ("external", "External")]
+            size = checkpoint_config["image_size"]
+            qp = r.query_points[ext[0]]
+            cols = np.floor(qp[:, 0] * size).astype(int)
+            rows = np.floor(qp[:, 1] * size).astype(int)
+            labels = seg[checkpoint_config["views"][ext[0]]["name"]][rows, cols]
+            assert np.all(labels > 0), "mask-sampled query points must lie on labelled pixels"
+
+
+def test_both_wait_modes_serve_the_same_actions(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config, seed=3)
+    out = []
+    for wait in ("block", "poll"):
+        with connect(service, wait=wait) as c:
+            out.append([c.step(images, seg, proprio, episode_start=(t == 0), seed=7).action.copy() for t in range(3)])
+    np.testing.assert_allclose(out[0], out[1], rtol=1e-5, atol=1e-6)
+
+
+def test_invalid_input_is_typed(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    name = checkpoint_config["views"][0]["name"]
+    with connect(service) as c:
+        with pytest.raises(samtm.InvalidInput):
+            c.step({name: images[name].astype(np.float32)}, None, proprio, episode_start=True)
+        with pytest.raises(samtm.InvalidInput):
+            c.step(images, {name: seg[name][:10]}, proprio, episode_start=True)
+        with pytest.raises(samtm.InvalidInput):
+            c.step(images, seg, np.array([np.nan] * proprio.size), episode_start=True)
+        with pytest.raises(samtm.UnknownSession):
+            c.step(images, seg, proprio)  # no episode started
+        # The service's own check: a proprio vector the model cannot take.
+        with pytest.raises(samtm.InvalidInput):
+            c.step(images, seg, proprio[:2], episode_start=True)
+        # Still served afterwards.
+        assert c.step(images, seg, proprio, episode_start=True).action.shape[0] > 0
+
+
+def test_masks_required_without_segmentation(service, checkpoint_config):
+    if checkpoint_config["sampling"]["mode"] != "masks":
+        pytest.skip("grid checkpoints need no masks")
+    images, _seg, proprio = observation(checkpoint_config)
+    with connect(service) as c:
+        with pytest.raises(samtm.MasksRequired):
+            c.step(images, None, proprio, episode_start=True)
+
+
+def test_version_mismatch_is_typed(service, checkpoint_config, monkeypatch):
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(service) as c:
+        monkeypatch.setattr(samtm.client, "PROTOCOL_VERSION", 99)
+        with pytest.raises(samtm.VersionMismatch):
+            c.step(images, seg, proprio, episode_start=True)
+        monkeypatch.undo()
+        assert c.step(images, seg, proprio, episode_start=True).action.size
+
+
+def test_health_counts_requests_and_sessions(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(service) as c:
+        c.step(images, seg, proprio, episode_start=True)
+        h = c.health()
+        assert h["Requests"] >= 1 and h["OpenSessions"] >= 1 and h["UptimeMs"] > 0
+        c.end_episode()
+
+
+def test_no_service_is_service_not_found(domain):
+    t0 = time.monotonic()
+    with pytest.raises(samtm.ServiceNotFound):
+        samtm.Client("nobody-serves-this", timeout=0.3, domain=domain)
+    assert time.monotonic() - t0 < 5
+
+
+def test_stalled_service_times_out(make_service, checkpoint_config):
+    svc = make_service()
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(svc, timeout=0.5) as c:
+        c.step(images, seg, proprio, episode_start=True)
+        os.kill(svc.proc.pid, signal.SIGSTOP)
+        try:
+            with pytest.raises(samtm.Timeout):
+                c.step(images, seg, proprio)
+        finally:
+            os.kill(svc.proc.pid, signal.SIGCONT)
+        c.timeout = 10.0
+        assert c.step(images, seg, proprio, episode_start=True).action.size
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_service_restart_gives_service_gone_then_serves_again(make_service, checkpoint_config, sig):
+    svc = make_service()
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(svc, timeout=5.0) as c:
+        c.step(images, seg, proprio, episode_start=True)
+        svc.stop(sig)
+        t0 = time.monotonic()
+        with pytest.raises(samtm.ServiceGone):
+            c.step(images, seg, proprio)
+        assert time.monotonic() - t0 < 5.0, "a dead service must be noticed before the timeout"
+        svc.start()
+        svc.wait_ready()
+        with pytest.raises(samtm.UnknownSession):
+            c.step(images, seg, proprio)  # the session died with the old service
+        r = c.step(images, seg, proprio, episode_start=True)
+        assert r.step_index == 0 and np.all(np.isfinite(r.action))
+
+
+def test_too_many_sessions_is_rejected(make_service, checkpoint_config):
+    svc = make_service({"max_sessions": 1})
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(svc) as a, connect(svc) as b:
+        a.step(images, seg, proprio, episode_start=True)
+        with pytest.raises(samtm.Rejected):
+            b.step(images, seg, proprio, episode_start=True)
+        a.end_episode()
+        assert b.step(images, seg, proprio, episode_start=True).action.size
