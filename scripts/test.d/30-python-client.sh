@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Python client (client/python, package `samtm`): installed into the shared venv, then pytest
+# against a real samtm-service process on a freshly initialised checkpoint (steps, tracks on the
+# masks, typed errors, timeout, service restart) and the ctypes mirror against the Rust layout.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+py="$(integrations/maniskill/setup --python-only | tail -n 1)"
+target="${CARGO_TARGET_DIR:-$PWD/target}"
+export CARGO_TARGET_DIR="$target"
+cargo build -q --locked -p samtm-service -p samtm-shm-schemas --bins
+"$py" -m pip install -q --no-deps --force-reinstall ./client/python
+"$py" -c "import samtm, numpy, iceoryx2" # dependencies come from setup
+cd client/python
+SAMTM_SERVICE_BIN="$target/debug/samtm-service" "$py" -m pytest -q -p no:cacheprovider tests
