@@ -33,4 +33,8 @@ echo "== reference on the converted checkpoint"
 "$PY" tools/reference/full_atm.py verify --dir "$dir"
 echo "== Rust: cargo test -p samtm-models --test full_atm -- --ignored"
 SAMTM_FULL_ATM_DIR="$dir" cargo test -p samtm-models --test full_atm -- --ignored --nocapture
-echo "== full-size ATM check passed${keep:+ (files in $dir)}"
+if [ "$keep" = 1 ]; then
+  echo "== full-size ATM check passed (files kept in $dir)"
+else
+  echo "== full-size ATM check passed"
+fi

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -201,7 +199,3 @@ def block_causal_mask(steps: int, tokens_per_step: int) -> torch.Tensor:
     """(L, L) bool, True where attention is allowed: token of step i sees steps <= i."""
     step = torch.arange(steps).repeat_interleave(tokens_per_step)
     return step[None, :] <= step[:, None]
-
-
-def fan_in_std(fan_in: int) -> float:
-    return 1.0 / math.sqrt(fan_in)
