@@ -174,10 +174,13 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "model_runs": model_runs,
         "client_latency_us": stats(latencies),
         "service_total_us": stats(service_us),
+        # Round trip minus the service's receive-to-send time: transport + Python client cost.
+        "client_overhead_us": stats([a - b for a, b in zip(latencies, service_us)]),
         "sim_seconds": round(sim_s, 3),
         "sim_steps_per_s": round(steps / sim_s, 2) if sim_s > 0 else None,
         "wall_seconds": round(time.perf_counter() - t_wall, 3),
         "latencies_us": [round(x, 1) for x in latencies],
+        "service_us": service_us,
     }
     return record, frames
 
@@ -216,6 +219,8 @@ def summarise(args, records: list[dict]) -> dict:
         "sim_steps_per_s": round(steps / sim, 2) if sim else None,
         "control_steps_per_s": round(steps / wall, 2) if wall else None,
         "client_latency_us": stats(lat),
+        "client_overhead_us": stats([a - b for r in records
+                                     for a, b in zip(r["latencies_us"], r.get("service_us", []))]),
     }
 
 
