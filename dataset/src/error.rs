@@ -135,3 +135,14 @@ pub enum GtError {
     #[error("ground truth: query ({x}, {y}) is not finite")]
     Query { x: f32, y: f32 },
 }
+
+/// Sampling query points with ground truth failed.
+#[derive(Debug, Error, PartialEq)]
+pub enum QueryError {
+    #[error("query targets: step {t} outside the episode's {steps} steps")]
+    Step { t: usize, steps: usize },
+    #[error("query targets: {0}")]
+    Sample(#[from] samtm_sampler::SampleError),
+    #[error("query targets: {0}")]
+    Gt(#[from] GtError),
+}

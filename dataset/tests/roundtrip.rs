@@ -393,3 +393,43 @@ fn ground_truth_follows_the_nearest_same_class_point() {
     assert!(ground_truth_track(&v, T, q, 1, 4, &mut xy, &mut vis).is_err());
     assert!(ground_truth_track(&v, 0, q, 1, 3, &mut xy, &mut vis).is_err());
 }
+
+#[test]
+fn query_targets_combine_sampler_and_ground_truth() {
+    use samtm_dataset::{sample_query_targets, QueryTargets, Sampler, SamplingConfig, Scratch};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ep.safetensors");
+    write(&path, true);
+    let ep = Episode::open(&path).unwrap();
+    let mut cfg = SamplingConfig::pull_cube_tool();
+    cfg.quotas.truncate(2); // square (1) and bar (2)
+    cfg.quotas[0].count = 6;
+    cfg.quotas[1].count = 2;
+    cfg.points_per_view = 8;
+    let sampler = Sampler::new(cfg).unwrap();
+    let mut out = QueryTargets::default();
+    let mut scratch = Scratch::new();
+    let v = ep.view(0).unwrap();
+    sample_query_targets(&v, 0, &sampler, 11, 3, &mut scratch, &mut out).unwrap();
+    assert_eq!(out.query_xy.len(), 16);
+    assert_eq!(out.track_xy.len(), 3 * 8 * 2);
+    assert_eq!(&out.labels[..6], &[1; 6]);
+    assert_eq!(&out.labels[6..], &[2; 2]);
+    assert!(out.supervised.iter().all(|&s| s == 1));
+    for i in 0..8 {
+        // Step 0 is the query; square points move one pixel right per step, the bar stays.
+        assert_eq!(out.track_xy[2 * i], out.query_xy[2 * i]);
+        let dx = out.track_xy[(2 * 8 + i) * 2] - out.query_xy[2 * i];
+        let expect = if out.labels[i] == 1 {
+            2.0 / W as f32
+        } else {
+            0.0
+        };
+        assert!((dx - expect).abs() < 1e-6, "point {i}: {dx}");
+    }
+    // The wrist view uses the grid: background grid points stand still.
+    let hand = ep.view(1).unwrap();
+    sample_query_targets(&hand, 0, &sampler, 11, 3, &mut scratch, &mut out).unwrap();
+    assert!(out.labels.iter().all(|&l| l == 0));
+    assert!(sample_query_targets(&hand, T, &sampler, 11, 3, &mut scratch, &mut out).is_err());
+}
