@@ -99,7 +99,8 @@ pub(crate) fn allocate(
         remainders.push((num % present_sum, i));
         *a += share as u32;
     }
-    remainders.sort_by(|x, y| y.0.cmp(&x.0).then(x.1.cmp(&y.1)));
+    // Unstable sort: no allocation, and the index tie-break makes the order total anyway.
+    remainders.sort_unstable_by(|x, y| y.0.cmp(&x.0).then(x.1.cmp(&y.1)));
     for &(_, i) in remainders.iter().take((missing - given) as usize) {
         alloc[i] += 1;
     }
