@@ -28,3 +28,7 @@ echo "collected in $(( $(date +%s) - start )) s"
 echo "-- read back in Rust, tracks on masks"
 "$check" "${files[@]}" --external-only \
   --require-on-mask "L-shaped tool=0.8" --require-on-mask cube=0.8 --require-on-mask gripper=0.8
+
+echo "-- stored actions replay open-loop to the stored TCP trajectory"
+"$py" integrations/maniskill/replay_check.py "${files[@]}" --max-error 0.01 2>&1 | grep -v "WARNING"
+test "${PIPESTATUS[0]}" -eq 0
