@@ -81,3 +81,16 @@ def test_rust_reads_python_files_and_the_mask_check_can_fail(tmp_path):
     bad = subprocess.run([CHECK, str(shifted), "--require-on-mask", "square=0.8"], capture_output=True, text=True)
     assert bad.returncode != 0
     assert "FAIL" in bad.stderr
+
+
+def test_trim_keeps_a_valid_episode(tmp_path):
+    import trim_episode
+
+    src, dst = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    write(src)
+    m = trim_episode.trim(str(src), str(dst), start=1, stop=3, point_stride=2)
+    assert m["num_steps"] == 2 and m["success"] is False
+    meta, tensors = se.read_episode(dst)
+    assert tensors["tracks/ext/points"].shape == (2, 5, 2)
+    assert tensors["tracks/ext/class"].shape == (5,)
+    assert tensors["proprio"][0, 0] == 1.0
