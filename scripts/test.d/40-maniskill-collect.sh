@@ -9,7 +9,7 @@ cd "$(dirname "$0")/../.."
 py="$(integrations/maniskill/setup | tail -n 1)"
 export SAMTM_PYTHON="$py"
 target="${CARGO_TARGET_DIR:-target}"
-cargo build -q --locked -p samtm-dataset --bin samtm-dataset-check
+cargo build -q -p samtm-dataset --bin samtm-dataset-check
 check="$target/debug/samtm-dataset-check"
 
 echo "-- python episode writer"
