@@ -1,0 +1,292 @@
+//! Network dimensions. Field names match the golden fixtures' `spec.json` (tools/reference), so a
+//! spec's `planner` / `policy` object deserialises directly into these types.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+
+fn default_planner_dropout() -> f32 {
+    0.2
+}
+fn default_mask_ratio() -> f32 {
+    0.5
+}
+fn default_policy_dropout() -> f32 {
+    0.1
+}
+fn default_drop_path() -> f32 {
+    0.1
+}
+
+/// Track Transformer (the planner) dimensions; see docs/atm-reference.md §1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Square input frame side in pixels.
+    pub image_size: usize,
+    /// Image patch side (Conv2d kernel and stride).
+    pub patch_size: usize,
+    /// Default query points per view (the network itself accepts any N).
+    pub num_points: usize,
+    /// Predicted future steps T.
+    pub horizon: usize,
+    /// Time steps per track token (Conv1d kernel and stride); divides `horizon`.
+    pub track_patch: usize,
+    /// Transformer width.
+    pub width: usize,
+    /// Number of transformer layers.
+    pub depth: usize,
+    /// Query heads (keys and values are one shared head: multi-query attention).
+    pub heads: usize,
+    /// Width of every head.
+    pub head_dim: usize,
+    /// Feed-forward hidden width.
+    pub mlp_dim: usize,
+    /// Task embedding size E.
+    pub task_dim: usize,
+    /// Dropout probability in training mode.
+    #[serde(default = "default_planner_dropout")]
+    pub dropout: f32,
+    /// Probability that a patch token is replaced by the mask token in training mode.
+    #[serde(default = "default_mask_ratio")]
+    pub mask_ratio: f32,
+}
+
+impl PlannerConfig {
+    /// Image patches per frame.
+    pub fn num_patches(&self) -> usize {
+        let side = self.image_size / self.patch_size;
+        side * side
+    }
+    /// Track tokens per point.
+    pub fn track_tokens_per_point(&self) -> usize {
+        self.horizon / self.track_patch
+    }
+    /// Checks divisibility and non-zero sizes.
+    pub fn validate(&self) -> Result<()> {
+        let nonzero = [
+            ("image_size", self.image_size),
+            ("patch_size", self.patch_size),
+            ("num_points", self.num_points),
+            ("horizon", self.horizon),
+            ("track_patch", self.track_patch),
+            ("width", self.width),
+            ("depth", self.depth),
+            ("heads", self.heads),
+            ("head_dim", self.head_dim),
+            ("mlp_dim", self.mlp_dim),
+            ("task_dim", self.task_dim),
+        ];
+        for (name, v) in nonzero {
+            if v == 0 {
+                return invalid(format!("planner.{name} must be > 0"));
+            }
+        }
+        if !self.image_size.is_multiple_of(self.patch_size) {
+            return invalid(format!(
+                "planner.image_size {} is not a multiple of patch_size {}",
+                self.image_size, self.patch_size
+            ));
+        }
+        if !self.horizon.is_multiple_of(self.track_patch) {
+            return invalid(format!(
+                "planner.horizon {} is not a multiple of track_patch {}",
+                self.horizon, self.track_patch
+            ));
+        }
+        if !(0.0..1.0).contains(&self.dropout) || !(0.0..=1.0).contains(&self.mask_ratio) {
+            return invalid("planner.dropout must be in [0, 1) and mask_ratio in [0, 1]".into());
+        }
+        Ok(())
+    }
+}
+
+/// Track-guided policy dimensions; see docs/atm-reference.md §2 and tools/reference/FIXTURES.md.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Square input frame side in pixels (a multiple of 16: stride 2 then 8).
+    pub image_size: usize,
+    /// Number of camera views V (1..=4).
+    pub num_views: usize,
+    /// Query points per view, unless `view_points` says otherwise.
+    pub num_points: usize,
+    /// Track horizon T (must equal the planner's).
+    pub horizon: usize,
+    /// Channels of the first image conv.
+    pub patch_mid_channels: usize,
+    /// Spatial transformer width.
+    pub spatial_width: usize,
+    /// Spatial transformer layers.
+    pub spatial_depth: usize,
+    /// Spatial attention heads.
+    pub spatial_heads: usize,
+    /// Spatial head width.
+    pub spatial_head_dim: usize,
+    /// Spatial feed-forward hidden width.
+    pub spatial_mlp_dim: usize,
+    /// Track-token channels shared across views (the last ones; copied from view 0).
+    pub shared_point_dims: usize,
+    /// Output of `spatial_downsample` (must equal `temporal_width`).
+    pub spatial_out_dim: usize,
+    /// Temporal transformer width.
+    pub temporal_width: usize,
+    /// Temporal transformer layers.
+    pub temporal_depth: usize,
+    /// Temporal attention heads.
+    pub temporal_heads: usize,
+    /// Temporal head width.
+    pub temporal_head_dim: usize,
+    /// Temporal feed-forward hidden width.
+    pub temporal_mlp_dim: usize,
+    /// Steps of history the temporal transformer sees.
+    pub window: usize,
+    /// Hidden width of the action head MLP.
+    pub head_hidden: usize,
+    /// Action dimension A.
+    pub action_dim: usize,
+    /// Actions per chunk k (ATM: 1).
+    pub chunk: usize,
+    /// Sizes of the proprio groups (one token each); ATM: [7, 2].
+    pub proprio_dims: Vec<usize>,
+    /// Task embedding size E.
+    pub task_dim: usize,
+    /// BC baseline: predicted tracks replaced by zeros.
+    pub zero_tracks: bool,
+    /// Adds the spatial and temporal text tokens.
+    pub language_token: bool,
+    /// Per-view query counts; empty means `num_points` for every view.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub view_points: Vec<usize>,
+    /// Dropout in training mode.
+    #[serde(default = "default_policy_dropout")]
+    pub dropout: f32,
+    /// Stochastic depth on the feed-forward branch in training mode.
+    #[serde(default = "default_drop_path")]
+    pub drop_path: f32,
+}
+
+impl PolicyConfig {
+    /// Query points of view `v`.
+    pub fn points_of_view(&self, v: usize) -> usize {
+        self.view_points.get(v).copied().unwrap_or(self.num_points)
+    }
+    /// Query points of all views, in view order.
+    pub fn points_per_view(&self) -> Vec<usize> {
+        (0..self.num_views)
+            .map(|v| self.points_of_view(v))
+            .collect()
+    }
+    /// Image tokens per view.
+    pub fn patches_per_view(&self) -> usize {
+        let side = self.image_size / 16;
+        side * side
+    }
+    /// Track tokens over all views.
+    pub fn total_points(&self) -> usize {
+        self.points_per_view().iter().sum()
+    }
+    /// Temporal tokens per control step.
+    pub fn tokens_per_step(&self) -> usize {
+        2 + usize::from(self.language_token) + self.proprio_dims.len()
+    }
+    /// Input width of the action head.
+    pub fn head_input_dim(&self) -> usize {
+        self.temporal_width + self.total_points() * self.horizon * 2
+    }
+    /// Checks the dimension rules.
+    pub fn validate(&self) -> Result<()> {
+        if !(1..=4).contains(&self.num_views) {
+            return invalid(format!("policy.num_views {} not in 1..=4", self.num_views));
+        }
+        if !self.view_points.is_empty() && self.view_points.len() != self.num_views {
+            return invalid(format!(
+                "policy.view_points has {} entries for {} views",
+                self.view_points.len(),
+                self.num_views
+            ));
+        }
+        if self.points_per_view().contains(&0) {
+            return invalid("every view needs at least one query point".into());
+        }
+        if self.image_size == 0 || !self.image_size.is_multiple_of(16) {
+            return invalid(format!(
+                "policy.image_size {} must be a positive multiple of 16",
+                self.image_size
+            ));
+        }
+        let nonzero = [
+            ("horizon", self.horizon),
+            ("patch_mid_channels", self.patch_mid_channels),
+            ("spatial_width", self.spatial_width),
+            ("spatial_heads", self.spatial_heads),
+            ("spatial_head_dim", self.spatial_head_dim),
+            ("spatial_mlp_dim", self.spatial_mlp_dim),
+            ("temporal_width", self.temporal_width),
+            ("temporal_heads", self.temporal_heads),
+            ("temporal_head_dim", self.temporal_head_dim),
+            ("temporal_mlp_dim", self.temporal_mlp_dim),
+            ("window", self.window),
+            ("head_hidden", self.head_hidden),
+            ("action_dim", self.action_dim),
+            ("chunk", self.chunk),
+            ("task_dim", self.task_dim),
+        ];
+        for (name, v) in nonzero {
+            if v == 0 {
+                return invalid(format!("policy.{name} must be > 0"));
+            }
+        }
+        if !self.temporal_width.is_multiple_of(2) {
+            return invalid("policy.temporal_width must be even (sin/cos halves)".into());
+        }
+        if self.spatial_out_dim != self.temporal_width {
+            return invalid(format!(
+                "policy.spatial_out_dim {} must equal temporal_width {}",
+                self.spatial_out_dim, self.temporal_width
+            ));
+        }
+        if self.shared_point_dims >= self.spatial_width {
+            return invalid(format!(
+                "policy.shared_point_dims {} must be < spatial_width {}",
+                self.shared_point_dims, self.spatial_width
+            ));
+        }
+        if self.proprio_dims.contains(&0) {
+            return invalid("policy.proprio_dims entries must be > 0".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) || !(0.0..1.0).contains(&self.drop_path) {
+            return invalid("policy.dropout and drop_path must be in [0, 1)".into());
+        }
+        Ok(())
+    }
+}
+
+fn invalid<T>(reason: String) -> Result<T> {
+    Err(ModelError::InvalidConfig { reason })
+}
+
+/// Checks that a planner and a policy can run together.
+pub fn validate_pair(planner: &PlannerConfig, policy: &PolicyConfig) -> Result<()> {
+    planner.validate()?;
+    policy.validate()?;
+    if planner.horizon != policy.horizon {
+        return invalid(format!(
+            "planner.horizon {} != policy.horizon {}",
+            planner.horizon, policy.horizon
+        ));
+    }
+    if planner.image_size != policy.image_size {
+        return invalid(format!(
+            "planner.image_size {} != policy.image_size {}",
+            planner.image_size, policy.image_size
+        ));
+    }
+    if planner.task_dim != policy.task_dim {
+        return invalid(format!(
+            "planner.task_dim {} != policy.task_dim {}",
+            planner.task_dim, policy.task_dim
+        ));
+    }
+    Ok(())
+}

@@ -1,0 +1,540 @@
+//! The track-guided policy (BCViLTPolicy generalised): per step a spatial transformer over image
+//! tokens of every view, track tokens and an optional text token; a temporal transformer over
+//! the window of past steps; an MLP head that outputs a chunk of k actions.
+//! docs/atm-reference.md §2 and tools/reference/FIXTURES.md ("Generalisations").
+//!
+//! The model keeps no per-episode state. The step path takes one [`PolicyHistory`] per session
+//! and updates it; the window path takes W steps at once (training).
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::config::PolicyConfig;
+use crate::error::{expect_dims, ModelError, Result};
+use crate::history::PolicyHistory;
+use crate::nn::{block_causal_mask, sincos_1d, Dense, VitDims, VitStack};
+use crate::patch_encoder::PatchEncoder;
+
+/// One control step for a batch of B sessions.
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyStepInput<'a> {
+    /// Per view: (B, 3, H, W) f32 in 0..255.
+    pub images: &'a [Tensor],
+    /// Per view: (B, T, N_v, 2), the planner's prediction. May be empty in zero-track mode.
+    pub tracks: &'a [Tensor],
+    /// Per proprio group g: (B, d_g).
+    pub proprio: &'a [Tensor],
+    /// (B, E) task embedding (used only with the language token).
+    pub task: &'a Tensor,
+}
+
+/// W consecutive steps for a batch of B samples (training-style forward).
+#[derive(Debug, Clone, Copy)]
+pub struct PolicyWindowInput<'a> {
+    /// Per view: (B, W, 3, H, W) f32 in 0..255.
+    pub images: &'a [Tensor],
+    /// Per view: (B, W, T, N_v, 2). May be empty in zero-track mode.
+    pub tracks: &'a [Tensor],
+    /// Per proprio group g: (B, W, d_g).
+    pub proprio: &'a [Tensor],
+    /// (B, E).
+    pub task: &'a Tensor,
+}
+
+/// The policy. Build with [`TrackPolicy::new`]; keys mirror the official state_dict.
+#[derive(Debug, Clone)]
+pub struct TrackPolicy {
+    cfg: PolicyConfig,
+    image_encoders: Vec<PatchEncoder>,
+    img_patch_pos_embed: Tensor,
+    /// Track Conv1d (kernel = stride = T) split: the (x, y) taps as a (2T -> D) matrix and the
+    /// constant contribution of each view's one-hot channel folded into a per-view bias.
+    track_w: Tensor,
+    track_b: Tensor,
+    track_patch_pos_embed: Tensor,
+    modality_embed: Tensor,
+    spatial_token: Tensor,
+    spatial_text: Option<Dense>,
+    spatial: VitStack,
+    spatial_downsample: Dense,
+    action_cls_token: Tensor,
+    temporal_text: Option<Dense>,
+    proprio_encoders: Vec<Dense>,
+    temporal: VitStack,
+    head: [Dense; 3],
+    /// Token order of the track tokens (point-major) as indices into the view-major list.
+    track_order: Tensor,
+    /// Modality index of every spatial token after the spatial token.
+    modality_index: Tensor,
+}
+
+fn small_randn() -> Init {
+    Init::Randn {
+        mean: 0.0,
+        stdev: 0.02,
+    }
+}
+
+impl TrackPolicy {
+    /// Builds the policy from `vb` (the root of `policy.safetensors` / an official policy
+    /// state_dict; the planner under `track.*` is built separately).
+    pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let v = cfg.num_views;
+        let w = cfg.spatial_width;
+        let tw = cfg.temporal_width;
+        let t = cfg.horizon;
+        let dev = vb.device().clone();
+
+        let image_encoders = (0..v)
+            .map(|i| PatchEncoder::new(cfg.patch_mid_channels, w, vb.pp("image_encoders").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let img_patch_pos_embed = vb.get_with_hints(
+            (1, v * cfg.patches_per_view(), w),
+            "img_patch_pos_embed",
+            small_randn(),
+        )?;
+
+        let cvb = vb.pp("track_proj_encoder").pp("conv");
+        let in_ch = 2 + v;
+        let conv_w =
+            cvb.get_with_hints((w, in_ch, t), "weight", crate::nn::linear_init(in_ch * t))?;
+        let conv_b = cvb.get_with_hints(w, "bias", crate::nn::linear_init(in_ch * t))?;
+        let track_w = conv_w.narrow(1, 0, 2)?.reshape((w, 2 * t))?;
+        // (V, D): bias + sum over time of the one-hot channel of view v.
+        let onehot = conv_w.narrow(1, 2, v)?.sum(2)?.t()?;
+        let track_b = onehot.broadcast_add(&conv_b)?;
+        let track_patch_pos_embed = vb.get_with_hints(
+            (1, v, w - cfg.shared_point_dims),
+            "track_patch_pos_embed",
+            small_randn(),
+        )?;
+        let modality_embed =
+            vb.get_with_hints((1, 2 * v + 1, w), "modality_embed", small_randn())?;
+        let spatial_token = vb.get_with_hints((1, 1, w), "spatial_token", small_randn())?;
+
+        let text = |name: &str, out: usize| -> Result<Option<Dense>> {
+            if cfg.language_token {
+                Ok(Some(Dense::new(
+                    cfg.task_dim,
+                    out,
+                    true,
+                    vb.pp(name).pp("projection").pp("0"),
+                )?))
+            } else {
+                Ok(None)
+            }
+        };
+        let spatial_text = text("language_encoder_spatial", w)?;
+        let temporal_text = text("language_encoder_temporal", tw)?;
+
+        let spatial = VitStack::new(
+            VitDims {
+                width: w,
+                depth: cfg.spatial_depth,
+                heads: cfg.spatial_heads,
+                head_dim: cfg.spatial_head_dim,
+                mlp_dim: cfg.spatial_mlp_dim,
+                dropout: cfg.dropout,
+                drop_path: cfg.drop_path,
+            },
+            vb.pp("spatial_transformer"),
+        )?;
+        let spatial_downsample =
+            Dense::new(w, cfg.spatial_out_dim, true, vb.pp("spatial_downsample"))?;
+        let action_cls_token = vb.get_with_hints((1, 1, tw), "action_cls_token", small_randn())?;
+        let proprio_encoders = cfg
+            .proprio_dims
+            .iter()
+            .enumerate()
+            .map(|(g, &d)| {
+                Dense::new(
+                    d,
+                    tw,
+                    true,
+                    vb.pp("extra_encoder").pp("encoders").pp(g).pp("0"),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let temporal = VitStack::new(
+            VitDims {
+                width: tw,
+                depth: cfg.temporal_depth,
+                heads: cfg.temporal_heads,
+                head_dim: cfg.temporal_head_dim,
+                mlp_dim: cfg.temporal_mlp_dim,
+                dropout: cfg.dropout,
+                drop_path: cfg.drop_path,
+            },
+            vb.pp("temporal_transformer"),
+        )?;
+        let hvb = vb.pp("policy_head").pp("net");
+        let head = [
+            Dense::new(cfg.head_input_dim(), cfg.head_hidden, true, hvb.pp("0"))?,
+            Dense::new(cfg.head_hidden, cfg.head_hidden, true, hvb.pp("2"))?,
+            Dense::new(
+                cfg.head_hidden,
+                cfg.chunk * cfg.action_dim,
+                true,
+                hvb.pp("4"),
+            )?,
+        ];
+        let (track_order, modality_index) = token_tables(cfg, &dev)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            image_encoders,
+            img_patch_pos_embed,
+            track_w,
+            track_b,
+            track_patch_pos_embed,
+            modality_embed,
+            spatial_token,
+            spatial_text,
+            spatial,
+            spatial_downsample,
+            action_cls_token,
+            temporal_text,
+            proprio_encoders,
+            temporal,
+            head,
+            track_order,
+            modality_index,
+        })
+    }
+
+    /// The dimensions this policy was built with.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.cfg
+    }
+
+    /// Checks a step input for a batch of `b` and returns the tracks to use (zeros in
+    /// zero-track mode).
+    fn check_step(&self, x: &PolicyStepInput, b: usize) -> Result<Vec<Tensor>> {
+        let cfg = &self.cfg;
+        if x.images.len() != cfg.num_views {
+            return Err(count_error("policy images", cfg.num_views, x.images.len()));
+        }
+        for img in x.images {
+            expect_dims("policy image", img, &[b, 3, cfg.image_size, cfg.image_size])?;
+        }
+        if x.proprio.len() != cfg.proprio_dims.len() {
+            return Err(count_error(
+                "policy proprio groups",
+                cfg.proprio_dims.len(),
+                x.proprio.len(),
+            ));
+        }
+        for (p, &d) in x.proprio.iter().zip(&cfg.proprio_dims) {
+            expect_dims("policy proprio", p, &[b, d])?;
+        }
+        expect_dims("policy task", x.task, &[b, cfg.task_dim])?;
+        let dev = x.task.device();
+        let mut tracks = Vec::with_capacity(cfg.num_views);
+        if x.tracks.is_empty() && cfg.zero_tracks {
+            for n in cfg.points_per_view() {
+                tracks.push(Tensor::zeros((b, cfg.horizon, n, 2), DType::F32, dev)?);
+            }
+            return Ok(tracks);
+        }
+        if x.tracks.len() != cfg.num_views {
+            return Err(count_error("policy tracks", cfg.num_views, x.tracks.len()));
+        }
+        for (v, tr) in x.tracks.iter().enumerate() {
+            expect_dims(
+                "policy tracks",
+                tr,
+                &[b, cfg.horizon, cfg.points_of_view(v), 2],
+            )?;
+            tracks.push(if cfg.zero_tracks {
+                tr.zeros_like()?
+            } else {
+                tr.clone()
+            });
+        }
+        Ok(tracks)
+    }
+
+    /// Spatial part of one step: (B, tokens_per_step, temporal_width) temporal tokens without
+    /// the position encoding, plus the flattened tracks for the head (B, sum T*N_v*2).
+    fn encode_step(
+        &self,
+        x: &PolicyStepInput,
+        tracks: &[Tensor],
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let _span = tracing::trace_span!("policy_spatial").entered();
+        let cfg = &self.cfg;
+        let b = x.task.dim(0)?;
+        let w = cfg.spatial_width;
+        let tw = cfg.temporal_width;
+
+        let mut img_tokens = Vec::with_capacity(cfg.num_views);
+        for (enc, img) in self.image_encoders.iter().zip(x.images) {
+            img_tokens.push(enc.forward(img, train)?);
+        }
+        let img_tokens = Tensor::cat(&img_tokens, 1)?.broadcast_add(&self.img_patch_pos_embed)?;
+
+        // Track tokens, view-major, then reordered point-major.
+        let t = cfg.horizon;
+        let unshared = w - cfg.shared_point_dims;
+        let mut per_view: Vec<Tensor> = Vec::with_capacity(cfg.num_views);
+        for (v, tr) in tracks.iter().enumerate() {
+            let n = tr.dim(2)?;
+            let inp = tr
+                .permute((0, 2, 3, 1))?
+                .contiguous()?
+                .reshape((b * n, 2 * t))?;
+            let tok = inp
+                .matmul(&self.track_w.t()?)?
+                .broadcast_add(&self.track_b.i(v)?)?
+                .reshape((b, n, w))?;
+            let pos = self.track_patch_pos_embed.i((.., v..v + 1, ..))?;
+            let head = tok.narrow(2, 0, unshared)?.broadcast_add(&pos)?;
+            let tail = if v == 0 || cfg.shared_point_dims == 0 {
+                tok.narrow(2, unshared, cfg.shared_point_dims)?
+            } else {
+                shared_from_view0(&per_view[0], &tok, unshared, cfg.shared_point_dims)?
+            };
+            per_view.push(Tensor::cat(&[&head, &tail], 2)?);
+        }
+        let track_tokens = Tensor::cat(&per_view, 1)?.index_select(&self.track_order, 1)?;
+
+        let mut parts = vec![img_tokens, track_tokens];
+        if let Some(text) = &self.spatial_text {
+            parts.push(text.forward(x.task)?.unsqueeze(1)?);
+        }
+        let body = Tensor::cat(&parts, 1)?;
+        let modality = self.modality_embed.index_select(&self.modality_index, 1)?;
+        let body = body.broadcast_add(&modality)?;
+        let cls = self.spatial_token.broadcast_as((b, 1, w))?;
+        let seq = Tensor::cat(&[&cls, &body], 1)?;
+        let out = self.spatial.forward(&seq, None, train)?;
+        let spatial = self.spatial_downsample.forward(&out.i((.., 0..1, ..))?)?;
+
+        let mut tokens = vec![self.action_cls_token.broadcast_as((b, 1, tw))?];
+        if let Some(text) = &self.temporal_text {
+            tokens.push(text.forward(x.task)?.unsqueeze(1)?);
+        }
+        tokens.push(spatial);
+        for (enc, p) in self.proprio_encoders.iter().zip(x.proprio) {
+            tokens.push(enc.forward(p)?.unsqueeze(1)?);
+        }
+        let tokens = Tensor::cat(&tokens, 1)?;
+        let flat: Vec<Tensor> = tracks
+            .iter()
+            .map(|tr| tr.reshape((b, ())))
+            .collect::<candle_core::Result<_>>()?;
+        Ok((tokens, Tensor::cat(&flat, 1)?))
+    }
+
+    /// Temporal transformer over (B, S, tokens_per_step, tw); returns the action-CLS outputs of
+    /// every step (B, S, tw).
+    fn temporal(&self, steps: &Tensor, train: bool) -> Result<Tensor> {
+        let _span = tracing::trace_span!("policy_temporal").entered();
+        let (b, s, per, tw) = steps.dims4()?;
+        let positions: Vec<f32> = (0..s).map(|i| i as f32).collect();
+        let pos = Tensor::from_vec(
+            sincos_1d(&positions, tw, 10.0),
+            (1, s, 1, tw),
+            steps.device(),
+        )?;
+        let x = steps.broadcast_add(&pos)?.reshape((b, s * per, tw))?;
+        let mask = if s > 1 {
+            Some(block_causal_mask(s, per, steps.device())?)
+        } else {
+            None
+        };
+        let y = self.temporal.forward(&x, mask.as_ref(), train)?;
+        Ok(y.reshape((b, s, per, tw))?.i((.., .., 0, ..))?)
+    }
+
+    /// Head: (R, tw) CLS outputs and (R, sum T*N_v*2) tracks -> (R, k, A).
+    fn head(&self, cls: &Tensor, tracks_flat: &Tensor) -> Result<Tensor> {
+        let r = cls.dim(0)?;
+        let x = Tensor::cat(&[cls, tracks_flat], 1)?;
+        let x = self.head[0].forward(&x)?.relu()?;
+        let x = self.head[1].forward(&x)?.relu()?;
+        let x = self.head[2].forward(&x)?;
+        Ok(x.reshape((r, self.cfg.chunk, self.cfg.action_dim))?)
+    }
+
+    /// Step-wise inference for a batch of B sessions, each with its own history (any lengths).
+    ///
+    /// The spatial part runs once for the whole batch; the temporal part runs once per group of
+    /// sessions whose history (after appending this step, truncated to the window) has the
+    /// same length. `histories` (one per session, in batch order) are updated only when the
+    /// call succeeds. Returns the action chunks (B, k, A), clamped to [-1, 1].
+    pub fn step(&self, x: &PolicyStepInput, histories: &mut [PolicyHistory]) -> Result<Tensor> {
+        let b = x.task.dim(0)?;
+        if histories.len() != b {
+            return Err(count_error("policy histories", b, histories.len()));
+        }
+        let tracks = self.check_step(x, b)?;
+        let (tokens, tracks_flat) = self.encode_step(x, &tracks, false)?;
+        let per = self.cfg.tokens_per_step();
+        let tw = self.cfg.temporal_width;
+        let mut updated: Vec<PolicyHistory> = Vec::with_capacity(b);
+        for (i, h) in histories.iter().enumerate() {
+            if let Some(shape) = h.token_shape() {
+                if shape != [per, tw] {
+                    return Err(ModelError::BadInput {
+                        name: "policy history",
+                        expected: format!("steps of shape [{per}, {tw}]"),
+                        found: shape.to_vec(),
+                    });
+                }
+            }
+            updated.push(h.pushed(tokens.i(i)?, self.cfg.window));
+        }
+        let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+        for (i, h) in updated.iter().enumerate() {
+            groups.entry(h.len()).or_default().push(i);
+        }
+        let mut cls_rows: Vec<Option<Tensor>> = vec![None; b];
+        for members in groups.values() {
+            let stacked = members
+                .iter()
+                .map(|&i| updated[i].stacked())
+                .collect::<Result<Vec<_>>>()?;
+            let stacked = Tensor::stack(&stacked, 0)?;
+            let cls = self.temporal(&stacked, false)?;
+            let s = cls.dim(1)?;
+            let last = cls.i((.., s - 1, ..))?;
+            for (row, &i) in members.iter().enumerate() {
+                cls_rows[i] = Some(last.i(row)?);
+            }
+        }
+        let cls_rows: Vec<Tensor> = cls_rows.into_iter().flatten().collect();
+        let cls = Tensor::stack(&cls_rows, 0)?;
+        let actions = self.head(&cls, &tracks_flat)?.clamp(-1f32, 1f32)?;
+        for (h, u) in histories.iter_mut().zip(updated) {
+            *h = u;
+        }
+        Ok(actions)
+    }
+
+    /// Training-style forward over W steps at once with the block-causal mask. Returns the
+    /// unclamped chunks of every step (B, W, k, A). W must be <= the window.
+    pub fn forward_window(&self, x: &PolicyWindowInput, train: bool) -> Result<Tensor> {
+        let cfg = &self.cfg;
+        let (b, w) = match x.images.first() {
+            Some(img) => (img.dim(0)?, img.dim(1)?),
+            None => return Err(count_error("policy images", cfg.num_views, 0)),
+        };
+        if w == 0 || w > cfg.window {
+            return Err(ModelError::BadInput {
+                name: "policy window",
+                expected: format!("1..={} steps", cfg.window),
+                found: x.images[0].dims().to_vec(),
+            });
+        }
+        let flat = |t: &Tensor| -> Result<Tensor> {
+            let dims = t.dims();
+            if dims.len() < 2 || dims[0] != b || dims[1] != w {
+                return Err(ModelError::BadInput {
+                    name: "policy window input",
+                    expected: format!("leading dims [{b}, {w}]"),
+                    found: dims.to_vec(),
+                });
+            }
+            let mut rest = vec![b * w];
+            rest.extend_from_slice(&dims[2..]);
+            Ok(t.reshape(rest)?)
+        };
+        let images = x.images.iter().map(flat).collect::<Result<Vec<_>>>()?;
+        let tracks = x.tracks.iter().map(flat).collect::<Result<Vec<_>>>()?;
+        let proprio = x.proprio.iter().map(flat).collect::<Result<Vec<_>>>()?;
+        expect_dims("policy task", x.task, &[b, cfg.task_dim])?;
+        let task = x
+            .task
+            .unsqueeze(1)?
+            .broadcast_as((b, w, cfg.task_dim))?
+            .reshape((b * w, cfg.task_dim))?;
+        let step = PolicyStepInput {
+            images: &images,
+            tracks: &tracks,
+            proprio: &proprio,
+            task: &task,
+        };
+        let tracks = self.check_step(&step, b * w)?;
+        let (tokens, tracks_flat) = self.encode_step(&step, &tracks, train)?;
+        let per = cfg.tokens_per_step();
+        let tokens = tokens.reshape((b, w, per, cfg.temporal_width))?;
+        let cls = self
+            .temporal(&tokens, train)?
+            .reshape((b * w, cfg.temporal_width))?;
+        let out = self.head(&cls, &tracks_flat)?;
+        Ok(out.reshape((b, w, cfg.chunk, cfg.action_dim))?)
+    }
+}
+
+/// Overwrites the shared channels of `tok` (view v > 0) with those of view 0 for the points
+/// both views have.
+fn shared_from_view0(
+    view0: &Tensor,
+    tok: &Tensor,
+    unshared: usize,
+    shared: usize,
+) -> Result<Tensor> {
+    let n0 = view0.dim(1)?;
+    let n = tok.dim(1)?;
+    let common = n0.min(n);
+    let from0 = view0.narrow(1, 0, common)?.narrow(2, unshared, shared)?;
+    if common == n {
+        return Ok(from0);
+    }
+    let own = tok
+        .narrow(1, common, n - common)?
+        .narrow(2, unshared, shared)?;
+    Ok(Tensor::cat(&[&from0, &own], 1)?)
+}
+
+/// Point-major order of the track tokens and the modality index of every token after the
+/// spatial token: image tokens of view v -> v; track tokens in V contiguous blocks -> V + j;
+/// text token -> 2V.
+fn token_tables(cfg: &PolicyConfig, dev: &Device) -> Result<(Tensor, Tensor)> {
+    let counts = cfg.points_per_view();
+    let offsets: Vec<usize> = counts
+        .iter()
+        .scan(0, |acc, &n| {
+            let o = *acc;
+            *acc += n;
+            Some(o)
+        })
+        .collect();
+    let max_n = counts.iter().copied().max().unwrap_or(0);
+    let mut order = Vec::new();
+    for p in 0..max_n {
+        for (v, &n) in counts.iter().enumerate() {
+            if p < n {
+                order.push((offsets[v] + p) as u32);
+            }
+        }
+    }
+    let v = cfg.num_views;
+    let total = order.len();
+    let mut modality = Vec::new();
+    for view in 0..v {
+        modality.extend(std::iter::repeat_n(view as u32, cfg.patches_per_view()));
+    }
+    for i in 0..total {
+        modality.push((v + i * v / total) as u32);
+    }
+    if cfg.language_token {
+        modality.push((2 * v) as u32);
+    }
+    let order = Tensor::from_vec(order, total, dev)?;
+    let len = modality.len();
+    let modality = Tensor::from_vec(modality, len, dev)?;
+    Ok((order, modality))
+}
+
+fn count_error(name: &'static str, expected: usize, found: usize) -> ModelError {
+    ModelError::BadInput {
+        name,
+        expected: format!("{expected} tensors"),
+        found: vec![found],
+    }
+}

@@ -1,0 +1,284 @@
+//! Checkpoint directory: save/load round trip, precise load errors, and the batched step path.
+
+mod common;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use samtm_models::{
+    Checkpoint, CheckpointConfig, ModelError, PolicyHistory, PolicyStepInput, Preset, Variant,
+};
+use samtm_sampler::SamplingConfig;
+
+/// A fixture-sized config (fast to build and run).
+fn tiny_config(variant: Variant) -> CheckpointConfig {
+    let spec = common::spec(&common::fixture_dir("policy_atm"));
+    let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, variant);
+    cfg.planner = spec.planner;
+    cfg.policy = spec.policy.expect("policy");
+    cfg.policy.chunk = 4;
+    cfg.chunk = 4;
+    if variant == Variant::Bc {
+        cfg.policy.zero_tracks = true;
+        cfg.policy.language_token = true;
+    }
+    cfg.image_size = cfg.policy.image_size;
+    let mut sampling = SamplingConfig::atm_grid();
+    sampling.points_per_view = cfg.policy.num_points as u32;
+    cfg.sampling = sampling;
+    cfg
+}
+
+fn step_inputs(cfg: &CheckpointConfig, b: usize, seed: f64) -> (Vec<Tensor>, Vec<Tensor>, Tensor) {
+    let dev = Device::Cpu;
+    let p = &cfg.policy;
+    let images = (0..p.num_views)
+        .map(|v| {
+            // The same frame in every batch row, so rows differ only by their history.
+            let t = Tensor::arange(0f32, (3 * p.image_size * p.image_size) as f32, &dev)
+                .expect("arange")
+                .reshape((1, 3, p.image_size, p.image_size))
+                .expect("reshape")
+                .repeat((b, 1, 1, 1))
+                .expect("repeat");
+            (t * (0.37 + seed + v as f64))
+                .expect("mul")
+                .sin()
+                .expect("sin")
+                .affine(127.0, 128.0)
+                .expect("affine")
+        })
+        .collect();
+    let proprio = p
+        .proprio_dims
+        .iter()
+        .map(|&d| {
+            (Tensor::ones((b, d), DType::F32, &dev).expect("ones") * (0.1 * seed)).expect("mul")
+        })
+        .collect();
+    let task = Tensor::ones((b, p.task_dim), DType::F32, &dev).expect("task");
+    (images, proprio, task)
+}
+
+fn points(cfg: &CheckpointConfig, b: usize) -> Tensor {
+    let n = cfg.policy.num_points;
+    let flat: Vec<f32> = samtm_models::double_grid(n)
+        .into_iter()
+        .flat_map(|p| p.into_iter())
+        .collect();
+    Tensor::from_vec(flat, (1, n, 2), &Device::Cpu)
+        .expect("grid")
+        .repeat((b, 1, 1))
+        .expect("repeat")
+}
+
+fn run_step(ck: &Checkpoint, seed: f64, b: usize, histories: &mut [PolicyHistory]) -> Tensor {
+    let cfg = &ck.config;
+    let (images, proprio, task) = step_inputs(cfg, b, seed);
+    let pts = points(cfg, b);
+    let tracks: Vec<Tensor> = images
+        .iter()
+        .map(|img| {
+            ck.planner
+                .forward(img, &pts, &task, false, false)
+                .expect("planner")
+                .tracks
+        })
+        .collect();
+    ck.policy
+        .step(
+            &PolicyStepInput {
+                images: &images,
+                tracks: &tracks,
+                proprio: &proprio,
+                task: &task,
+            },
+            histories,
+        )
+        .expect("step")
+}
+
+#[test]
+fn save_then_load_gives_identical_outputs() {
+    let ck =
+        Checkpoint::init_with_config(tiny_config(Variant::Samtm), 3, &Device::Cpu).expect("init");
+    let dir = tempfile::tempdir().expect("tmp");
+    ck.save(dir.path()).expect("save");
+    let loaded = Checkpoint::load(dir.path(), &Device::Cpu).expect("load");
+    assert_eq!(loaded.config, ck.config);
+    let mut h1 = vec![PolicyHistory::new()];
+    let mut h2 = vec![PolicyHistory::new()];
+    for s in 0..2 {
+        let a = run_step(&ck, s as f64, 1, &mut h1);
+        let b = run_step(&loaded, s as f64, 1, &mut h2);
+        assert_eq!(a.dims(), &[1, 4, 7]);
+        assert_eq!(common::max_abs_diff(&a, &b), 0.0);
+    }
+    // No temporary files are left behind.
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(
+        sorted,
+        ["config.json", "planner.safetensors", "policy.safetensors"]
+    );
+}
+
+#[test]
+fn init_random_is_deterministic_in_the_seed() {
+    let a = Checkpoint::init_with_config(tiny_config(Variant::Atm), 11, &Device::Cpu).expect("a");
+    let b = Checkpoint::init_with_config(tiny_config(Variant::Atm), 11, &Device::Cpu).expect("b");
+    let c = Checkpoint::init_with_config(tiny_config(Variant::Atm), 12, &Device::Cpu).expect("c");
+    let key = "policy_head.net.0.weight";
+    let (ta, tb, tc) = (
+        &a.policy_tensors()[key],
+        &b.policy_tensors()[key],
+        &c.policy_tensors()[key],
+    );
+    assert_eq!(common::max_abs_diff(ta, tb), 0.0);
+    assert!(common::max_abs_diff(ta, tc) > 0.0);
+}
+
+#[test]
+fn shape_mismatch_names_key_and_both_shapes() {
+    let ck =
+        Checkpoint::init_with_config(tiny_config(Variant::Atm), 5, &Device::Cpu).expect("init");
+    let dir = tempfile::tempdir().expect("tmp");
+    ck.save(dir.path()).expect("save");
+    // Same weights, config claiming a wider policy head.
+    let mut cfg = ck.config.clone();
+    cfg.policy.head_hidden = 96;
+    std::fs::write(
+        dir.path().join("config.json"),
+        serde_json::to_string(&cfg).expect("json"),
+    )
+    .expect("write");
+    match Checkpoint::load(dir.path(), &Device::Cpu) {
+        Err(ModelError::ShapeMismatch {
+            key,
+            expected,
+            found,
+            ..
+        }) => {
+            assert_eq!(key, "policy_head.net.0.weight");
+            assert_eq!(expected, vec![96, cfg.policy.head_input_dim()]);
+            assert_eq!(found, vec![64, cfg.policy.head_input_dim()]);
+        }
+        other => panic!("expected a shape mismatch, got {other:?}"),
+    }
+}
+
+#[test]
+fn missing_and_unexpected_tensors_are_named() {
+    let ck =
+        Checkpoint::init_with_config(tiny_config(Variant::Atm), 5, &Device::Cpu).expect("init");
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut planner = ck.planner_tensors().clone();
+    planner.remove("track_embed");
+    samtm_models::save_parts(dir.path(), &ck.config, &planner, ck.policy_tensors()).expect("save");
+    match Checkpoint::load(dir.path(), &Device::Cpu) {
+        Err(ModelError::MissingTensor { key, expected, .. }) => {
+            assert_eq!(key, "track_embed");
+            assert_eq!(expected, vec![1, 4, 1, ck.config.planner.width]);
+        }
+        other => panic!("expected a missing tensor, got {other:?}"),
+    }
+    let mut planner = ck.planner_tensors().clone();
+    planner.insert(
+        "stray.weight".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).expect("zeros"),
+    );
+    samtm_models::save_parts(dir.path(), &ck.config, &planner, ck.policy_tensors()).expect("save");
+    match Checkpoint::load(dir.path(), &Device::Cpu) {
+        Err(ModelError::UnexpectedTensors { first, count, .. }) => {
+            assert_eq!((first.as_str(), count), ("stray.weight", 1));
+        }
+        other => panic!("expected unexpected tensors, got {other:?}"),
+    }
+}
+
+#[test]
+fn bad_config_is_a_typed_error() {
+    let dir = tempfile::tempdir().expect("tmp");
+    std::fs::write(
+        dir.path().join("config.json"),
+        "{\"format\": \"samtm-checkpoint\"}",
+    )
+    .expect("w");
+    assert!(matches!(
+        Checkpoint::load(dir.path(), &Device::Cpu),
+        Err(ModelError::ConfigJson { .. })
+    ));
+    let mut cfg = tiny_config(Variant::Atm);
+    cfg.version = 99;
+    std::fs::write(
+        dir.path().join("config.json"),
+        serde_json::to_string(&cfg).expect("j"),
+    )
+    .expect("w");
+    assert!(matches!(
+        Checkpoint::load(dir.path(), &Device::Cpu),
+        Err(ModelError::UnsupportedFormat { version: 99, .. })
+    ));
+}
+
+/// Sessions with different history lengths batched in one call give the same chunks as each
+/// session run alone.
+#[test]
+fn batched_sessions_with_different_histories_match_single_runs() {
+    for variant in [Variant::Atm, Variant::Bc] {
+        let ck = Checkpoint::init_with_config(tiny_config(variant), 9, &Device::Cpu).expect("init");
+        // Session A has seen 2 steps, session B none.
+        let mut ha = vec![PolicyHistory::new()];
+        run_step(&ck, 0.0, 1, &mut ha);
+        run_step(&ck, 1.0, 1, &mut ha);
+        let mut hb = vec![PolicyHistory::new()];
+        let mut batch = vec![ha[0].clone(), hb[0].clone()];
+        let batched = run_step(&ck, 2.0, 2, &mut batch);
+        let alone_a = run_step(&ck, 2.0, 1, &mut ha);
+        let alone_b = run_step(&ck, 2.0, 1, &mut hb);
+        let d_a = common::max_abs_diff(&batched.i(0..1).expect("a"), &alone_a);
+        let d_b = common::max_abs_diff(&batched.i(1..2).expect("b"), &alone_b);
+        assert!(d_a < 1e-5 && d_b < 1e-5, "{variant:?}: {d_a} {d_b}");
+        assert_eq!((batch[0].len(), batch[1].len()), (3, 1));
+    }
+}
+
+#[test]
+fn bad_step_input_is_a_typed_error_and_keeps_history() {
+    let ck =
+        Checkpoint::init_with_config(tiny_config(Variant::Atm), 1, &Device::Cpu).expect("init");
+    let cfg = &ck.config;
+    let (images, proprio, task) = step_inputs(cfg, 1, 0.0);
+    let mut h = vec![PolicyHistory::new()];
+    let err = ck
+        .policy
+        .step(
+            &PolicyStepInput {
+                images: &images[..1],
+                tracks: &[],
+                proprio: &proprio,
+                task: &task,
+            },
+            &mut h,
+        )
+        .expect_err("one view missing");
+    assert!(matches!(err, ModelError::BadInput { .. }), "{err}");
+    assert!(h[0].is_empty());
+}
+
+#[test]
+fn presets_validate_and_have_the_documented_sizes() {
+    for preset in Preset::ALL {
+        for variant in [Variant::Samtm, Variant::Atm, Variant::Bc] {
+            CheckpointConfig::for_preset(preset, variant)
+                .validate()
+                .expect("valid");
+        }
+    }
+    let atm = CheckpointConfig::for_preset(Preset::Atm, Variant::Atm);
+    assert_eq!(atm.policy.head_input_dim(), 2112);
+    assert_eq!(atm.chunk, 1);
+    assert!(CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm).chunk >= 8);
+}
