@@ -77,9 +77,18 @@ pub fn load_policy_case(dir: &Path) -> (Spec, TrackPlanner, TrackPolicy) {
 /// actions at every step, then the window forward over the last W steps.
 pub fn check_policy_case(case: &str) {
     let dir = fixture_dir(case);
-    let (spec, planner, policy) = load_policy_case(&dir);
-    let cfg = spec.policy.expect("policy");
-    let io = io(&dir);
+    let (_spec, planner, policy) = load_policy_case(&dir);
+    check_policy_io(case, &planner, &policy, &io(&dir));
+}
+
+/// Compares the step path (every step) and the window forward against a policy-case io file.
+pub fn check_policy_io(
+    case: &str,
+    planner: &TrackPlanner,
+    policy: &TrackPolicy,
+    io: &HashMap<String, Tensor>,
+) {
+    let cfg = policy.config().clone();
     let task = &io["task"];
     let steps = io["actions"].dim(0).expect("steps");
     let b = task.dim(0).expect("batch");
