@@ -1,0 +1,302 @@
+//! `samtm-train`: planner and policy training, and the training benchmark.
+//!
+//! ```text
+//! samtm-train planner --data DIR --out DIR [--preset samtm-small] [--variant samtm|atm] ...
+//! samtm-train policy  --data DIR --planner DIR --out DIR --variant samtm|atm|bc [--demos D] ...
+//! samtm-train bench   [--preset samtm-small] [--batch 16]
+//! ```
+//! Every run writes into `--out` and continues there with `--resume`. See docs/training.md.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand};
+use mimalloc::MiMalloc;
+use samtm_models::{CheckpointConfig, PlannerConfig, PolicyConfig, Preset, Variant, ViewSpec};
+use samtm_sampler::SamplingConfig;
+use samtm_train::augment::AugmentConfig;
+use samtm_train::episodes::EpisodeSet;
+use samtm_train::planner::{train_planner, PlannerArgs};
+use samtm_train::policy::{train_policy, PolicyArgs};
+use samtm_train::train_loop::{LoopConfig, RunOptions};
+
+// candle allocates a fresh buffer per op; mimalloc avoids glibc's mmap/munmap churn
+// (docs/candle-cpu-notes.md: about 1.4x faster training).
+#[global_allocator]
+static GLOBAL: MiMalloc = MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "samtm-train",
+    version,
+    about = "Train SAMTM / ATM / BC planners and policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train the track planner (Eq. 1) on episodes (action-free ones included).
+    Planner(PlannerCmd),
+    /// Train the track-guided policy (Eq. 2) with a frozen planner.
+    Policy(PolicyCmd),
+    /// Training samples per second, candle vs the PyTorch reference, same batch.
+    Bench(samtm_train::bench::BenchArgs),
+}
+
+/// Options of the shared training loop.
+#[derive(Args, Debug, Clone)]
+struct LoopOpts {
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: u64,
+    /// Peak learning rate (AdamW, cosine schedule).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Linear warm-up steps (from lr / 10).
+    #[arg(long, default_value_t = 100)]
+    warmup: u64,
+    #[arg(long, default_value_t = 1e-4)]
+    weight_decay: f64,
+    /// Global gradient-norm clip (0 = off).
+    #[arg(long)]
+    clip: Option<f64>,
+    #[arg(long, default_value_t = 20)]
+    log_every: u64,
+    /// Validation every N steps (and at the end).
+    #[arg(long, default_value_t = 250)]
+    val_every: u64,
+    /// Snapshot (resumable) and export every N steps (and at the end).
+    #[arg(long, default_value_t = 250)]
+    checkpoint_every: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue the run in --out from its latest snapshot (its stored arguments win).
+    #[arg(long)]
+    resume: bool,
+    /// No progress bar (for logs); progress goes to the tracing log at DEBUG.
+    #[arg(long)]
+    quiet: bool,
+    /// Turn augmentation off.
+    #[arg(long)]
+    no_augment: bool,
+}
+
+impl LoopOpts {
+    fn loop_config(&self, default_lr: f64, default_clip: f64) -> LoopConfig {
+        LoopConfig {
+            steps: self.steps,
+            lr: self.lr.unwrap_or(default_lr),
+            warmup_steps: self.warmup,
+            weight_decay: self.weight_decay,
+            clip_norm: self.clip.unwrap_or(default_clip),
+            log_every: self.log_every,
+            val_every: self.val_every,
+            checkpoint_every: self.checkpoint_every,
+            seed: self.seed,
+        }
+    }
+
+    fn run_options(&self) -> RunOptions {
+        RunOptions {
+            resume: self.resume,
+            quiet: self.quiet,
+            stop_at: None,
+        }
+    }
+
+    fn augment(&self) -> AugmentConfig {
+        if self.no_augment {
+            AugmentConfig::off()
+        } else {
+            AugmentConfig::default()
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+struct PlannerCmd {
+    /// Folder of episode files (samtm-dataset).
+    #[arg(long)]
+    data: PathBuf,
+    /// Output folder: config.json + planner.safetensors + loss.png + training/.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value = "samtm-small")]
+    preset: String,
+    /// samtm: mask query points (wrist view: grid); atm: grid everywhere.
+    #[arg(long, default_value = "samtm")]
+    variant: String,
+    /// Sampling config JSON (docs/sampling.md) instead of the variant's default.
+    #[arg(long)]
+    sampling: Option<PathBuf>,
+    /// Planner dimensions JSON (PlannerConfig) instead of the preset's.
+    #[arg(long)]
+    dims: Option<PathBuf>,
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Query samplings per image (distinct seeds).
+    #[arg(long, default_value_t = 4)]
+    samplings_per_image: u32,
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    #[arg(long, default_value_t = 256)]
+    max_val_samples: usize,
+    /// Use only the first N episode files.
+    #[arg(long)]
+    max_episodes: Option<usize>,
+    #[command(flatten)]
+    opts: LoopOpts,
+}
+
+#[derive(Args, Debug)]
+struct PolicyCmd {
+    #[arg(long)]
+    data: PathBuf,
+    /// Planner folder written by `samtm-train planner`.
+    #[arg(long)]
+    planner: PathBuf,
+    /// Output folder: a complete checkpoint (config.json, planner/policy.safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    /// samtm | atm | bc.
+    #[arg(long)]
+    variant: String,
+    /// Use only the first D action-labelled episodes.
+    #[arg(long)]
+    demos: Option<usize>,
+    /// Held-out action-labelled episodes after the first D.
+    #[arg(long, default_value_t = 2)]
+    val_episodes: usize,
+    /// Policy dimensions JSON (PolicyConfig) instead of the preset's.
+    #[arg(long)]
+    dims: Option<PathBuf>,
+    /// Windows per batch.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Steps per window (at most the policy's window).
+    #[arg(long, default_value_t = 10)]
+    window: usize,
+    #[arg(long, default_value_t = 128)]
+    max_val_windows: usize,
+    #[command(flatten)]
+    opts: LoopOpts,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> anyhow::Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn planner_config(cmd: &PlannerCmd) -> anyhow::Result<CheckpointConfig> {
+    let preset: Preset = cmd.preset.parse()?;
+    let variant: Variant = cmd.variant.parse()?;
+    if variant == Variant::Bc {
+        bail!(
+            "--variant bc needs no planner (its tracks are zeros); train an samtm or atm planner"
+        );
+    }
+    let mut cfg = CheckpointConfig::for_preset(preset, variant);
+    if let Some(p) = &cmd.sampling {
+        cfg.sampling = read_json::<SamplingConfig>(p)?;
+    }
+    if let Some(p) = &cmd.dims {
+        let dims: PlannerConfig = read_json(p)?;
+        cfg.image_size = dims.image_size;
+        cfg.policy.image_size = dims.image_size;
+        cfg.policy.horizon = dims.horizon;
+        cfg.policy.task_dim = dims.task_dim;
+        cfg.planner = dims;
+    }
+    // The views come from the data.
+    let set = EpisodeSet::open_dir(&cmd.data, Some(1))?;
+    cfg.views = set
+        .views
+        .iter()
+        .map(|v| ViewSpec {
+            name: v.name.clone(),
+            role: v.role,
+        })
+        .collect();
+    cfg.policy.num_views = cfg.views.len();
+    cfg.policy.num_points = cfg.sampling.points_per_view as usize;
+    cfg.planner.num_points = cfg.sampling.points_per_view as usize;
+    Ok(cfg)
+}
+
+fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
+    let config = planner_config(&cmd)?;
+    let mut args = PlannerArgs::new(cmd.data.clone(), config, cmd.opts.loop_config(3e-4, 10.0));
+    args.batch = cmd.batch;
+    args.samplings_per_image = cmd.samplings_per_image;
+    args.val_fraction = cmd.val_fraction;
+    args.max_val_samples = cmd.max_val_samples;
+    args.max_episodes = cmd.max_episodes;
+    args.augment = cmd.opts.augment();
+    let report = train_planner(args, &cmd.out, cmd.opts.run_options())?;
+    println!(
+        "planner: {} steps in {:.0} s; validation track MSE {} (points standing still: {}), recon MSE {}",
+        report.run.steps,
+        report.run.elapsed_s,
+        fmt(report.val_track_mse),
+        fmt(report.val_still_mse),
+        fmt(report.val_recon_mse)
+    );
+    println!("wrote {}", cmd.out.display());
+    Ok(())
+}
+
+fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
+    let variant: Variant = cmd.variant.parse()?;
+    let mut args = PolicyArgs::new(
+        cmd.data.clone(),
+        cmd.planner.clone(),
+        variant,
+        cmd.opts.loop_config(5e-4, 100.0),
+    );
+    args.demos = cmd.demos;
+    args.val_episodes = cmd.val_episodes;
+    args.batch = cmd.batch;
+    args.window = cmd.window;
+    args.max_val_windows = cmd.max_val_windows;
+    args.augment = cmd.opts.augment();
+    if let Some(p) = &cmd.dims {
+        args.policy = Some(read_json::<PolicyConfig>(p)?);
+    }
+    let report = train_policy(args, &cmd.out, cmd.opts.run_options())?;
+    println!(
+        "policy ({:?}): {} steps in {:.0} s; validation action MSE {} (mean action: {}) [normalised units]",
+        report.config.variant,
+        report.run.steps,
+        report.run.elapsed_s,
+        fmt(report.val_action_mse),
+        fmt(report.val_mean_action_mse)
+    );
+    println!("wrote checkpoint {}", cmd.out.display());
+    Ok(())
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or_else(
+        || "n/a (no validation episodes)".into(),
+        |x| format!("{x:.6}"),
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Planner(cmd) => run_planner(cmd),
+        Command::Policy(cmd) => run_policy(cmd),
+        Command::Bench(args) => Ok(samtm_train::bench::run(&args)?),
+    }
+}

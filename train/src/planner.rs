@@ -1,0 +1,410 @@
+//! Planner training (Eq. 1, the ATM loss): `track_weight` x track MSE + `recon_weight` x patch
+//! reconstruction MSE, on samples (episode, step, view) with sampled query points.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use samtm_models::{
+    save_safetensors, varmap_tensors, CheckpointConfig, TrackPlanner, PLANNER_FILE,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::augment::{AugmentConfig, SampleAugment};
+use crate::episodes::EpisodeSet;
+use crate::error::TrainError;
+use crate::image_ops::{push_chw, rgb_to_f32};
+use crate::queries::{query_seed, Queries, QueryBuilder};
+use crate::split::split_episodes;
+use crate::train_loop::{self, BatchLoss, LoopConfig, RunOptions, RunSummary, Task, ValLoss};
+
+/// Everything a planner run needs (stored in the snapshot, so `--resume` continues the same run).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PlannerArgs {
+    /// Folder of episode files.
+    pub data: PathBuf,
+    /// Use only the first N episodes (by file name).
+    pub max_episodes: Option<usize>,
+    /// The checkpoint config to train for (dimensions, views, sampling).
+    pub config: CheckpointConfig,
+    pub batch: usize,
+    /// Different query samplings drawn per image (the repetition index of the seed).
+    pub samplings_per_image: u32,
+    pub val_fraction: f64,
+    pub max_val_samples: usize,
+    pub augment: AugmentConfig,
+    pub track_weight: f64,
+    pub recon_weight: f64,
+    /// Largest query-to-tracked-point distance for a supervised point (pixels).
+    pub max_match_px: f32,
+    pub train: LoopConfig,
+}
+
+impl PlannerArgs {
+    /// ATM's loss weights, augmentation and clip; the caller sets the data and the loop.
+    pub fn new(data: PathBuf, config: CheckpointConfig, train: LoopConfig) -> Self {
+        Self {
+            data,
+            max_episodes: None,
+            config,
+            batch: 32,
+            samplings_per_image: 4,
+            val_fraction: 0.1,
+            max_val_samples: 256,
+            augment: AugmentConfig::default(),
+            track_weight: 10.0,
+            recon_weight: 1.0,
+            max_match_px: 3.0,
+            train,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Sample {
+    episode: u32,
+    t: u32,
+    view: u8,
+}
+
+/// One assembled batch, host side.
+#[derive(Debug, Default)]
+struct HostBatch {
+    images: Vec<f32>,
+    points: Vec<f32>,
+    tracks: Vec<f32>,
+    weights: Vec<f32>,
+    len: usize,
+}
+
+struct PlannerTask {
+    args: PlannerArgs,
+    set: EpisodeSet,
+    train: Vec<Sample>,
+    val: Vec<Sample>,
+    planner: TrackPlanner,
+    varmap: VarMap,
+    queries: QueryBuilder,
+    device: Device,
+    // scratch
+    rgb: Vec<f32>,
+    q: Queries,
+}
+
+impl std::fmt::Debug for PlannerTask {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlannerTask")
+            .field("train_samples", &self.train.len())
+            .field("val_samples", &self.val.len())
+            .finish()
+    }
+}
+
+/// Final figures of a planner run.
+#[derive(Debug, Clone)]
+pub struct PlannerReport {
+    pub run: RunSummary,
+    /// Validation track MSE (normalised coordinates) and the "points stand still" baseline on
+    /// the same samples.
+    pub val_track_mse: Option<f64>,
+    pub val_still_mse: Option<f64>,
+    pub val_recon_mse: Option<f64>,
+}
+
+fn samples_of(set: &EpisodeSet, episodes: &[usize], stride: usize) -> Vec<Sample> {
+    let mut out = Vec::new();
+    for &e in episodes {
+        let ep = &set.episodes[e];
+        for t in (0..ep.num_steps()).step_by(stride.max(1)) {
+            for v in 0..ep.num_views() {
+                out.push(Sample {
+                    episode: e as u32,
+                    t: t as u32,
+                    view: v as u8,
+                });
+            }
+        }
+    }
+    out
+}
+
+impl PlannerTask {
+    fn new(args: PlannerArgs, device: Device) -> Result<Self, TrainError> {
+        let set = EpisodeSet::open_dir(&args.data, args.max_episodes)?;
+        check_views(&args.config, &set)?;
+        check_sampling(&args.config, &set)?;
+        let split = split_episodes(set.len(), args.val_fraction, args.train.seed);
+        let train = samples_of(&set, &split.train, 1);
+        let mut val = Vec::new();
+        if !split.val.is_empty() {
+            let total = samples_of(&set, &split.val, 1).len();
+            let stride = total.div_ceil(args.max_val_samples.max(1));
+            val = samples_of(&set, &split.val, stride);
+            val.truncate(args.max_val_samples);
+        }
+        if train.is_empty() {
+            return Err(TrainError::Config("no training samples".into()));
+        }
+        tracing::info!(
+            episodes = set.len(),
+            train_episodes = split.train.len(),
+            val_episodes = split.val.len(),
+            train_samples = train.len(),
+            val_samples = val.len(),
+            "planner data"
+        );
+        let cfg = args.config.planner.clone();
+        let (varmap, planner) = crate::model_init::seeded_varmap(args.train.seed, &device, |vb| {
+            TrackPlanner::new(&cfg, vb)
+        })?;
+        let mut queries = QueryBuilder::new(args.config.sampling.clone())?;
+        queries.max_match_px = args.max_match_px;
+        Ok(Self {
+            args,
+            set,
+            train,
+            val,
+            planner,
+            varmap,
+            queries,
+            device,
+            rgb: Vec::new(),
+            q: Queries::default(),
+        })
+    }
+
+    /// Appends one sample (image, queries, ground truth) to `batch`, augmented when `aug`.
+    fn push_sample(
+        &mut self,
+        s: Sample,
+        repetition: u32,
+        aug: &SampleAugment,
+        batch: &mut HostBatch,
+    ) -> Result<(), TrainError> {
+        let size = self.args.config.planner.image_size;
+        let horizon = self.args.config.planner.horizon;
+        let ep = &self.set.episodes[s.episode as usize];
+        let view = ep.view(usize::from(s.view)).ok_or_else(|| {
+            TrainError::Config(format!("{}: no view {}", ep.path().display(), s.view))
+        })?;
+        let t = s.t as usize;
+        let rgb = view
+            .rgb(t)
+            .ok_or_else(|| TrainError::Config(format!("{}: no step {t}", ep.path().display())))?;
+        rgb_to_f32(rgb, view.height(), view.width(), size, size, &mut self.rgb);
+        let seed = query_seed(
+            self.args.train.seed,
+            s.episode as usize,
+            t,
+            usize::from(s.view),
+            repetition,
+        );
+        self.queries.sample(&view, t, seed, &mut self.q)?;
+        let track_start = batch.tracks.len();
+        self.queries.ground_truth(
+            &view,
+            t,
+            &self.q,
+            horizon,
+            &mut batch.tracks,
+            &mut batch.weights,
+        )?;
+        aug.apply_image(0, &mut self.rgb, size, size);
+        let points_start = batch.points.len();
+        batch.points.extend_from_slice(&self.q.xy);
+        // Points are normalised, so the shift in pixels of the network image applies as is.
+        aug.apply_points(0, &mut batch.points[points_start..], size, size);
+        aug.apply_points(0, &mut batch.tracks[track_start..], size, size);
+        push_chw(&self.rgb, size, size, &mut batch.images);
+        batch.len += 1;
+        Ok(())
+    }
+
+    fn tensors(&self, b: &HostBatch) -> Result<[Tensor; 5], TrainError> {
+        let c = &self.args.config.planner;
+        let n = self.queries.points_per_view();
+        let d = &self.device;
+        let image = Tensor::from_slice(&b.images, (b.len, 3, c.image_size, c.image_size), d)?;
+        let points = Tensor::from_slice(&b.points, (b.len, n, 2), d)?;
+        let tracks = Tensor::from_slice(&b.tracks, (b.len, c.horizon, n, 2), d)?;
+        let weights = Tensor::from_slice(&b.weights, (b.len, 1, n, 1), d)?;
+        let task = Tensor::zeros((b.len, c.task_dim), candle_core::DType::F32, d)?;
+        Ok([image, points, tracks, weights, task])
+    }
+
+    /// Weighted MSE over (B, T, N, 2) with per-point weights (B, 1, N, 1).
+    fn track_mse(pred: &Tensor, target: &Tensor, weights: &Tensor) -> Result<Tensor, TrainError> {
+        let (_, t, _, _) = pred.dims4()?;
+        let se = (pred - target)?.sqr()?.broadcast_mul(weights)?.sum_all()?;
+        let denom = (weights.sum_all()? * (2 * t) as f64)?.clamp(1e-6, f64::MAX)?;
+        Ok((se / denom)?)
+    }
+}
+
+impl Task for PlannerTask {
+    fn kind(&self) -> &'static str {
+        "planner"
+    }
+
+    fn train_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<BatchLoss, TrainError> {
+        let _span = tracing::debug_span!("planner_batch").entered();
+        let mut batch = HostBatch::default();
+        for _ in 0..self.args.batch {
+            let s = self.train[rng.random_range(0..self.train.len())];
+            let rep = rng.random_range(0..self.args.samplings_per_image.max(1));
+            let aug = SampleAugment::sample(rng, &self.args.augment, 1);
+            self.push_sample(s, rep, &aug, &mut batch)?;
+        }
+        let [image, points, tracks, weights, task] = self.tensors(&batch)?;
+        let out = self.planner.forward(&image, &points, &task, true, true)?;
+        let track = Self::track_mse(&out.tracks, &tracks, &weights)?;
+        let recon = match &out.recon {
+            Some(r) => (r - self.planner.target_patches(&image)?)?
+                .sqr()?
+                .mean_all()?,
+            None => Tensor::new(0f32, &self.device)?,
+        };
+        let loss = ((&track * self.args.track_weight)? + (&recon * self.args.recon_weight)?)?;
+        Ok(BatchLoss {
+            parts: vec![
+                (
+                    "track",
+                    f64::from(track.to_scalar::<f32>()?) * self.args.track_weight,
+                ),
+                (
+                    "recon",
+                    f64::from(recon.to_scalar::<f32>()?) * self.args.recon_weight,
+                ),
+            ],
+            loss,
+            samples: batch.len,
+        })
+    }
+
+    fn validate(&mut self) -> Result<Option<ValLoss>, TrainError> {
+        if self.val.is_empty() {
+            return Ok(None);
+        }
+        let _span = tracing::debug_span!("planner_validate").entered();
+        let (mut track, mut still, mut recon, mut n) = (0f64, 0f64, 0f64, 0usize);
+        let val = self.val.clone();
+        let none = SampleAugment::none(1);
+        for chunk in val.chunks(self.args.batch.max(1)) {
+            let mut batch = HostBatch::default();
+            for &s in chunk {
+                self.push_sample(s, 0, &none, &mut batch)?;
+            }
+            let [image, points, tracks, weights, task] = self.tensors(&batch)?;
+            let out = self.planner.forward(&image, &points, &task, false, true)?;
+            let k = chunk.len() as f64;
+            track +=
+                k * f64::from(Self::track_mse(&out.tracks, &tracks, &weights)?.to_scalar::<f32>()?);
+            let horizon = self.args.config.planner.horizon;
+            let still_pred = points.unsqueeze(1)?.repeat((1, horizon, 1, 1))?;
+            still +=
+                k * f64::from(Self::track_mse(&still_pred, &tracks, &weights)?.to_scalar::<f32>()?);
+            if let Some(r) = &out.recon {
+                let e = (r - self.planner.target_patches(&image)?)?
+                    .sqr()?
+                    .mean_all()?;
+                recon += k * f64::from(e.to_scalar::<f32>()?);
+            }
+            n += chunk.len();
+        }
+        let n = n.max(1) as f64;
+        let (track, still, recon) = (track / n, still / n, recon / n);
+        Ok(Some(ValLoss {
+            loss: self.args.track_weight * track + self.args.recon_weight * recon,
+            parts: vec![
+                ("track_mse".into(), track),
+                ("recon_mse".into(), recon),
+                ("still_track_mse".into(), still),
+            ],
+        }))
+    }
+
+    fn export(&self, out: &Path) -> Result<(), TrainError> {
+        std::fs::create_dir_all(out).map_err(|source| TrainError::Io {
+            path: out.to_path_buf(),
+            source,
+        })?;
+        let tensors = varmap_tensors(&self.varmap, Some(self.planner.buffers()));
+        save_safetensors(&tensors, &out.join(PLANNER_FILE))?;
+        self.args.config.write(out)?;
+        Ok(())
+    }
+}
+
+/// The checkpoint's views must be the episodes' views (names and roles, in order).
+pub(crate) fn check_views(config: &CheckpointConfig, set: &EpisodeSet) -> Result<(), TrainError> {
+    let ours: Vec<_> = config.views.iter().map(|v| (&v.name, v.role)).collect();
+    let theirs: Vec<_> = set.views.iter().map(|v| (&v.name, v.role)).collect();
+    if ours != theirs {
+        return Err(TrainError::Config(format!(
+            "checkpoint views {ours:?} differ from the episodes' views {theirs:?}"
+        )));
+    }
+    Ok(())
+}
+
+/// Every quota label must exist in the episodes' class table.
+pub(crate) fn check_sampling(
+    config: &CheckpointConfig,
+    set: &EpisodeSet,
+) -> Result<(), TrainError> {
+    let meta = set.episodes[0].meta();
+    for q in &config.sampling.quotas {
+        if meta.class(q.label).is_none() {
+            return Err(TrainError::Config(format!(
+                "sampling quota {:?} uses label {}, which {} does not define (classes: {:?})",
+                q.name,
+                q.label,
+                set.episodes[0].path().display(),
+                meta.classes
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Trains (or resumes) a planner; writes `config.json`, `planner.safetensors`, `loss.png`
+/// and the training snapshots into `out`.
+pub fn train_planner(
+    args: PlannerArgs,
+    out: &Path,
+    opts: RunOptions,
+) -> Result<PlannerReport, TrainError> {
+    let _span = tracing::info_span!("train_planner", out = %out.display()).entered();
+    let args = if opts.resume {
+        crate::resume::stored_args(out, "planner")?.unwrap_or(args)
+    } else {
+        args
+    };
+    args.config.validate()?;
+    let device = Device::Cpu;
+    let mut task = PlannerTask::new(args.clone(), device)?;
+    let trainable = crate::model_init::trainable_vars(&task.varmap)?;
+    let mut varmap = task.varmap.clone();
+    let run = train_loop::run(
+        &mut task,
+        &mut varmap,
+        trainable,
+        &args.train,
+        &args,
+        out,
+        opts,
+    )?;
+    let part = |name: &str| {
+        run.final_val
+            .as_ref()
+            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
+    };
+    Ok(PlannerReport {
+        val_track_mse: part("track_mse"),
+        val_still_mse: part("still_track_mse"),
+        val_recon_mse: part("recon_mse"),
+        run,
+    })
+}

@@ -1,0 +1,608 @@
+//! Policy training (Eq. 2) with the planner frozen: windows of W steps, action chunks of k,
+//! MSE on normalised actions. Variants: `samtm` (mask query points), `atm` (grid), `bc`
+//! (tracks zeroed).
+//!
+//! The frozen planner's tracks depend only on the un-augmented frame and the query points, so
+//! they are computed once per (episode, step, view) before training (one sampling, repetition
+//! 0, as the service samples one set per step) and cached.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use samtm_models::{
+    is_ignorable_atm_key, save_parts, varmap_tensors, CheckpointConfig, Normalization,
+    PolicyConfig, PolicyWindowInput, Stats, TensorMap, TrackPlanner, TrackPolicy, Variant,
+    WeightFile, PLANNER_FILE,
+};
+use samtm_sampler::{SamplingConfig, SamplingMode};
+use serde::{Deserialize, Serialize};
+
+use crate::augment::{AugmentConfig, SampleAugment};
+use crate::episodes::EpisodeSet;
+use crate::error::TrainError;
+use crate::image_ops::{push_chw, rgb_to_f32};
+use crate::queries::{query_seed, Queries, QueryBuilder};
+use crate::train_loop::{self, BatchLoss, LoopConfig, RunOptions, RunSummary, Task, ValLoss};
+
+/// Everything a policy run needs (stored in the snapshot for `--resume`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyArgs {
+    pub data: PathBuf,
+    /// The planner checkpoint folder (`config.json` + `planner.safetensors`).
+    pub planner: PathBuf,
+    pub variant: Variant,
+    /// Train on the first D action-labelled episodes only (by file name).
+    pub demos: Option<usize>,
+    /// Action-labelled episodes after the training ones held out for validation.
+    pub val_episodes: usize,
+    /// Policy dimensions; `None` takes the checkpoint preset's for the variant.
+    pub policy: Option<PolicyConfig>,
+    /// Windows per batch.
+    pub batch: usize,
+    /// Steps per training window (<= policy.window).
+    pub window: usize,
+    pub augment: AugmentConfig,
+    pub max_val_windows: usize,
+    /// Smallest standard deviation used for normalisation (constant dimensions).
+    pub min_std: f32,
+    pub train: LoopConfig,
+}
+
+impl PolicyArgs {
+    pub fn new(data: PathBuf, planner: PathBuf, variant: Variant, train: LoopConfig) -> Self {
+        Self {
+            data,
+            planner,
+            variant,
+            demos: None,
+            val_episodes: 2,
+            policy: None,
+            batch: 16,
+            window: 10,
+            augment: AugmentConfig::default(),
+            max_val_windows: 128,
+            min_std: 1e-2,
+            train,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct WindowStart {
+    /// Index into `PolicyTask::episodes`.
+    episode: u32,
+    start: u32,
+}
+
+/// One used episode and its cached planner tracks, (step, view) -> T x N x 2.
+struct UsedEpisode {
+    index: usize,
+    steps: usize,
+    /// Per view: steps * T * N * 2 (empty for BC).
+    tracks: Vec<Vec<f32>>,
+}
+
+struct PolicyTask {
+    args: PolicyArgs,
+    config: CheckpointConfig,
+    set: EpisodeSet,
+    episodes: Vec<UsedEpisode>,
+    train: Vec<WindowStart>,
+    val: Vec<WindowStart>,
+    policy: TrackPolicy,
+    varmap: VarMap,
+    planner_tensors: TensorMap,
+    device: Device,
+    rgb: Vec<f32>,
+}
+
+/// Final figures of a policy run.
+#[derive(Debug, Clone)]
+pub struct PolicyReport {
+    pub run: RunSummary,
+    pub config: CheckpointConfig,
+    /// Validation MSE of the normalised actions, and of always predicting the training mean.
+    pub val_action_mse: Option<f64>,
+    pub val_mean_action_mse: Option<f64>,
+}
+
+/// Mean and std per dimension of `rows` (each of length `dim`), std floored at `min_std`.
+fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize, min_std: f32) -> Stats {
+    let (mut sum, mut sq, mut n) = (vec![0f64; dim], vec![0f64; dim], 0usize);
+    for r in rows {
+        for (i, v) in r.iter().enumerate().take(dim) {
+            sum[i] += f64::from(*v);
+            sq[i] += f64::from(*v) * f64::from(*v);
+        }
+        n += 1;
+    }
+    let n = n.max(1) as f64;
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = sq
+        .iter()
+        .zip(&sum)
+        .map(|(q, s)| {
+            let var = (q / n - (s / n) * (s / n)).max(0.0);
+            (var.sqrt() as f32).max(min_std)
+        })
+        .collect();
+    Stats { mean, std }
+}
+
+/// The checkpoint config of the policy run: the planner's config with the variant's policy
+/// dimensions and sampling, checked against the data (normalisation is filled in later).
+fn resolve_config(
+    args: &PolicyArgs,
+    planner_cfg: &CheckpointConfig,
+    set: &EpisodeSet,
+) -> Result<CheckpointConfig, TrainError> {
+    let mut cfg = planner_cfg.clone();
+    cfg.variant = args.variant;
+    // The planner run's config carries policy dimensions too (its preset's, or --dims).
+    let mut policy = args
+        .policy
+        .clone()
+        .unwrap_or_else(|| planner_cfg.policy.clone());
+    // BC: tracks zeroed and the language token on (as ATM's BC baseline).
+    policy.zero_tracks = args.variant == Variant::Bc;
+    policy.language_token = args.variant == Variant::Bc;
+    policy.image_size = cfg.planner.image_size;
+    policy.horizon = cfg.planner.horizon;
+    policy.task_dim = cfg.planner.task_dim;
+    policy.num_views = cfg.views.len();
+    cfg.sampling = match args.variant {
+        Variant::Samtm if planner_cfg.sampling.mode == SamplingMode::Masks => {
+            planner_cfg.sampling.clone()
+        }
+        Variant::Samtm => SamplingConfig::pull_cube_tool(),
+        Variant::Atm | Variant::Bc => SamplingConfig::atm_grid(),
+    };
+    policy.num_points = cfg.sampling.points_per_view as usize;
+    let ep = &set.episodes[0];
+    let proprio_dim = ep.proprio_dim();
+    let groups: usize = policy.proprio_dims.iter().sum();
+    if groups != proprio_dim {
+        return Err(TrainError::Config(format!(
+            "policy.proprio_dims {:?} sum to {groups}, the episodes have {proprio_dim} proprio values",
+            policy.proprio_dims
+        )));
+    }
+    if let Some(a) = ep.action_dim() {
+        policy.action_dim = a;
+    }
+    cfg.chunk = policy.chunk;
+    cfg.image_size = policy.image_size;
+    if cfg.ensembling.period > cfg.chunk {
+        cfg.ensembling.period = 1;
+    }
+    if cfg.chunk == 1 {
+        cfg.ensembling.decay = 0.0;
+    }
+    cfg.normalization = Normalization {
+        proprio: policy
+            .proprio_dims
+            .iter()
+            .map(|&d| Stats::identity(d))
+            .collect(),
+        actions: Stats::identity(policy.action_dim),
+    };
+    cfg.policy = policy;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+impl PolicyTask {
+    fn new(args: PolicyArgs, device: Device) -> Result<Self, TrainError> {
+        let planner_cfg = CheckpointConfig::read(&args.planner)?;
+        let set = EpisodeSet::open_dir(&args.data, None)?;
+        crate::planner::check_views(&planner_cfg, &set)?;
+        let labelled: Vec<usize> = (0..set.len())
+            .filter(|&i| set.episodes[i].has_actions())
+            .collect();
+        let n_train = args.demos.unwrap_or(labelled.len()).min(labelled.len());
+        if n_train == 0 {
+            return Err(TrainError::Config(format!(
+                "{}: no action-labelled episodes",
+                args.data.display()
+            )));
+        }
+        let train_eps = labelled[..n_train].to_vec();
+        let mut val_eps: Vec<usize> = labelled[n_train..]
+            .iter()
+            .take(args.val_episodes)
+            .copied()
+            .collect();
+        // Nothing held out (all demos used): validate on the last training demo rather than
+        // not at all, and say so.
+        if val_eps.is_empty() && args.val_episodes > 0 {
+            tracing::warn!("no held-out action-labelled episode: validating on a training demo");
+            val_eps.push(train_eps[train_eps.len() - 1]);
+        }
+        let mut config = resolve_config(&args, &planner_cfg, &set)?;
+        crate::planner::check_sampling(&config, &set)?;
+        let window = args.window.clamp(1, config.policy.window);
+
+        // Normalisation statistics from the training demos.
+        let dims = config.policy.proprio_dims.clone();
+        let mut proprio_stats = Vec::new();
+        let mut offset = 0;
+        for &d in &dims {
+            let rows = train_eps.iter().flat_map(|&e| {
+                let ep = &set.episodes[e];
+                (0..ep.num_steps())
+                    .filter_map(move |t| ep.proprio(t).map(|p| p[offset..offset + d].to_vec()))
+            });
+            proprio_stats.push(stats(rows, d, args.min_std));
+            offset += d;
+        }
+        let a_dim = config.policy.action_dim;
+        let rows = train_eps.iter().flat_map(|&e| {
+            let ep = &set.episodes[e];
+            (0..ep.num_steps()).filter_map(move |t| ep.action(t).map(|a| a.to_vec()))
+        });
+        config.normalization = Normalization {
+            proprio: proprio_stats,
+            actions: stats(rows, a_dim, args.min_std),
+        };
+        config.validate()?;
+
+        // The frozen planner.
+        let pf = WeightFile::open(&args.planner.join(PLANNER_FILE), &device)?;
+        let planner = pf.build(|vb| TrackPlanner::new(&config.planner, vb))?;
+        let planner_tensors = pf.finish(is_ignorable_atm_key)?;
+
+        let mut used = Vec::new();
+        let mut index_of = std::collections::HashMap::new();
+        let mut queries = QueryBuilder::new(config.sampling.clone())?;
+        for &e in train_eps.iter().chain(&val_eps) {
+            if index_of.contains_key(&e) {
+                continue;
+            }
+            index_of.insert(e, used.len());
+            let tracks = if config.policy.zero_tracks {
+                Vec::new()
+            } else {
+                planner_tracks(
+                    &set,
+                    e,
+                    &planner,
+                    &config,
+                    &mut queries,
+                    args.train.seed,
+                    &device,
+                )?
+            };
+            used.push(UsedEpisode {
+                index: e,
+                steps: set.episodes[e].num_steps(),
+                tracks,
+            });
+        }
+        let starts = |eps: &[usize], stride: usize| -> Vec<WindowStart> {
+            let mut v = Vec::new();
+            for e in eps {
+                let u = index_of[e];
+                for s in (0..used[u].steps).step_by(stride.max(1)) {
+                    v.push(WindowStart {
+                        episode: u as u32,
+                        start: s as u32,
+                    });
+                }
+            }
+            v
+        };
+        let train = starts(&train_eps, 1);
+        let val_total: usize = val_eps.iter().map(|e| set.episodes[*e].num_steps()).sum();
+        let mut val = starts(&val_eps, val_total.div_ceil(args.max_val_windows.max(1)));
+        val.truncate(args.max_val_windows);
+        tracing::info!(
+            train_demos = train_eps.len(),
+            val_episodes = val_eps.len(),
+            windows = train.len(),
+            window,
+            variant = ?args.variant,
+            "policy data"
+        );
+        let pcfg = config.policy.clone();
+        let (varmap, policy) =
+            crate::model_init::seeded_varmap(args.train.seed.wrapping_add(1), &device, |vb| {
+                TrackPolicy::new(&pcfg, vb)
+            })?;
+        let mut args = args;
+        args.window = window;
+        Ok(Self {
+            args,
+            config,
+            set,
+            episodes: used,
+            train,
+            val,
+            policy,
+            varmap,
+            planner_tensors,
+            device,
+            rgb: Vec::new(),
+        })
+    }
+
+    /// Builds the window tensors for `starts`, augmenting with `augs[i]`.
+    fn batch(
+        &mut self,
+        starts: &[WindowStart],
+        augs: &[SampleAugment],
+    ) -> Result<(PolicyBatch, usize), TrainError> {
+        let cfg = &self.config;
+        let p = &cfg.policy;
+        let (b, w) = (starts.len(), self.args.window);
+        let size = p.image_size;
+        let v_n = p.num_views;
+        let (k, a_dim) = (p.chunk, p.action_dim);
+        let mut images = vec![Vec::with_capacity(b * w * 3 * size * size); v_n];
+        let mut tracks = vec![Vec::new(); v_n];
+        let mut proprio: Vec<Vec<f32>> = vec![Vec::new(); p.proprio_dims.len()];
+        let mut targets = Vec::with_capacity(b * w * k * a_dim);
+        let mut mask = Vec::with_capacity(b * w);
+        let per_step = p.horizon * p.num_points * 2;
+        let mut valid_steps = 0usize;
+        for (s, aug) in starts.iter().zip(augs) {
+            let used = &self.episodes[s.episode as usize];
+            let ep = &self.set.episodes[used.index];
+            let last = used.steps - 1;
+            for i in 0..w {
+                let raw = s.start as usize + i;
+                let t = raw.min(last);
+                let valid = raw <= last;
+                mask.push(if valid { 1f32 } else { 0.0 });
+                valid_steps += usize::from(valid);
+                for (v, img) in images.iter_mut().enumerate() {
+                    let view = ep.view(v).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no view {v}", ep.path().display()))
+                    })?;
+                    let rgb = view.rgb(t).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no step {t}", ep.path().display()))
+                    })?;
+                    rgb_to_f32(rgb, view.height(), view.width(), size, size, &mut self.rgb);
+                    aug.apply_image(v, &mut self.rgb, size, size);
+                    push_chw(&self.rgb, size, size, img);
+                    if !used.tracks.is_empty() {
+                        tracks[v]
+                            .extend_from_slice(&used.tracks[v][t * per_step..(t + 1) * per_step]);
+                    }
+                }
+                let raw_p = ep.proprio(t).ok_or_else(|| {
+                    TrainError::Config(format!("{}: no proprio at {t}", ep.path().display()))
+                })?;
+                let mut off = 0;
+                for (g, &d) in p.proprio_dims.iter().enumerate() {
+                    let mut x = raw_p[off..off + d].to_vec();
+                    cfg.normalization.proprio[g].normalize(&mut x);
+                    proprio[g].extend_from_slice(&x);
+                    off += d;
+                }
+                for j in 0..k {
+                    // Chunks past the episode end repeat the last action.
+                    let ta = (t + j).min(last);
+                    let a = ep.action(ta).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no action at {ta}", ep.path().display()))
+                    })?;
+                    let mut a = a.to_vec();
+                    cfg.normalization.actions.normalize(&mut a);
+                    targets.extend_from_slice(&a);
+                }
+            }
+        }
+        let d = &self.device;
+        let images = images
+            .into_iter()
+            .map(|x| Tensor::from_vec(x, (b, w, 3, size, size), d))
+            .collect::<Result<Vec<_>, _>>()?;
+        let tracks = if p.zero_tracks {
+            Vec::new()
+        } else {
+            tracks
+                .into_iter()
+                .map(|x| Tensor::from_vec(x, (b, w, p.horizon, p.num_points, 2), d))
+                .collect::<Result<Vec<_>, _>>()?
+        };
+        let proprio = proprio
+            .into_iter()
+            .zip(&p.proprio_dims)
+            .map(|(x, &dg)| Tensor::from_vec(x, (b, w, dg), d))
+            .collect::<Result<Vec<_>, _>>()?;
+        let targets = Tensor::from_vec(targets, (b, w, k, a_dim), d)?;
+        let mask = Tensor::from_vec(mask, (b, w, 1, 1), d)?;
+        let task = Tensor::zeros((b, p.task_dim), DType::F32, d)?;
+        Ok((
+            PolicyBatch {
+                images,
+                tracks,
+                proprio,
+                targets,
+                mask,
+                task,
+            },
+            valid_steps,
+        ))
+    }
+
+    fn forward(&self, batch: &PolicyBatch, train: bool) -> Result<Tensor, TrainError> {
+        let input = PolicyWindowInput {
+            images: &batch.images,
+            tracks: &batch.tracks,
+            proprio: &batch.proprio,
+            task: &batch.task,
+        };
+        Ok(self.policy.forward_window(&input, train)?)
+    }
+
+    /// Masked MSE over (B, W, k, A).
+    fn masked_mse(pred: &Tensor, batch: &PolicyBatch) -> Result<Tensor, TrainError> {
+        let (_, _, k, a) = pred.dims4()?;
+        let se = (pred - &batch.targets)?
+            .sqr()?
+            .broadcast_mul(&batch.mask)?
+            .sum_all()?;
+        let denom = (batch.mask.sum_all()? * (k * a) as f64)?.clamp(1e-6, f64::MAX)?;
+        Ok((se / denom)?)
+    }
+}
+
+struct PolicyBatch {
+    images: Vec<Tensor>,
+    tracks: Vec<Tensor>,
+    proprio: Vec<Tensor>,
+    targets: Tensor,
+    mask: Tensor,
+    task: Tensor,
+}
+
+/// Runs the frozen planner on every step and view of episode `e` (batched, no grad).
+fn planner_tracks(
+    set: &EpisodeSet,
+    e: usize,
+    planner: &TrackPlanner,
+    config: &CheckpointConfig,
+    queries: &mut QueryBuilder,
+    seed: u64,
+    device: &Device,
+) -> Result<Vec<Vec<f32>>, TrainError> {
+    let _span = tracing::debug_span!("planner_tracks", episode = e).entered();
+    let ep = &set.episodes[e];
+    let pc = &config.planner;
+    let size = pc.image_size;
+    let n = queries.points_per_view();
+    let mut out = Vec::with_capacity(ep.num_views());
+    let mut rgb = Vec::new();
+    let mut q = Queries::default();
+    const CHUNK: usize = 64;
+    for v in 0..ep.num_views() {
+        let view = ep
+            .view(v)
+            .ok_or_else(|| TrainError::Config(format!("{}: no view {v}", ep.path().display())))?;
+        let mut all = Vec::with_capacity(ep.num_steps() * pc.horizon * n * 2);
+        let steps: Vec<usize> = (0..ep.num_steps()).collect();
+        for chunk in steps.chunks(CHUNK) {
+            let mut images = Vec::with_capacity(chunk.len() * 3 * size * size);
+            let mut points = Vec::with_capacity(chunk.len() * n * 2);
+            for &t in chunk {
+                let src = view.rgb(t).ok_or_else(|| {
+                    TrainError::Config(format!("{}: no step {t}", ep.path().display()))
+                })?;
+                rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
+                push_chw(&rgb, size, size, &mut images);
+                queries.sample(&view, t, query_seed(seed, e, t, v, 0), &mut q)?;
+                points.extend_from_slice(&q.xy);
+            }
+            let b = chunk.len();
+            let image = Tensor::from_vec(images, (b, 3, size, size), device)?;
+            let pts = Tensor::from_vec(points, (b, n, 2), device)?;
+            let task = Tensor::zeros((b, pc.task_dim), DType::F32, device)?;
+            let pred = planner.forward(&image, &pts, &task, false, false)?;
+            all.extend(pred.tracks.flatten_all()?.to_vec1::<f32>()?);
+        }
+        out.push(all);
+    }
+    Ok(out)
+}
+
+impl Task for PolicyTask {
+    fn kind(&self) -> &'static str {
+        "policy"
+    }
+
+    fn train_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<BatchLoss, TrainError> {
+        let _span = tracing::debug_span!("policy_batch").entered();
+        let views = self.config.policy.num_views;
+        let mut starts = Vec::with_capacity(self.args.batch);
+        let mut augs = Vec::with_capacity(self.args.batch);
+        for _ in 0..self.args.batch {
+            starts.push(self.train[rng.random_range(0..self.train.len())]);
+            augs.push(SampleAugment::sample(rng, &self.args.augment, views));
+        }
+        let (batch, steps) = self.batch(&starts, &augs)?;
+        let pred = self.forward(&batch, true)?;
+        let loss = Self::masked_mse(&pred, &batch)?;
+        Ok(BatchLoss {
+            parts: vec![("action", f64::from(loss.to_scalar::<f32>()?))],
+            loss,
+            samples: steps,
+        })
+    }
+
+    fn validate(&mut self) -> Result<Option<ValLoss>, TrainError> {
+        if self.val.is_empty() {
+            return Ok(None);
+        }
+        let _span = tracing::debug_span!("policy_validate").entered();
+        let views = self.config.policy.num_views;
+        let val = self.val.clone();
+        let (mut mse, mut base, mut n) = (0f64, 0f64, 0f64);
+        for chunk in val.chunks(self.args.batch.max(1)) {
+            let augs = vec![SampleAugment::none(views); chunk.len()];
+            let (batch, _) = self.batch(chunk, &augs)?;
+            let pred = self.forward(&batch, false)?;
+            let weight = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?);
+            mse += weight * f64::from(Self::masked_mse(&pred, &batch)?.to_scalar::<f32>()?);
+            // The training mean is 0 after normalisation.
+            let zeros = pred.zeros_like()?;
+            base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
+            n += weight;
+        }
+        let n = n.max(1e-9);
+        Ok(Some(ValLoss {
+            loss: mse / n,
+            parts: vec![
+                ("action_mse".into(), mse / n),
+                ("mean_action_mse".into(), base / n),
+            ],
+        }))
+    }
+
+    fn export(&self, out: &Path) -> Result<(), TrainError> {
+        let policy = varmap_tensors(&self.varmap, None);
+        save_parts(out, &self.config, &self.planner_tensors, &policy)?;
+        Ok(())
+    }
+}
+
+/// Trains (or resumes) a policy; writes a complete checkpoint directory (config.json with the
+/// normalisation statistics, planner.safetensors copied from the frozen planner,
+/// policy.safetensors), `loss.png` and the training snapshots into `out`.
+pub fn train_policy(
+    args: PolicyArgs,
+    out: &Path,
+    opts: RunOptions,
+) -> Result<PolicyReport, TrainError> {
+    let _span = tracing::info_span!("train_policy", out = %out.display()).entered();
+    let args = if opts.resume {
+        crate::resume::stored_args(out, "policy")?.unwrap_or(args)
+    } else {
+        args
+    };
+    let mut task = PolicyTask::new(args.clone(), Device::Cpu)?;
+    let trainable = crate::model_init::trainable_vars(&task.varmap)?;
+    let mut varmap = task.varmap.clone();
+    let run = train_loop::run(
+        &mut task,
+        &mut varmap,
+        trainable,
+        &args.train,
+        &args,
+        out,
+        opts,
+    )?;
+    let part = |name: &str| {
+        run.final_val
+            .as_ref()
+            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
+    };
+    Ok(PolicyReport {
+        val_action_mse: part("action_mse"),
+        val_mean_action_mse: part("mean_action_mse"),
+        config: task.config.clone(),
+        run,
+    })
+}

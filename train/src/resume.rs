@@ -1,0 +1,30 @@
+//! `--resume`: the run's stored arguments win over the command line's, so a resumed run is the
+//! same run (same data, sizes, schedule and seeds).
+
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+
+use crate::error::TrainError;
+use crate::run_dir::{RunDir, TrainState};
+
+/// The arguments stored in `out`'s latest snapshot, if there is one.
+pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option<A>, TrainError> {
+    if !out.join("training").is_dir() {
+        return Ok(None);
+    }
+    let run_dir = RunDir::new(out)?;
+    let Some(snapshot) = run_dir.latest()? else {
+        return Ok(None);
+    };
+    let state: TrainState<A> = RunDir::read_state(&snapshot)?;
+    if state.kind != kind {
+        return Err(TrainError::Config(format!(
+            "{} holds a {} run, not a {kind} run",
+            out.display(),
+            state.kind
+        )));
+    }
+    tracing::info!(step = state.step, "resuming with the stored arguments");
+    Ok(Some(state.args))
+}

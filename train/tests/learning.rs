@@ -1,0 +1,152 @@
+//! The learning test: on the synthetic circling-squares task, the planner's validation track
+//! error must end below half of the "points stand still" baseline, and the policy's validation
+//! action MSE below half of the "mean action" baseline. Also checks that `--resume` continues a
+//! run and that the outputs (checkpoint, loss plot) are written.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use samtm_models::{Checkpoint, Variant};
+use samtm_train::augment::AugmentConfig;
+use samtm_train::planner::{train_planner, PlannerArgs};
+use samtm_train::policy::{train_policy, PolicyArgs};
+use samtm_train::train_loop::{LoopConfig, RunOptions};
+
+const QUIET: RunOptions = RunOptions {
+    resume: false,
+    quiet: true,
+    stop_at: None,
+};
+
+fn loop_cfg(steps: u64, lr: f64) -> LoopConfig {
+    LoopConfig {
+        steps,
+        lr,
+        warmup_steps: 20,
+        weight_decay: 1e-4,
+        clip_norm: 10.0,
+        log_every: 10,
+        val_every: 0,
+        checkpoint_every: 100,
+        seed: 7,
+    }
+}
+
+#[test]
+fn planner_and_policy_learn_the_synthetic_task() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::write_dataset(&data, 14, 1);
+
+    // Planner: 14 episodes, 2 held out for validation.
+    let planner_dir = tmp.path().join("planner");
+    let mut pa = PlannerArgs::new(data.clone(), common::tiny_config(), loop_cfg(800, 2e-3));
+    pa.batch = 16;
+    pa.val_fraction = 0.15;
+    pa.augment = AugmentConfig::off();
+    let started = std::time::Instant::now();
+    let report = train_planner(pa, &planner_dir, QUIET).unwrap();
+    let track = report.val_track_mse.unwrap();
+    let still = report.val_still_mse.unwrap();
+    eprintln!(
+        "planner: val track MSE {track:.6}, still baseline {still:.6} ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    assert!(
+        track < 0.5 * still,
+        "track MSE {track} not below half of {still}"
+    );
+    assert!(planner_dir.join("config.json").is_file());
+    assert!(planner_dir.join("planner.safetensors").is_file());
+    assert!(planner_dir.join("loss.png").is_file());
+
+    // Policy (samtm variant, frozen planner): the first 12 demos, 2 held out.
+    let policy_dir = tmp.path().join("policy");
+    let mut qa = PolicyArgs::new(
+        data.clone(),
+        planner_dir.clone(),
+        Variant::Samtm,
+        loop_cfg(120, 3e-3),
+    );
+    qa.demos = Some(12);
+    qa.batch = 8;
+    qa.window = 4;
+    qa.augment = AugmentConfig::off();
+    let started = std::time::Instant::now();
+    let report = train_policy(qa, &policy_dir, QUIET).unwrap();
+    let mse = report.val_action_mse.unwrap();
+    let base = report.val_mean_action_mse.unwrap();
+    eprintln!(
+        "policy: val action MSE {mse:.6}, mean-action baseline {base:.6} ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    assert!(
+        mse < 0.5 * base,
+        "action MSE {mse} not below half of {base}"
+    );
+
+    // The result is a complete checkpoint with the statistics of the training demos.
+    let ckpt = Checkpoint::load(&policy_dir, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(ckpt.config.variant, Variant::Samtm);
+    assert_eq!(ckpt.config.policy.chunk, 4);
+    let stats = &ckpt.config.normalization.actions;
+    assert!(stats.std.iter().all(|s| *s > 0.05), "{stats:?}");
+    assert!(stats.mean.iter().any(|m| *m != 0.0), "{stats:?}");
+}
+
+#[test]
+fn resume_continues_exactly_where_the_run_stopped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::write_dataset(&data, 4, 2);
+    let args = || {
+        let mut cfg = loop_cfg(12, 1e-3);
+        cfg.checkpoint_every = 6;
+        cfg.log_every = 3;
+        let mut config = common::tiny_config();
+        // No in-graph randomness (candle's CPU generator cannot be seeded): with data order,
+        // augmentation, initial weights, optimiser and RNG restored, the runs must agree exactly.
+        config.planner.mask_ratio = 0.0;
+        let mut a = PlannerArgs::new(data.clone(), config, cfg);
+        a.batch = 4;
+        a.val_fraction = 0.3;
+        a.augment = AugmentConfig::default();
+        a
+    };
+    let quiet = RunOptions {
+        quiet: true,
+        ..RunOptions::default()
+    };
+
+    let full_dir = tmp.path().join("full");
+    let full = train_planner(args(), &full_dir, quiet).unwrap();
+    assert_eq!(full.run.steps, 12);
+
+    // Interrupted after the snapshot at step 6, then resumed with different arguments: the
+    // stored ones win.
+    let part_dir = tmp.path().join("part");
+    let first = RunOptions {
+        stop_at: Some(6),
+        ..quiet
+    };
+    assert_eq!(
+        train_planner(args(), &part_dir, first).unwrap().run.steps,
+        6
+    );
+    let mut other = args();
+    other.train.steps = 999;
+    other.batch = 2;
+    let resume = RunOptions {
+        resume: true,
+        ..quiet
+    };
+    let resumed = train_planner(other, &part_dir, resume).unwrap();
+    assert_eq!(resumed.run.steps, 12);
+    let losses = |h: &samtm_train::history::History| -> Vec<(u64, f64)> {
+        h.train.iter().map(|p| (p.step, p.loss)).collect()
+    };
+    assert_eq!(losses(&full.run.history), losses(&resumed.run.history));
+    assert_eq!(full.val_track_mse, resumed.val_track_mse);
+    assert!(part_dir.join("training/latest").is_file());
+}
