@@ -1,25 +1,28 @@
 //! The policy's per-view image encoder (`image_encoders.{v}`): Conv2d k7 s2 p3 (no bias) ->
 //! BatchNorm -> ReLU -> Conv2d k8 s8 (bias) -> BatchNorm, giving (H/16)^2 tokens per view.
 //!
-//! At inference the BatchNorms are folded into the convs once (running statistics), and the
-//! k8 s8 conv runs as one GEMM over unfolded patches, producing (B, P, C) tokens directly.
+//! Both convs run as GEMMs over unfolded patches in channels-last layout (candle's generic
+//! conv2d is several times slower here), and at inference the BatchNorms are folded into the
+//! conv weights once (running statistics). The unfolding copies only the input frame, which
+//! never needs a gradient, so the training path stays differentiable in the weights.
 
-use candle_core::{Module, ModuleT, Tensor};
-use candle_nn::{batch_norm, BatchNorm, Conv2d, Conv2dConfig, VarBuilder};
+use candle_core::{ModuleT, Tensor};
+use candle_nn::{batch_norm, BatchNorm, VarBuilder};
 
 use crate::error::Result;
 use crate::nn::{linear_init, Dense};
 
 #[derive(Debug, Clone)]
 struct Folded {
-    conv0: Conv2d,
+    conv0: Dense,
     proj: Dense,
 }
 
 /// One view's image encoder.
 #[derive(Debug, Clone)]
 pub(crate) struct PatchEncoder {
-    conv0: Conv2d,
+    /// Conv k7 weight as (mid, 3*7*7).
+    conv0: Dense,
     bn0: BatchNorm,
     proj_w: Tensor,
     proj_b: Tensor,
@@ -38,15 +41,7 @@ impl PatchEncoder {
             "weight",
             linear_init(3 * K0 * K0),
         )?;
-        let conv0 = Conv2d::new(
-            w0,
-            None,
-            Conv2dConfig {
-                padding: 3,
-                stride: 2,
-                ..Default::default()
-            },
-        );
+        let conv0 = Dense::from_parts(w0.reshape((mid, 3 * K0 * K0))?, None);
         let bn0 = batch_norm(mid, 1e-5, vb.pp("conv").pp("1"))?;
         let pvb = vb.pp("proj");
         let proj_w =
@@ -70,7 +65,9 @@ impl PatchEncoder {
 
     /// Folds both BatchNorms (running stats) into the conv weights.
     fn fold(&self) -> Result<Folded> {
-        let conv0 = self.conv0.absorb_bn(&self.bn0)?;
+        let (s0, b0) = bn_affine(&self.bn0)?;
+        let w0 = self.conv0.weight().broadcast_mul(&s0.unsqueeze(1)?)?;
+        let conv0 = Dense::from_parts(w0, Some(b0));
         let (scale, shift) = bn_affine(&self.bn1)?;
         let c = self.out_channels;
         let w = self
@@ -86,37 +83,76 @@ impl PatchEncoder {
 
     /// images (B, 3, H, W) in 0..255 -> tokens (B, (H/16)^2, C).
     pub(crate) fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
-        let x = (images / 255.0)?;
+        let cols = im2col_k7s2p3(images, 1.0 / 255.0)?;
+        let (_, _, h, _) = images.dims4()?;
+        let side = h / 2;
         if !train {
-            if let Some(f) = &self.folded {
-                let h = f.conv0.forward(&x)?.relu()?;
-                return f.proj.forward(&unfold(&h)?);
-            }
-            let f = self.fold()?;
-            let h = f.conv0.forward(&x)?.relu()?;
-            return f.proj.forward(&unfold(&h)?);
+            let run = |f: &Folded| -> Result<Tensor> {
+                let x = f.conv0.forward(&cols)?.relu()?;
+                f.proj.forward(&unfold_channels_last(&x, side)?)
+            };
+            return match &self.folded {
+                Some(f) => run(f),
+                None => run(&self.fold()?),
+            };
         }
-        let h = self.conv0.forward(&x)?;
-        let h = self.bn0.forward_t(&h, true)?.relu()?;
+        // Training: batch statistics; BatchNorm wants channels at dim 1.
+        let bn = |bn: &BatchNorm, x: &Tensor| -> Result<Tensor> {
+            let y = bn.forward_t(&x.transpose(1, 2)?.contiguous()?, true)?;
+            Ok(y.transpose(1, 2)?.contiguous()?)
+        };
+        let x = bn(&self.bn0, &self.conv0.forward(&cols)?)?.relu()?;
         let c = self.out_channels;
         let w = self.proj_w.reshape((c, ()))?;
-        let t = Dense::from_parts(w, Some(self.proj_b.clone())).forward(&unfold(&h)?)?;
-        // BatchNorm wants channels at dim 1.
-        let t = self
-            .bn1
-            .forward_t(&t.transpose(1, 2)?.contiguous()?, true)?;
-        Ok(t.transpose(1, 2)?.contiguous()?)
+        let proj = Dense::from_parts(w, Some(self.proj_b.clone()));
+        let t = proj.forward(&unfold_channels_last(&x, side)?)?;
+        bn(&self.bn1, &t)
     }
 }
 
-/// (B, C, H, W) -> (B, (H/8)*(W/8), C*8*8), patches row-major, channel-major inside a patch.
-fn unfold(x: &Tensor) -> Result<Tensor> {
+/// (B, 3, H, W) -> (B, (H/2)*(W/2), 3*7*7) patches of the k7 s2 p3 conv (zero padding), values
+/// multiplied by `scale`; row = output position (row-major), column = (channel, ky, kx), the
+/// Conv2d weight layout.
+fn im2col_k7s2p3(x: &Tensor, scale: f32) -> Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
-    let (sh, sw) = (h / K1, w / K1);
-    Ok(x.reshape((b, c, sh, K1, sw, K1))?
-        .permute((0, 2, 4, 1, 3, 5))?
+    let data = x.flatten_all()?.to_vec1::<f32>()?;
+    let (oh, ow) = ((h + 6 - K0) / 2 + 1, (w + 6 - K0) / 2 + 1);
+    let k = c * K0 * K0;
+    let mut out = vec![0f32; b * oh * ow * k];
+    for (row, dst) in out.chunks_exact_mut(k).enumerate() {
+        let bi = row / (oh * ow);
+        let oy = (row / ow) % oh;
+        let ox = row % ow;
+        for ci in 0..c {
+            let plane = &data[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
+            for ky in 0..K0 {
+                let iy = 2 * oy + ky;
+                if iy < 3 || iy - 3 >= h {
+                    continue;
+                }
+                let src = &plane[(iy - 3) * w..(iy - 2) * w];
+                let d = &mut dst[(ci * K0 + ky) * K0..(ci * K0 + ky + 1) * K0];
+                for (kx, v) in d.iter_mut().enumerate() {
+                    let ix = 2 * ox + kx;
+                    if ix >= 3 && ix - 3 < w {
+                        *v = src[ix - 3] * scale;
+                    }
+                }
+            }
+        }
+    }
+    Ok(Tensor::from_vec(out, (b, oh * ow, k), x.device())?)
+}
+
+/// Channels-last (B, side*side, C) -> (B, (side/8)^2, C*8*8): the k8 s8 patches, patches
+/// row-major, channel-major inside a patch (the Conv2d weight layout).
+fn unfold_channels_last(x: &Tensor, side: usize) -> Result<Tensor> {
+    let (b, _, c) = x.dims3()?;
+    let s = side / K1;
+    Ok(x.reshape((b, s, K1, s, K1, c))?
+        .permute((0, 1, 3, 5, 2, 4))?
         .contiguous()?
-        .reshape((b, sh * sw, c * K1 * K1))?)
+        .reshape((b, s * s, c * K1 * K1))?)
 }
 
 /// Eval-mode BatchNorm as y = x * scale + shift.
