@@ -1,10 +1,121 @@
-//! `samtm-bench ipc`: round-trip overhead of the service path against other transports.
+//! `samtm-bench ipc`: round-trip overhead of the samtm service path (validation, session
+//! lookup, batching, ensembling; the network replaced by a no-op engine) over iceoryx2 shared
+//! memory, against the same payloads over a Unix domain socket, TCP loopback and gRPC (tonic,
+//! protobuf bytes), each with a minimal echo server, all in the same run. Then throughput of
+//! the real (small) model with 1, 4 and 8 clients, batching on and off.
+
+mod grpc;
+mod samtm;
+mod sockets;
+mod stats;
+mod throughput;
+
+use std::path::PathBuf;
+
+pub use stats::Figures;
 
 /// Arguments of `samtm-bench ipc`.
 #[derive(Debug, clap::Args)]
-pub struct IpcArgs {}
+pub struct IpcArgs {
+    /// One JSON object per line instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Timed round trips per (transport, mode, payload).
+    #[arg(long, default_value_t = 10_000)]
+    pub iterations: usize,
+    /// Untimed round trips first.
+    #[arg(long, default_value_t = 1_000)]
+    pub warmup: usize,
+    /// Seconds per throughput configuration (0 skips the throughput part).
+    #[arg(long, default_value_t = 2.0)]
+    pub throughput_secs: f64,
+    /// Checkpoint for the throughput part [default: a freshly initialised samtm-small one].
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// The two payloads of the issue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Payload {
+    /// (a) two 128x128 RGB views with segmentation, 9 proprio values.
+    TwoSmallViews,
+    /// (b) one 640x480 RGB view, 9 proprio values.
+    OneVga,
+}
+
+impl Payload {
+    /// Both.
+    pub const ALL: [Payload; 2] = [Payload::TwoSmallViews, Payload::OneVga];
+
+    /// Name in the output.
+    pub fn name(self) -> &'static str {
+        match self {
+            Payload::TwoSmallViews => "a:2x128x128rgb+seg+proprio",
+            Payload::OneVga => "b:1x640x480rgb+proprio",
+        }
+    }
+
+    /// (width, height, segmentation) per view.
+    pub fn views(self) -> &'static [(u32, u32, bool)] {
+        match self {
+            Payload::TwoSmallViews => &[(128, 128, true), (128, 128, true)],
+            Payload::OneVga => &[(640, 480, false)],
+        }
+    }
+
+    /// Request bytes (images, masks, proprio).
+    pub fn bytes(self) -> usize {
+        self.views()
+            .iter()
+            .map(|&(w, h, s)| (w * h) as usize * (3 + s as usize))
+            .sum::<usize>()
+            + PROPRIO * 4
+    }
+}
+
+/// Proprio values in every payload.
+pub const PROPRIO: usize = 9;
+/// Response bytes of the socket and gRPC echo servers: a samtm step response's size
+/// (240-byte header + action + 8 x 7 chunk).
+pub const RESPONSE_BYTES: usize = 240 + (7 + 8 * 7) * 4;
 
 /// Runs the IPC benchmark.
-pub fn run(_args: &IpcArgs) -> anyhow::Result<()> {
-    anyhow::bail!("samtm-bench ipc is not built yet")
+pub fn run(args: &IpcArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.iterations >= 1, "--iterations must be at least 1");
+    let mut all = Vec::new();
+    let report = |f: &Figures| {
+        if args.json {
+            println!("{}", f.json());
+        } else {
+            println!("{}", f.row());
+        }
+    };
+    if !args.json {
+        println!("samtm-bench ipc: {} timed round trips each (after {} warm-up)", args.iterations, args.warmup);
+        println!("{}", Figures::header());
+    }
+    for payload in Payload::ALL {
+        for mode in [samtm::Mode::Poll, samtm::Mode::Blocking] {
+            let f = samtm::latency(payload, mode, args.warmup, args.iterations)?;
+            report(&f);
+            all.push(f);
+        }
+        for f in [
+            sockets::uds_latency(payload, args.warmup, args.iterations)?,
+            sockets::tcp_latency(payload, args.warmup, args.iterations)?,
+            grpc::latency(payload, args.warmup, args.iterations)?,
+        ] {
+            report(&f);
+            all.push(f);
+        }
+    }
+    if !args.json {
+        stats::print_goals(&all);
+    }
+    if args.throughput_secs > 0.0 {
+        for f in throughput::run(args.checkpoint.as_deref(), args.throughput_secs)? {
+            report(&f);
+        }
+    }
+    Ok(())
 }

@@ -1,1 +1,28 @@
-//! samtm-client
+//! samtm-client: the blocking Rust client of `samtm-service`.
+//!
+//! ```no_run
+//! use samtm_client::{Client, ClientConfig, Observation, View};
+//! use samtm_shm_schemas::ViewRole;
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let mut client = Client::connect(ClientConfig::default())?;
+//! let rgb = vec![0u8; 128 * 128 * 3];
+//! let views = [View { role: ViewRole::External, width: 128, height: 128, rgb: &rgb, segmentation: None }];
+//! let served = client.step(&Observation { views: &views, proprio: &[0.0; 9], task: Default::default(), want_tracks: false })?;
+//! println!("{:?}", served.action);
+//! # Ok(()) }
+//! ```
+//!
+//! Images are copied once, from the caller's buffers straight into the loaned shared-memory
+//! request; the service reads them there. Depends on neither candle nor tokio (checked by a
+//! test).
+
+mod client;
+mod error;
+mod observation;
+mod result;
+
+pub use client::{Client, ClientConfig, ClientWait};
+pub use error::{ConnectError, StepError};
+pub use observation::{EpisodeOptions, Observation, Task, View};
+pub use result::{Health, StepResult, Tracks};
+pub use samtm_shm_schemas::{Metric, Stage, ViewRole};

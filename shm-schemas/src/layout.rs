@@ -168,3 +168,32 @@ pub fn layout_value() -> Value {
 pub fn layout_json() -> String {
     serde_json::to_string_pretty(&layout_value()).unwrap_or_default()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_names_every_field_with_its_offset() {
+        let v = layout_value();
+        assert_eq!(v["protocol_version"], crate::PROTOCOL_VERSION);
+        let req = &v["types"]["RequestHeader"];
+        assert_eq!(req["type_name"], "samtm::RequestHeader");
+        assert_eq!(req["size"], 192);
+        let fields = req["fields"].as_array().unwrap();
+        let last = fields.last().unwrap();
+        assert_eq!(last["name"], "views");
+        assert_eq!(last["offset"], 96);
+        // Fields are in offset order and do not overlap.
+        let sizes = |t: &str| match t { "u8" => 1, "u32" | "f32" => 4, "u64" => 8, _ => 24 };
+        let mut end = 0;
+        for f in fields {
+            let off = f["offset"].as_u64().unwrap();
+            assert!(off >= end, "{f}");
+            end = off + sizes(f["type"].as_str().unwrap()) * f["count"].as_u64().unwrap();
+        }
+        assert_eq!(end, 192);
+        assert_eq!(v["types"]["ResponseHeader"]["size"], 240);
+        assert_eq!(v["services"]["step"]["name"], "samtm/{name}/step");
+    }
+}

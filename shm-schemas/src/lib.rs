@@ -8,6 +8,7 @@
 
 pub mod client_to_service;
 pub mod domain;
+#[cfg(feature = "layout")]
 pub mod layout;
 pub mod limits;
 pub mod names;

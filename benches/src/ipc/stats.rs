@@ -1,0 +1,106 @@
+//! Percentiles and output formatting.
+
+use std::time::Duration;
+
+/// One measured configuration.
+#[derive(Debug, Clone)]
+pub struct Figures {
+    /// samtm-shm, uds, tcp, grpc.
+    pub transport: &'static str,
+    /// poll or blocking.
+    pub mode: &'static str,
+    /// Payload name.
+    pub payload: &'static str,
+    /// Percentiles in microseconds.
+    pub p50_us: f64,
+    /// 99th.
+    pub p99_us: f64,
+    /// 99.9th.
+    pub p999_us: f64,
+    /// Maximum.
+    pub max_us: f64,
+    /// Throughput part only: clients, batching, steps per second.
+    pub throughput: Option<(usize, bool, f64)>,
+}
+
+impl Figures {
+    /// From round-trip samples.
+    pub fn from_samples(
+        transport: &'static str,
+        mode: &'static str,
+        payload: &'static str,
+        samples: &mut [Duration],
+    ) -> Self {
+        samples.sort_unstable();
+        let pick = |q: f64| {
+            if samples.is_empty() {
+                return 0.0;
+            }
+            let idx = ((samples.len() as f64 * q).ceil() as usize).clamp(1, samples.len()) - 1;
+            samples[idx].as_secs_f64() * 1e6
+        };
+        Self {
+            transport,
+            mode,
+            payload,
+            p50_us: pick(0.5),
+            p99_us: pick(0.99),
+            p999_us: pick(0.999),
+            max_us: samples.last().map_or(0.0, |d| d.as_secs_f64() * 1e6),
+            throughput: None,
+        }
+    }
+
+    /// JSON line.
+    pub fn json(&self) -> String {
+        let mut v = serde_json::json!({
+            "transport": self.transport, "mode": self.mode, "payload": self.payload,
+            "p50_us": round(self.p50_us), "p99_us": round(self.p99_us),
+            "p999_us": round(self.p999_us), "max_us": round(self.max_us),
+        });
+        if let Some((clients, batching, rate)) = self.throughput {
+            v["clients"] = clients.into();
+            v["batching"] = batching.into();
+            v["steps_per_s"] = round(rate).into();
+        }
+        v.to_string()
+    }
+
+    /// Table header.
+    pub fn header() -> String {
+        format!("{:<12} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}", "transport", "mode", "payload",
+            "p50 us", "p99 us", "p99.9 us", "max us", "throughput")
+    }
+
+    /// Table row.
+    pub fn row(&self) -> String {
+        let tp = self.throughput.map_or(String::new(), |(c, b, r)| {
+            format!("{c} clients, batching {}: {r:.0} steps/s", if b { "on" } else { "off" })
+        });
+        format!("{:<12} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}", self.transport, self.mode,
+            self.payload, self.p50_us, self.p99_us, self.p999_us, self.max_us)
+    }
+}
+
+fn round(x: f64) -> f64 {
+    (x * 100.0).round() / 100.0
+}
+
+/// Prints the goals against this run's figures.
+pub fn print_goals(all: &[Figures]) {
+    let find = |t: &str, m: &str, p: &str| all.iter().find(|f| f.transport == t && f.mode == m && f.payload == p);
+    println!();
+    for payload in super::Payload::ALL.map(|p| p.name()) {
+        let (Some(poll), Some(block), Some(uds), Some(grpc)) = (
+            find("samtm-shm", "poll", payload),
+            find("samtm-shm", "blocking", payload),
+            find("uds", "blocking", payload),
+            find("grpc", "blocking", payload),
+        ) else {
+            continue;
+        };
+        println!("{payload}: polling p50 {:.1} us / p99 {:.1} us (goal for (a): <= 5 / <= 20); blocking p50 {:.1} us vs UDS {:.1} us; gRPC p50 / samtm polling p50 = {:.0}x (goal >= 20x)",
+            poll.p50_us, poll.p99_us, block.p50_us, uds.p50_us, grpc.p50_us / poll.p50_us.max(1e-9));
+    }
+    println!();
+}

@@ -1,0 +1,461 @@
+//! The blocking client: connect, write an observation straight into a loaned request, wait for
+//! the response with a deadline (spinning or sleeping on the `response-ready` event).
+
+use std::mem::MaybeUninit;
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client as IpcClient;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::{ipc, AllocationStrategy, PortFactory};
+use iceoryx2::response::Response;
+use samtm_shm_schemas::client_to_service::{
+    FLAG_EPISODE_START, FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS,
+};
+use samtm_shm_schemas::payload::{read_f32s, RequestLayout};
+use samtm_shm_schemas::ports::{self, EventService, StepService};
+use samtm_shm_schemas::service_to_client::{RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN};
+use samtm_shm_schemas::{
+    domain, names, RequestHeader, RequestKind, ResponseHeader, Status, NUM_METRICS,
+    PROTOCOL_VERSION,
+};
+
+use crate::error::{ConnectError, StepError};
+use crate::observation::{EpisodeOptions, Observation};
+use crate::result::{Health, StepResult, Tracks};
+
+/// How the client waits for a response.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClientWait {
+    /// Spin on the response queue (lowest latency, burns the core while waiting).
+    Poll,
+    /// Sleep on the `response-ready` event until the service wakes this client.
+    Blocking,
+}
+
+/// Client settings.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    /// Instance name of the service.
+    pub name: String,
+    /// Domain (None = `SAMTM_DOMAIN` or the default).
+    pub domain: Option<String>,
+    /// How long `connect` waits for a service.
+    pub connect_timeout: Duration,
+    /// How long a step waits for its response.
+    pub request_timeout: Duration,
+    /// Wait mode.
+    pub wait: ClientWait,
+    /// Notify `request-ready` after each send (needed when the service runs in blocking mode;
+    /// a polling service does not need it).
+    pub notify_service: bool,
+    /// Initial request slice size in bytes; grows (power of two) if an observation needs more.
+    pub initial_request_bytes: usize,
+}
+
+impl Default for ClientConfig {
+    fn default() -> Self {
+        Self {
+            name: names::DEFAULT_NAME.to_owned(),
+            domain: None,
+            connect_timeout: Duration::from_secs(5),
+            request_timeout: Duration::from_secs(5),
+            wait: ClientWait::Blocking,
+            notify_service: true,
+            initial_request_bytes: 2 * 128 * 128 * 4 + 1024,
+        }
+    }
+}
+
+type Port = IpcClient<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
+type Pending = PendingResponse<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
+type Resp = Response<ipc::Service, [u8], ResponseHeader>;
+
+/// How often a waiting client checks whether the service still exists.
+const LIVENESS_CHECK: Duration = Duration::from_millis(100);
+
+/// A connected client with one session.
+#[derive(Debug)]
+pub struct Client {
+    config: ClientConfig,
+    node: Node<ipc::Service>,
+    step_service: StepService,
+    port: Port,
+    _request_ready: EventService,
+    _response_ready: EventService,
+    notifier: Notifier<ipc::Service>,
+    listener: Listener<ipc::Service>,
+    listener_id: u128,
+    session_id: u64,
+    episode: EpisodeOptions,
+    start_pending: bool,
+    next_step: u64,
+}
+
+fn ipc_err(what: &str, e: impl std::fmt::Debug) -> ConnectError {
+    ConnectError::Ipc(format!("{what}: {e:?}"))
+}
+
+fn fresh_session_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    h.finish() | 1
+}
+
+impl Client {
+    /// Connects to the service, waiting up to `config.connect_timeout` for it to appear, and
+    /// checks its protocol version with a health query.
+    pub fn connect(config: ClientConfig) -> Result<Self, ConnectError> {
+        let domain_name = domain::resolve(config.domain.as_deref());
+        let ipc_config = domain::config(&domain_name)?;
+        let node = NodeBuilder::new()
+            .config(&ipc_config)
+            .create::<ipc::Service>()
+            .map_err(|e| ipc_err("node", e))?;
+        let step_service = ports::open_step_service(&node, &config.name)?;
+        let request_ready = ports::open_request_ready(&node, &config.name)?;
+        let response_ready = ports::open_response_ready(&node, &config.name)?;
+        let port = step_service
+            .client_builder()
+            .initial_max_slice_len(config.initial_request_bytes.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| ipc_err("client port", e))?;
+        let notifier = request_ready
+            .notifier_builder()
+            .default_event_id(ports::request_ready_id())
+            .create()
+            .map_err(|e| ipc_err("request-ready notifier", e))?;
+        let listener = response_ready
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err("response-ready listener", e))?;
+        let listener_id = listener.id().value();
+        let mut client = Self {
+            config,
+            node,
+            step_service,
+            port,
+            _request_ready: request_ready,
+            _response_ready: response_ready,
+            notifier,
+            listener,
+            listener_id,
+            session_id: fresh_session_id(),
+            episode: EpisodeOptions::default(),
+            start_pending: true,
+            next_step: 0,
+        };
+        client.wait_for_service(client.config.connect_timeout)?;
+        Ok(client)
+    }
+
+    fn wait_for_service(&mut self, timeout: Duration) -> Result<(), ConnectError> {
+        let deadline = Instant::now() + timeout;
+        let timed_out = || ConnectError::Timeout { name: self.config.name.clone(), timeout };
+        loop {
+            if self.service_present() {
+                match self.health() {
+                    Ok(_) => return Ok(()),
+                    Err(StepError::VersionMismatch { service, client }) => {
+                        return Err(ConnectError::VersionMismatch { service, client })
+                    }
+                    Err(_) if Instant::now() < deadline => {}
+                    Err(_) => return Err(timed_out()),
+                }
+            }
+            if Instant::now() >= deadline {
+                return Err(timed_out());
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    /// Whether a live server is attached to the step service (cleans up dead ones first).
+    fn service_present(&self) -> bool {
+        if self.step_service.dynamic_config().number_of_servers() == 0 {
+            return false;
+        }
+        self.node.try_cleanup_dead_nodes();
+        self.step_service.dynamic_config().number_of_servers() > 0
+    }
+
+    /// After `StepError::ServiceGone`: waits up to `timeout` for a (restarted) service. The
+    /// next step starts a fresh episode (the old service's session is gone) at step 0.
+    pub fn reconnect(&mut self, timeout: Duration) -> Result<(), ConnectError> {
+        self.start_pending = true;
+        self.next_step = 0;
+        self.session_id = fresh_session_id();
+        self.wait_for_service(timeout)
+    }
+
+    /// This client's session id.
+    pub fn session_id(&self) -> u64 {
+        self.session_id
+    }
+
+    /// The next step index.
+    pub fn next_step(&self) -> u64 {
+        self.next_step
+    }
+
+    /// Starts a new episode: the next step resets the session's history and ensembler and
+    /// applies `options`.
+    pub fn start_episode(&mut self, options: EpisodeOptions) {
+        self.episode = options;
+        self.start_pending = true;
+        self.next_step = 0;
+    }
+
+    /// Sends one observation and waits for the served action.
+    pub fn step(&mut self, obs: &Observation<'_>) -> Result<StepResult, StepError> {
+        let mut result = StepResult::default();
+        self.step_into(obs, &mut result)?;
+        Ok(result)
+    }
+
+    /// Like `step`, reusing `out`'s buffers (no allocation once warm).
+    pub fn step_into(&mut self, obs: &Observation<'_>, out: &mut StepResult) -> Result<(), StepError> {
+        let started = Instant::now();
+        let mut specs = [samtm_shm_schemas::payload::ViewSpec {
+            role: samtm_shm_schemas::ViewRole::External,
+            width: 1,
+            height: 1,
+            has_segmentation: false,
+        }; samtm_shm_schemas::MAX_VIEWS];
+        if obs.views.is_empty() || obs.views.len() > specs.len() {
+            return Err(StepError::InvalidInput(format!("{} views; 1 to 4 are allowed", obs.views.len())));
+        }
+        for (i, (view, spec)) in obs.views.iter().zip(specs.iter_mut()).enumerate() {
+            let pixels = view.width as usize * view.height as usize;
+            if view.rgb.len() != pixels * 3 {
+                return Err(StepError::InvalidInput(format!(
+                    "view {i}: {} RGB bytes for {}x{}", view.rgb.len(), view.width, view.height)));
+            }
+            if view.segmentation.is_some_and(|s| s.len() != pixels) {
+                return Err(StepError::InvalidInput(format!("view {i}: segmentation size differs from the image")));
+            }
+            *spec = view.spec();
+        }
+        let layout = RequestLayout::plan(&specs[..obs.views.len()], obs.proprio.len(), obs.task.spec())
+            .map_err(|e| StepError::InvalidInput(e.to_string()))?;
+
+        let mut header = RequestHeader {
+            kind: RequestKind::Step as u32,
+            session_id: self.session_id,
+            episode_id: self.episode.episode_id,
+            step_index: self.next_step,
+            ..RequestHeader::default()
+        };
+        layout.fill_header(&mut header);
+        if obs.want_tracks {
+            header.flags |= FLAG_WANT_TRACKS;
+        }
+        if self.start_pending {
+            header.flags |= FLAG_EPISODE_START;
+            header.seed = self.episode.seed;
+            header.override_chunk = self.episode.chunk.unwrap_or(0);
+            header.override_period = self.episode.period.unwrap_or(0);
+            if let Some(m) = self.episode.decay {
+                header.flags |= FLAG_OVERRIDE_DECAY;
+                header.override_decay = m;
+            }
+        }
+        let pending = self.send(header, layout.total_len, |buf| write_observation(buf, obs, &layout))?;
+        let response = self.wait(&pending)?;
+        let result = decode_step(&response, out);
+        drop(response);
+        drop(pending);
+        result?;
+        self.start_pending = false;
+        self.next_step += 1;
+        out.round_trip = started.elapsed();
+        Ok(())
+    }
+
+    /// Asks the service for its health and metrics.
+    pub fn health(&mut self) -> Result<Health, StepError> {
+        let header = RequestHeader { kind: RequestKind::Health as u32, ..RequestHeader::default() };
+        let pending = self.send(header, 0, |_| {})?;
+        let response = self.wait(&pending)?;
+        check_status(response.user_header())?;
+        let mut health = Health::default();
+        let bytes = response.payload();
+        if bytes.len() < NUM_METRICS * 8 {
+            return Err(StepError::Protocol(format!("health response has {} bytes", bytes.len())));
+        }
+        for (v, c) in health.metrics.iter_mut().zip(bytes.chunks_exact(8)) {
+            *v = u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
+        }
+        Ok(health)
+    }
+
+    /// Ends the session on the service side now (it is also released when this process exits).
+    pub fn end_session(&mut self) -> Result<(), StepError> {
+        let header = RequestHeader {
+            kind: RequestKind::EndSession as u32,
+            session_id: self.session_id,
+            ..RequestHeader::default()
+        };
+        let pending = self.send(header, 0, |_| {})?;
+        let response = self.wait(&pending)?;
+        check_status(response.user_header())?;
+        self.start_pending = true;
+        self.next_step = 0;
+        Ok(())
+    }
+
+    fn send(
+        &mut self,
+        mut header: RequestHeader,
+        len: usize,
+        fill: impl FnOnce(&mut [MaybeUninit<u8>]),
+    ) -> Result<Pending, StepError> {
+        if self.step_service.dynamic_config().number_of_servers() == 0 {
+            return Err(StepError::ServiceGone);
+        }
+        if self.config.wait == ClientWait::Blocking {
+            header.flags |= FLAG_NOTIFY;
+            header.set_listener_id(self.listener_id);
+        }
+        // Forget wake-ups of earlier responses before waiting for this one.
+        let _ = self.listener.try_wait(|_| {});
+        let mut request = self
+            .port
+            .loan_slice_uninit(len)
+            .map_err(|e| StepError::Ipc(format!("loan of {len} bytes: {e:?}")))?;
+        *request.user_header_mut() = header;
+        fill(request.payload_mut());
+        // SAFETY: `fill` wrote every byte of the slice (write_observation covers the whole
+        // layout, padding included; header-only requests have an empty slice).
+        #[allow(unsafe_code)]
+        let request = unsafe { request.assume_init() };
+        let pending = request.send().map_err(|e| StepError::Ipc(format!("send: {e:?}")))?;
+        if self.config.notify_service {
+            let _ = self.notifier.notify();
+        }
+        Ok(pending)
+    }
+
+    fn wait(&self, pending: &Pending) -> Result<Resp, StepError> {
+        let deadline = Instant::now() + self.config.request_timeout;
+        let mut next_check = Instant::now() + LIVENESS_CHECK;
+        loop {
+            match pending.receive() {
+                Ok(Some(response)) => return Ok(response),
+                Ok(None) => {}
+                Err(e) => return Err(StepError::Ipc(format!("receive: {e:?}"))),
+            }
+            let now = Instant::now();
+            if now >= next_check {
+                next_check = now + LIVENESS_CHECK;
+                if !self.service_present() {
+                    return Err(StepError::ServiceGone);
+                }
+            }
+            if now >= deadline {
+                return Err(StepError::Timeout(self.config.request_timeout));
+            }
+            match self.config.wait {
+                ClientWait::Poll => std::hint::spin_loop(),
+                ClientWait::Blocking => {
+                    let timeout = next_check.min(deadline).saturating_duration_since(now);
+                    self.listener
+                        .timed_wait(|_| {}, timeout)
+                        .map_err(|e| StepError::Ipc(format!("wait: {e:?}")))?;
+                }
+            }
+        }
+    }
+}
+
+/// Copies the observation into the loaned slice at the layout's offsets, zeroing padding.
+fn write_observation(buf: &mut [MaybeUninit<u8>], obs: &Observation<'_>, layout: &RequestLayout) {
+    let mut cursor = 0usize;
+    let mut put = |buf: &mut [MaybeUninit<u8>], at: usize, bytes: &[u8]| {
+        for gap in &mut buf[cursor..at] {
+            gap.write(0);
+        }
+        buf[at..at + bytes.len()].write_copy_of_slice(bytes);
+        cursor = at + bytes.len();
+    };
+    for (view, desc) in obs.views.iter().zip(&layout.views) {
+        put(buf, desc.image_offset as usize, view.rgb);
+        if let Some(seg) = view.segmentation {
+            put(buf, desc.seg_offset as usize, seg);
+        }
+    }
+    let mut at = layout.proprio_offset;
+    for v in obs.proprio {
+        put(buf, at, &v.to_le_bytes());
+        at += 4;
+    }
+    match obs.task {
+        crate::observation::Task::None => put(buf, layout.task_offset, &[]),
+        crate::observation::Task::Text(t) => put(buf, layout.task_offset, t.as_bytes()),
+        crate::observation::Task::Embedding(e) => {
+            let mut at = layout.task_offset;
+            for v in e {
+                put(buf, at, &v.to_le_bytes());
+                at += 4;
+            }
+        }
+    }
+    put(buf, layout.total_len, &[]);
+}
+
+fn check_status(h: &ResponseHeader) -> Result<(), StepError> {
+    if h.protocol_version != PROTOCOL_VERSION {
+        return Err(StepError::VersionMismatch { service: h.protocol_version, client: PROTOCOL_VERSION });
+    }
+    match Status::from_u32(h.status) {
+        Some(Status::Ok) => Ok(()),
+        Some(Status::VersionMismatch) => {
+            Err(StepError::VersionMismatch { service: h.protocol_version, client: PROTOCOL_VERSION })
+        }
+        Some(Status::InvalidInput) => Err(StepError::InvalidInput(h.message())),
+        Some(Status::UnknownSession) => Err(StepError::UnknownSession(h.message())),
+        Some(Status::MasksRequired) => Err(StepError::MasksRequired(h.message())),
+        Some(Status::Rejected) => Err(StepError::Rejected(h.message())),
+        Some(Status::Internal) => Err(StepError::Internal(h.message())),
+        None => Err(StepError::Protocol(format!("unknown status {}", h.status))),
+    }
+}
+
+fn decode_step(response: &Resp, out: &mut StepResult) -> Result<(), StepError> {
+    let h = response.user_header();
+    check_status(h)?;
+    let bytes = response.payload();
+    let bad = |what: &str| StepError::Protocol(format!("{what} outside the response slice"));
+    let (a, k) = (h.action_dim as usize, h.chunk_len as usize);
+    read_f32s(bytes, h.action_offset as usize, a, &mut out.action).ok_or_else(|| bad("action"))?;
+    read_f32s(bytes, h.chunk_offset as usize, k * a, &mut out.chunk).ok_or_else(|| bad("chunk"))?;
+    out.step_index = h.step_index;
+    out.chunk_len = k;
+    out.chunk_row = h.chunk_row as usize;
+    out.period = h.period as usize;
+    out.model_ran = h.flags & RESP_FLAG_MODEL_RAN != 0;
+    out.timings_us = h.timings_us;
+    out.tracks = if h.flags & RESP_FLAG_HAS_TRACKS != 0 {
+        let (v, p, t) = (h.track_views as usize, h.track_points as usize, h.track_len as usize);
+        let mut tracks = out.tracks.take().unwrap_or_default();
+        read_f32s(bytes, h.tracks_offset as usize, v * p * t * 2, &mut tracks.tracks).ok_or_else(|| bad("tracks"))?;
+        read_f32s(bytes, h.query_points_offset as usize, v * p * 2, &mut tracks.query_points)
+            .ok_or_else(|| bad("query points"))?;
+        tracks.views = v;
+        tracks.points = p;
+        tracks.len = t;
+        Some(tracks)
+    } else {
+        None
+    };
+    Ok(())
+}

@@ -1,0 +1,73 @@
+//! Typed errors of the client.
+
+use std::time::Duration;
+
+/// Why `Client::connect` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ConnectError {
+    /// Bad domain name.
+    #[error(transparent)]
+    Domain(#[from] samtm_shm_schemas::domain::DomainError),
+    /// iceoryx2 could not create the node or a port.
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    /// The services exist with other types or limits (another protocol version?).
+    #[error(transparent)]
+    Ports(#[from] samtm_shm_schemas::ports::PortsError),
+    /// No service answered within the connect timeout.
+    #[error("no samtm service {name:?} appeared within {timeout:?}")]
+    Timeout {
+        /// Instance name.
+        name: String,
+        /// Timeout.
+        timeout: Duration,
+    },
+    /// The service answered the health query with another protocol version.
+    #[error("service speaks protocol version {service}, this client {client}")]
+    VersionMismatch {
+        /// Service's version.
+        service: u32,
+        /// Ours.
+        client: u32,
+    },
+}
+
+/// Why a step (or health query) failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    /// No response within the request timeout while the service is still registered.
+    #[error("no response within {0:?}")]
+    Timeout(Duration),
+    /// The service is gone (crashed, stopped or restarted); call `Client::reconnect`.
+    #[error("the samtm service is gone; reconnect")]
+    ServiceGone,
+    /// The service speaks another protocol version.
+    #[error("service speaks protocol version {service}, this client {client}")]
+    VersionMismatch {
+        /// Service's version.
+        service: u32,
+        /// Ours.
+        client: u32,
+    },
+    /// The observation is malformed (caught locally or by the service).
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+    /// The checkpoint samples query points in masks and the observation had none.
+    #[error("masks required: {0}")]
+    MasksRequired(String),
+    /// The service knows no such session (no episode start, or it was released).
+    #[error("unknown session: {0}")]
+    UnknownSession(String),
+    /// The service refused (full, shutting down).
+    #[error("rejected: {0}")]
+    Rejected(String),
+    /// The model failed on the service side.
+    #[error("service error: {0}")]
+    Internal(String),
+    /// The response did not match the protocol.
+    #[error("malformed response: {0}")]
+    Protocol(String),
+    /// iceoryx2 failed locally (loan, send, wait).
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+}

@@ -1,0 +1,256 @@
+//! The real engine: a samtm-models checkpoint (planner + policy) on candle. Per batch: resize
+//! the views into one tensor per view, run the planner once over all views of all sessions
+//! (views share the point count), then the policy once for the batch, then denormalise.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use samtm_models::{Checkpoint, CheckpointConfig, PolicyHistory};
+use samtm_shm_schemas::validate::TaskRef;
+use samtm_shm_schemas::ViewRole;
+
+use crate::engine::{BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings};
+use crate::tensor_io::resize_rgb_chw;
+
+/// Why a checkpoint cannot be served.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// samtm-models failed to load it.
+    #[error(transparent)]
+    Model(#[from] samtm_models::ModelError),
+    /// Its shape is outside the protocol's limits or inconsistent.
+    #[error("checkpoint cannot be served: {0}")]
+    Unservable(String),
+}
+
+/// The candle engine.
+#[derive(Debug)]
+pub struct CandleEngine {
+    checkpoint: Checkpoint,
+    spec: EngineSpec,
+    device: Device,
+    images: Vec<f32>,
+    points: Vec<f32>,
+    proprio: Vec<f32>,
+    task: Vec<f32>,
+}
+
+fn model_err(e: impl std::fmt::Display) -> EngineError {
+    EngineError::Model(e.to_string())
+}
+
+fn role(r: samtm_sampler::ViewRole) -> ViewRole {
+    match r {
+        samtm_sampler::ViewRole::External => ViewRole::External,
+        samtm_sampler::ViewRole::Wrist => ViewRole::Wrist,
+    }
+}
+
+fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
+    let policy = &config.policy;
+    let zero_tracks = policy.zero_tracks;
+    let points = if zero_tracks { 0 } else { config.sampling.points_per_view as usize };
+    if !zero_tracks && policy.points_per_view().iter().any(|&p| p != points) {
+        return Err(LoadError::Unservable(format!(
+            "policy view points {:?} differ from the sampler's {points} per view",
+            policy.points_per_view()
+        )));
+    }
+    let spec = EngineSpec {
+        action_dim: policy.action_dim,
+        chunk: config.chunk,
+        period: config.ensembling.period.clamp(1, config.chunk.max(1)),
+        decay: config.ensembling.decay as f32,
+        views: config.views.iter().map(|v| role(v.role)).collect(),
+        proprio_dim: policy.proprio_dims.iter().sum(),
+        points_per_view: points,
+        track_len: if zero_tracks { 0 } else { config.planner.horizon },
+        sampling: if zero_tracks { None } else { Some(config.sampling.clone()) },
+        description: format!("{} {:?}", config.preset, config.variant),
+    };
+    use samtm_shm_schemas::*;
+    if spec.action_dim > MAX_ACTION_DIM || spec.chunk > MAX_CHUNK || spec.views.len() > MAX_VIEWS
+        || spec.proprio_dim > MAX_PROPRIO || spec.points_per_view > MAX_TRACK_POINTS
+        || spec.track_len > MAX_TRACK_LEN
+    {
+        return Err(LoadError::Unservable(format!("shape {spec:?} exceeds the protocol limits")));
+    }
+    Ok(spec)
+}
+
+impl CandleEngine {
+    /// Loads a checkpoint directory on the CPU.
+    pub fn load(dir: &Path) -> Result<Self, LoadError> {
+        let device = Device::Cpu;
+        let checkpoint = Checkpoint::load(dir, &device)?;
+        Self::from_checkpoint(checkpoint, device)
+    }
+
+    /// Wraps a loaded checkpoint.
+    pub fn from_checkpoint(checkpoint: Checkpoint, device: Device) -> Result<Self, LoadError> {
+        let spec = spec_of(&checkpoint.config)?;
+        Ok(Self {
+            checkpoint,
+            spec,
+            device,
+            images: Vec::new(),
+            points: Vec::new(),
+            proprio: Vec::new(),
+            task: Vec::new(),
+        })
+    }
+
+    /// The checkpoint's config.
+    pub fn config(&self) -> &CheckpointConfig {
+        &self.checkpoint.config
+    }
+
+    fn fill_inputs(&mut self, inputs: &[EngineInput<'_>]) -> Result<(), EngineError> {
+        let cfg = &self.checkpoint.config;
+        let side = cfg.image_size;
+        let (b, v) = (inputs.len(), self.spec.views.len());
+        let plane = 3 * side * side;
+        self.images.resize(v * b * plane, 0.0);
+        for (bi, input) in inputs.iter().enumerate() {
+            for (vi, view) in input.step.views().enumerate() {
+                // view-major: all sessions of view 0, then view 1 (one tensor per view).
+                let at = (vi * b + bi) * plane;
+                let ok = resize_rgb_chw(view.rgb, view.width as usize, view.height as usize, side,
+                    &mut self.images[at..at + plane]);
+                if !ok {
+                    return Err(EngineError::Input(format!("view {vi} has inconsistent sizes")));
+                }
+            }
+        }
+        let pd = self.spec.proprio_dim;
+        self.proprio.resize(b * pd, 0.0);
+        for (bi, input) in inputs.iter().enumerate() {
+            let row = &mut self.proprio[bi * pd..(bi + 1) * pd];
+            for (i, x) in row.iter_mut().enumerate() {
+                *x = input.step.proprio_at(i);
+            }
+            let mut start = 0;
+            for (g, stats) in cfg.policy.proprio_dims.iter().zip(&cfg.normalization.proprio) {
+                stats.normalize(&mut row[start..start + g]);
+                start += g;
+            }
+        }
+        let e = cfg.policy.task_dim;
+        self.task.resize(b * e, 0.0);
+        for (bi, input) in inputs.iter().enumerate() {
+            let row = &mut self.task[bi * e..(bi + 1) * e];
+            match input.step.task {
+                TaskRef::None => row.fill(0.0),
+                TaskRef::Embedding(bytes) if bytes.len() == e * 4 => {
+                    for (x, c) in row.iter_mut().zip(bytes.chunks_exact(4)) {
+                        *x = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                    }
+                }
+                TaskRef::Embedding(bytes) => {
+                    return Err(EngineError::Input(format!(
+                        "task embedding has {} values, the checkpoint takes {e}", bytes.len() / 4)))
+                }
+                TaskRef::Text(_) => {
+                    return Err(EngineError::Input(
+                        "this checkpoint has no text encoder; send a task embedding".into()))
+                }
+            }
+        }
+        let p = self.spec.points_per_view;
+        self.points.resize(v * b * p * 2, 0.0);
+        for (bi, input) in inputs.iter().enumerate() {
+            for vi in 0..v {
+                let src = input.query_points.get(vi * p * 2..(vi + 1) * p * 2)
+                    .ok_or_else(|| EngineError::Input("query points missing".into()))?;
+                let at = (vi * b + bi) * p * 2;
+                self.points[at..at + p * 2].copy_from_slice(src);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Engine for CandleEngine {
+    type State = PolicyHistory;
+
+    fn spec(&self) -> &EngineSpec {
+        &self.spec
+    }
+
+    fn run(
+        &mut self,
+        inputs: &[EngineInput<'_>],
+        states: &mut [PolicyHistory],
+        out: &mut BatchOutput,
+    ) -> Result<EngineTimings, EngineError> {
+        let t0 = Instant::now();
+        let _pre = tracing::trace_span!("preprocess").entered();
+        self.fill_inputs(inputs)?;
+        let cfg = &self.checkpoint.config;
+        let (b, v, side) = (inputs.len(), self.spec.views.len(), cfg.image_size);
+        let (p, t_len) = (self.spec.points_per_view, self.spec.track_len);
+        let plane = 3 * side * side;
+        let images_all = Tensor::from_slice(&self.images, (v * b, 3, side, side), &self.device).map_err(model_err)?;
+        let task = Tensor::from_slice(&self.task, (b, cfg.policy.task_dim), &self.device).map_err(model_err)?;
+        let mut proprio = Vec::with_capacity(cfg.policy.proprio_dims.len());
+        let proprio_all = Tensor::from_slice(&self.proprio, (b, self.spec.proprio_dim), &self.device).map_err(model_err)?;
+        let mut start = 0;
+        for &g in &cfg.policy.proprio_dims {
+            proprio.push(proprio_all.narrow(1, start, g).map_err(model_err)?);
+            start += g;
+        }
+        drop(_pre);
+        let t1 = Instant::now();
+
+        // Planner: all views of all sessions in one pass.
+        let mut tracks_per_view = Vec::new();
+        if !cfg.policy.zero_tracks {
+            let _span = tracing::trace_span!("planner", batch = b * v).entered();
+            let points = Tensor::from_slice(&self.points, (v * b, p, 2), &self.device).map_err(model_err)?;
+            let task_rep = Tensor::cat(&vec![&task; v], 0).map_err(model_err)?;
+            let planned = self.checkpoint.planner.forward(&images_all, &points, &task_rep, false, false).map_err(model_err)?;
+            for vi in 0..v {
+                tracks_per_view.push(planned.tracks.narrow(0, vi * b, b).map_err(model_err)?);
+            }
+        }
+        let t2 = Instant::now();
+
+        let _span = tracing::trace_span!("policy", batch = b).entered();
+        let mut images = Vec::with_capacity(v);
+        for vi in 0..v {
+            images.push(images_all.narrow(0, vi * b, b).map_err(model_err)?);
+        }
+        let step = samtm_models::PolicyStepInput { images: &images, tracks: &tracks_per_view, proprio: &proprio, task: &task };
+        let chunks = self.checkpoint.policy.step(&step, states).map_err(model_err)?;
+        let chunks: Vec<f32> = chunks.flatten_all().and_then(|t| t.to_vec1()).map_err(model_err)?;
+        let (k, a) = (self.spec.chunk, self.spec.action_dim);
+        let dst = out.chunks.get_mut(..b * k * a).ok_or_else(|| EngineError::Input("batch too large".into()))?;
+        if chunks.len() != dst.len() {
+            return Err(EngineError::Model(format!("policy returned {} values, expected {}", chunks.len(), dst.len())));
+        }
+        dst.copy_from_slice(&chunks);
+        for row in dst.chunks_exact_mut(a) {
+            cfg.normalization.actions.denormalize(row);
+        }
+        if !tracks_per_view.is_empty() {
+            let per = v * p * t_len * 2;
+            for (vi, tracks) in tracks_per_view.iter().enumerate() {
+                // (B, T, N, 2) -> per session, view vi: points x T x 2
+                let t = tracks.permute((0, 2, 1, 3)).and_then(|t| t.contiguous()).and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?;
+                for bi in 0..b {
+                    let src = &t[bi * p * t_len * 2..(bi + 1) * p * t_len * 2];
+                    let at = bi * per + vi * p * t_len * 2;
+                    if let Some(d) = out.tracks.get_mut(at..at + src.len()) {
+                        d.copy_from_slice(src);
+                    }
+                }
+            }
+        }
+        let _ = plane;
+        let t3 = Instant::now();
+        let us = |d: std::time::Duration| d.as_micros().min(u32::MAX as u128) as u32;
+        Ok(EngineTimings { preprocess_us: us(t1 - t0), planner_us: us(t2 - t1), policy_us: us(t3 - t2) })
+    }
+}

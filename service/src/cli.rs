@@ -1,0 +1,155 @@
+//! The `samtm-service` commands: `serve`, `demo`, `layout`, `init-checkpoint`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+
+use crate::candle_engine::CandleEngine;
+use crate::config::{ServiceConfig, WaitMode};
+use crate::server::Server;
+
+/// Command line.
+#[derive(Debug, Parser)]
+#[command(name = "samtm-service", about = "Serves samtm checkpoints over iceoryx2 shared memory")]
+pub struct Cli {
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Wait mode on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum WaitArg {
+    /// Busy-poll.
+    Poll,
+    /// Sleep on events.
+    Blocking,
+}
+
+/// Arguments of `serve`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeArgs {
+    /// Checkpoint directory (config.json + planner/policy safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Instance name (overrides the config file).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// JSON service config.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// iceoryx2 domain (overrides the config file and SAMTM_DOMAIN).
+    #[arg(long)]
+    pub domain: Option<String>,
+    /// Wait mode (overrides the config file).
+    #[arg(long, value_enum)]
+    pub wait_mode: Option<WaitArg>,
+    /// Turn dynamic batching off (overrides the config file).
+    #[arg(long)]
+    pub no_batching: bool,
+    /// Idle timeout in seconds (overrides the config file).
+    #[arg(long)]
+    pub idle_timeout_s: Option<f64>,
+}
+
+/// Commands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Load a checkpoint, warm up and serve until SIGTERM/SIGINT.
+    Serve(ServeArgs),
+    /// Start the service on the default checkpoint and replay an episode through the client.
+    Demo(crate::demo::DemoArgs),
+    /// Print the wire layout as JSON (for the Python client).
+    Layout,
+    /// Write a freshly initialised (untrained) checkpoint.
+    InitCheckpoint {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// samtm | atm | bc.
+        #[arg(long, default_value = "samtm")]
+        variant: String,
+        /// Preset (samtm-small | atm).
+        #[arg(long, default_value = "samtm-small")]
+        preset: String,
+        /// Weight seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+/// Builds the service config from a file and command-line overrides.
+pub fn service_config(args: &ServeArgs) -> anyhow::Result<ServiceConfig> {
+    let mut config = match &args.config {
+        Some(path) => ServiceConfig::read(path)?,
+        None => ServiceConfig::default(),
+    };
+    if let Some(name) = &args.name {
+        config.name = name.clone();
+    }
+    if let Some(domain) = &args.domain {
+        config.domain = Some(domain.clone());
+    }
+    if let Some(mode) = args.wait_mode {
+        config.wait_mode = match mode {
+            WaitArg::Poll => WaitMode::Poll,
+            WaitArg::Blocking => WaitMode::Blocking,
+        };
+    }
+    if args.no_batching {
+        config.batching.enabled = false;
+    }
+    if let Some(t) = args.idle_timeout_s {
+        config.idle_timeout_s = t;
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+/// `serve`.
+pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
+    let config = service_config(args)?;
+    let mut engine = CandleEngine::load(&args.checkpoint)
+        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
+    {
+        let _span = tracing::info_span!("warmup", runs = config.warmup_runs).entered();
+        crate::warmup::warm_up(&mut engine, config.warmup_runs).context("warm-up")?;
+    }
+    let mut server = Server::new(config, engine)?;
+    server.serve()?;
+    Ok(())
+}
+
+/// `init-checkpoint`.
+pub fn init_checkpoint(out: &Path, preset: &str, variant: &str, seed: u64) -> anyhow::Result<()> {
+    let preset: samtm_models::Preset = serde_json::from_value(serde_json::Value::String(preset.into()))
+        .with_context(|| format!("unknown preset {preset:?}"))?;
+    let variant: samtm_models::Variant = serde_json::from_value(serde_json::Value::String(variant.into()))
+        .with_context(|| format!("unknown variant {variant:?}"))?;
+    let checkpoint = samtm_models::Checkpoint::init_random(preset, variant, seed)?;
+    checkpoint.save(out)?;
+    Ok(())
+}
+
+/// Entry point of the binary (also used by the end-to-end tests' service binary).
+pub fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .init();
+    // iceoryx2's own logger: warnings and errors only.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+    match Cli::parse().command {
+        Command::Serve(args) => serve(&args),
+        Command::Demo(args) => crate::demo::run(&args),
+        Command::Layout => {
+            println!("{}", samtm_shm_schemas::layout::layout_json());
+            Ok(())
+        }
+        Command::InitCheckpoint { out, variant, preset, seed } => init_checkpoint(&out, &preset, &variant, seed),
+    }
+}

@@ -1,0 +1,131 @@
+//! Service configuration (`--config FILE`, JSON). Every field has a default.
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+/// How the service waits for requests.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum WaitMode {
+    /// Spin on the request queue (lowest latency, one core busy). Clients need not notify.
+    Poll,
+    /// Sleep on the `request-ready` event; clients must notify (`FLAG_NOTIFY` clients do).
+    #[default]
+    Blocking,
+}
+
+/// Dynamic batching.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct BatchingConfig {
+    /// Off: every model step runs alone, at once.
+    pub enabled: bool,
+    /// Most sessions per forward pass.
+    pub max_batch: usize,
+    /// Longest wait, after the first model step arrived, for more (microseconds).
+    pub max_wait_us: u64,
+}
+
+impl Default for BatchingConfig {
+    fn default() -> Self {
+        Self { enabled: true, max_batch: 8, max_wait_us: 500 }
+    }
+}
+
+/// The whole service configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ServiceConfig {
+    /// Instance name (iceoryx2 services `samtm/<name>/...`).
+    pub name: String,
+    /// Domain (iceoryx2 prefix); `None` = `SAMTM_DOMAIN` or the default.
+    pub domain: Option<String>,
+    /// Wait mode.
+    pub wait_mode: WaitMode,
+    /// Batching.
+    pub batching: BatchingConfig,
+    /// Most open sessions; further episode starts are rejected.
+    pub max_sessions: usize,
+    /// Sessions without a request for this long are released (seconds).
+    pub idle_timeout_s: f64,
+    /// Period of dead-client checks, idle expiry and signal checks (milliseconds).
+    pub housekeeping_ms: u64,
+    /// Forward passes at start-up before serving.
+    pub warmup_runs: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self {
+            name: samtm_shm_schemas::names::DEFAULT_NAME.to_owned(),
+            domain: None,
+            wait_mode: WaitMode::default(),
+            batching: BatchingConfig::default(),
+            max_sessions: 64,
+            idle_timeout_s: 300.0,
+            housekeeping_ms: 50,
+            warmup_runs: 2,
+        }
+    }
+}
+
+/// Why a config file could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// Unreadable file.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Not valid JSON for `ServiceConfig`.
+    #[error("parsing {path}: {source}")]
+    Parse {
+        /// Path.
+        path: String,
+        /// Cause.
+        source: serde_json::Error,
+    },
+    /// A value out of range.
+    #[error("invalid config: {0}")]
+    Invalid(&'static str),
+}
+
+impl ServiceConfig {
+    /// Reads and validates a JSON config file.
+    pub fn read(path: &Path) -> Result<Self, ConfigError> {
+        let shown = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: shown.clone(), source })?;
+        let config: Self = serde_json::from_str(&text)
+            .map_err(|source| ConfigError::Parse { path: shown, source })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.batching.max_batch == 0 || self.batching.max_batch > 64 {
+            return Err(ConfigError::Invalid("batching.max_batch must be 1..=64"));
+        }
+        if self.max_sessions == 0 {
+            return Err(ConfigError::Invalid("max_sessions must be at least 1"));
+        }
+        if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
+            return Err(ConfigError::Invalid("idle_timeout_s must be positive"));
+        }
+        if self.housekeeping_ms == 0 {
+            return Err(ConfigError::Invalid("housekeeping_ms must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// Idle timeout as a duration.
+    pub fn idle_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.idle_timeout_s)
+    }
+}

@@ -1,0 +1,193 @@
+//! `samtm-service demo`: starts `samtm-service serve` as a child process on the default
+//! checkpoint, replays an episode through the real client from this process, and prints the
+//! served actions next to the recorded ones plus a latency summary.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use samtm_client::{Client, ClientConfig, ClientWait, EpisodeOptions, Observation, View};
+
+use crate::episode_file::{EpisodeData, EpisodeSource};
+
+/// Arguments of `demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Checkpoint directory [default: assets/checkpoint, else a freshly initialised samtm-small
+    /// checkpoint in ~/.cache/samtm/demo-checkpoint].
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Episode file (samtm-dataset safetensors) [default: assets/episode.safetensors, else a
+    /// synthetic episode].
+    #[arg(long)]
+    pub episode: Option<PathBuf>,
+    /// Most steps to replay.
+    #[arg(long, default_value_t = 40)]
+    pub steps: usize,
+    /// Client and service wait mode.
+    #[arg(long, value_enum, default_value = "blocking")]
+    pub wait_mode: crate::cli::WaitArg,
+}
+
+struct ServiceChild(Child);
+
+impl Drop for ServiceChild {
+    fn drop(&mut self) {
+        // Ask for a graceful stop (SIGTERM), then make sure it is gone.
+        let pid = self.0.id() as libc::pid_t;
+        // SAFETY: kill(2) on the pid of a child we spawned and have not reaped yet.
+        #[allow(unsafe_code)]
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+        for _ in 0..100 {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn cache_dir() -> PathBuf {
+    std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir)
+        .join("samtm")
+}
+
+/// The checkpoint to serve and whether it is trained.
+fn resolve_checkpoint(arg: &Option<PathBuf>) -> anyhow::Result<(PathBuf, bool)> {
+    if let Some(dir) = arg {
+        return Ok((dir.clone(), true));
+    }
+    let bundled = Path::new("assets/checkpoint");
+    if bundled.join(samtm_models::CONFIG_FILE).exists() {
+        return Ok((bundled.to_path_buf(), true));
+    }
+    let dir = cache_dir().join("demo-checkpoint-samtm-small");
+    if !dir.join(samtm_models::CONFIG_FILE).exists() {
+        crate::cli::init_checkpoint(&dir, "samtm-small", "samtm", 0)
+            .with_context(|| format!("writing a fresh checkpoint to {}", dir.display()))?;
+    }
+    Ok((dir, false))
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let idx = ((sorted.len() as f64 * q).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[idx]
+}
+
+fn fmt_vec(v: &[f32], n: usize) -> String {
+    let shown: Vec<String> = v.iter().take(n).map(|x| format!("{x:+.3}")).collect();
+    format!("[{}]", shown.join(" "))
+}
+
+/// Runs the demo.
+pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
+    let (checkpoint, trained) = resolve_checkpoint(&args.checkpoint)?;
+    let source = match &args.episode {
+        Some(p) => EpisodeSource::File(p.clone()),
+        None if Path::new("assets/episode.safetensors").exists() => {
+            EpisodeSource::File(PathBuf::from("assets/episode.safetensors"))
+        }
+        None => EpisodeSource::Synthetic,
+    };
+    let config = samtm_models::CheckpointConfig::read(&checkpoint)?;
+    let episode = EpisodeData::load(&source, &config, args.steps)?;
+
+    println!("samtm demo");
+    println!("  checkpoint: {} ({} {:?})", checkpoint.display(), config.preset, config.variant);
+    if !trained {
+        println!("  NOTE: no trained checkpoint is bundled yet (assets/checkpoint); this is a FRESHLY");
+        println!("        INITIALISED, UNTRAINED samtm-small network: its actions are not meaningful.");
+    }
+    match &source {
+        EpisodeSource::File(p) => println!("  episode:    {} ({} steps)", p.display(), episode.steps),
+        EpisodeSource::Synthetic => {
+            println!("  episode:    SYNTHETIC ({} steps of moving coloured blocks; no recorded episode is", episode.steps);
+            println!("              bundled yet, so there are no recorded actions to compare with)");
+        }
+    }
+
+    let domain = format!("demo{}", std::process::id());
+    let exe = std::env::current_exe().context("locating samtm-service")?;
+    let wait = match args.wait_mode {
+        crate::cli::WaitArg::Poll => "poll",
+        crate::cli::WaitArg::Blocking => "blocking",
+    };
+    let child = Command::new(exe)
+        .args(["serve", "--checkpoint"])
+        .arg(&checkpoint)
+        .args(["--name", "demo", "--domain", &domain, "--wait-mode", wait])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("starting samtm-service serve")?;
+    let _service = ServiceChild(child);
+    println!("  service:    samtm-service serve (pid {}), domain {domain}, {wait} mode", _service.0.id());
+
+    let mut client = Client::connect(ClientConfig {
+        name: "demo".into(),
+        domain: Some(domain.clone()),
+        connect_timeout: Duration::from_secs(120),
+        request_timeout: Duration::from_secs(10),
+        wait: if wait == "poll" { ClientWait::Poll } else { ClientWait::Blocking },
+        ..ClientConfig::default()
+    })
+    .context("connecting to the service")?;
+    client.start_episode(EpisodeOptions { episode_id: 1, seed: 7, ..EpisodeOptions::default() });
+
+    println!();
+    println!("{:>4}  {:>5}  {:<44}  {:<44}  {:>9}", "step", "model", "served action (first 6)", "recorded action (first 6)", "rtt us");
+    let mut rtts = Vec::new();
+    let mut model_rtts = Vec::new();
+    let mut stage_sum = [0u64; samtm_shm_schemas::NUM_STAGES];
+    let mut model_steps = 0u64;
+    for t in 0..episode.steps {
+        let views: Vec<View<'_>> = episode.views(t);
+        let obs = Observation { views: &views, proprio: episode.proprio(t), task: Default::default(), want_tracks: false };
+        let served = client.step(&obs).with_context(|| format!("step {t}"))?;
+        let rtt = served.round_trip.as_secs_f64() * 1e6;
+        rtts.push(rtt);
+        if served.model_ran {
+            model_rtts.push(rtt);
+            model_steps += 1;
+            for (s, v) in stage_sum.iter_mut().zip(served.timings_us) {
+                *s += v as u64;
+            }
+        }
+        let recorded = episode.action(t).map_or_else(|| "n/a".to_owned(), |a| fmt_vec(a, 6));
+        println!("{t:>4}  {:>5}  {:<44}  {:<44}  {rtt:>9.0}", if served.model_ran { "ran" } else { "chunk" },
+            fmt_vec(&served.action, 6), recorded);
+    }
+    let health = client.health()?;
+    client.end_session()?;
+    rtts.sort_by(f64::total_cmp);
+    model_rtts.sort_by(f64::total_cmp);
+    let non_model: Vec<f64> = Vec::new();
+    let _ = non_model;
+    println!();
+    println!("latency (client round trip, {} steps): p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        rtts.len(), percentile(&rtts, 0.5), percentile(&rtts, 0.99), rtts.last().copied().unwrap_or(0.0));
+    if model_steps > 0 {
+        let mean = |i: samtm_shm_schemas::Stage| stage_sum[i as usize] as f64 / model_steps as f64;
+        use samtm_shm_schemas::Stage;
+        println!("  steps that ran the model ({model_steps}): p50 {:.0} us; service-side mean: preprocess {:.0} us, planner {:.0} us, policy {:.0} us, total {:.0} us",
+            percentile(&model_rtts, 0.5), mean(Stage::Preprocess), mean(Stage::Planner), mean(Stage::Policy), mean(Stage::Total));
+    }
+    println!("service metrics: {} requests, {} errors, {} model runs",
+        health.get(samtm_client::Metric::Requests), health.get(samtm_client::Metric::Errors),
+        health.get(samtm_client::Metric::ModelRuns));
+    if health.get(samtm_client::Metric::Errors) > 0 {
+        bail!("the service reported errors");
+    }
+    Ok(())
+}

@@ -1,0 +1,564 @@
+//! The serving loop: receive, validate, look up the session, answer steps between queries from
+//! the session's chunks, batch the query steps, run the engine, ensemble and answer. One thread,
+//! no allocation proportional to a request's payload: images are read where the client wrote
+//! them, in shared memory.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use samtm_sampler::{Sampler, Scratch};
+use samtm_shm_schemas::client_to_service::{FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS};
+use samtm_shm_schemas::payload::{write_f32s, ResponseLayout};
+use samtm_shm_schemas::service_to_client::{RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN};
+use samtm_shm_schemas::validate::{self, StepRef};
+use samtm_shm_schemas::{
+    domain, Metric, RequestHeader, RequestKind, ResponseHeader, Stage, Status, MAX_RESPONSE_BYTES,
+    NUM_STAGES,
+};
+use tracing::{debug, info, info_span, trace_span, warn};
+
+use crate::config::{ServiceConfig, WaitMode};
+use crate::engine::{BatchOutput, Engine, EngineInput};
+use crate::ensembler::EnsembleParams;
+use crate::metrics::Metrics;
+use crate::query_points::{self, QueryPointError};
+use crate::session::{SessionError, SessionTable};
+use crate::transport::{Request, Signal, Transport, TransportError};
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// iceoryx2 failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The config is invalid.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The checkpoint's sampling config is invalid.
+    #[error("sampling config: {0}")]
+    Sampling(#[from] samtm_sampler::ConfigError),
+}
+
+struct Pending {
+    request: Request,
+    received: Instant,
+    queued: Instant,
+    timings: [u32; NUM_STAGES],
+}
+
+fn us(d: Duration) -> u32 {
+    d.as_micros().min(u32::MAX as u128) as u32
+}
+
+/// A running service around an engine.
+pub struct Server<E: Engine> {
+    config: ServiceConfig,
+    engine: E,
+    transport: Transport,
+    sessions: SessionTable<E::State>,
+    metrics: Metrics,
+    sampler: Option<Sampler>,
+    scratch: Scratch,
+    pending: Vec<Pending>,
+    batch_started: Option<Instant>,
+    out: BatchOutput,
+    query_points: Vec<f32>,
+    query_labels: Vec<u8>,
+    states: Vec<E::State>,
+    staging: Vec<u8>,
+    action: Vec<f32>,
+    alive: Vec<u128>,
+    last_housekeeping: Instant,
+    stop: Arc<AtomicBool>,
+}
+
+impl<E: Engine> std::fmt::Debug for Server<E> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Server")
+            .field("name", &self.config.name)
+            .field("sessions", &self.sessions.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl<E: Engine> Server<E> {
+    /// Opens the ports and pre-allocates every buffer of the serving path.
+    pub fn new(config: ServiceConfig, engine: E) -> Result<Self, ServerError> {
+        config.validate()?;
+        let domain_name = domain::resolve(config.domain.as_deref());
+        let transport = Transport::open(&domain_name, &config.name)?;
+        let spec = engine.spec();
+        let sampler = match &spec.sampling {
+            Some(s) if spec.points_per_view > 0 => Some(Sampler::new(s.clone())?),
+            _ => None,
+        };
+        let max_batch = config.batching.max_batch;
+        let per_view_points = spec.views.len() * spec.points_per_view;
+        let out = BatchOutput::with_capacity(spec, max_batch);
+        let action = vec![0.0; spec.action_dim];
+        info!(name = %config.name, domain = %domain_name, engine = %spec.description,
+              wait_mode = ?config.wait_mode, batching = ?config.batching, "service ports open");
+        Ok(Self {
+            sessions: SessionTable::new(config.max_sessions),
+            metrics: Metrics::new(),
+            sampler,
+            scratch: Scratch::new(),
+            pending: Vec::with_capacity(max_batch),
+            batch_started: None,
+            out,
+            query_points: vec![0.0; max_batch * per_view_points * 2],
+            query_labels: vec![0; max_batch * per_view_points],
+            states: Vec::with_capacity(max_batch),
+            staging: vec![0; MAX_RESPONSE_BYTES],
+            action,
+            alive: Vec::with_capacity(64),
+            last_housekeeping: Instant::now(),
+            stop: Arc::new(AtomicBool::new(false)),
+            transport,
+            engine,
+            config,
+        })
+    }
+
+    /// A flag that stops `serve` when set (for in-process use; signals also stop it).
+    pub fn stop_flag(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
+    }
+
+    /// The engine.
+    pub fn engine_mut(&mut self) -> &mut E {
+        &mut self.engine
+    }
+
+    /// Serves until SIGTERM/SIGINT or the stop flag.
+    pub fn serve(&mut self) -> Result<(), ServerError> {
+        info!(name = %self.config.name, "serving");
+        let housekeeping = Duration::from_millis(self.config.housekeeping_ms);
+        let max_wait = Duration::from_micros(self.config.batching.max_wait_us);
+        loop {
+            let now = Instant::now();
+            if now.duration_since(self.last_housekeeping) >= housekeeping {
+                self.last_housekeeping = now;
+                if self.housekeeping(now) == Signal::Stop {
+                    break;
+                }
+            }
+            let mut received = false;
+            loop {
+                let request = match self.transport.receive() {
+                    Ok(Some(request)) => request,
+                    Ok(None) => break,
+                    Err(e) => {
+                        // A client that died mid-send can break its connection; keep serving.
+                        debug!(error = %e, "receive failed");
+                        break;
+                    }
+                };
+                received = true;
+                self.handle(request, Instant::now());
+                if self.pending.len() >= self.config.batching.max_batch {
+                    self.run_batch();
+                }
+            }
+            if let Some(started) = self.batch_started {
+                if !self.config.batching.enabled || started.elapsed() >= max_wait || self.nobody_else_due() {
+                    self.run_batch();
+                    continue;
+                }
+            }
+            if received {
+                continue;
+            }
+            match self.config.wait_mode {
+                WaitMode::Poll => std::hint::spin_loop(),
+                WaitMode::Blocking => {
+                    let mut timeout = housekeeping.saturating_sub(self.last_housekeeping.elapsed());
+                    if let Some(started) = self.batch_started {
+                        timeout = timeout.min(max_wait.saturating_sub(started.elapsed()));
+                    }
+                    if let Err(e) = self.transport.wait_for_requests(timeout.max(Duration::from_micros(1))) {
+                        warn!(error = %e, "waiting for requests failed");
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                }
+            }
+        }
+        if !self.pending.is_empty() {
+            self.run_batch();
+        }
+        info!(name = %self.config.name, requests = self.metrics.get(Metric::Requests),
+              "service stopped");
+        Ok(())
+    }
+
+    /// True when no open session outside the batch is due for a model step, so waiting longer
+    /// cannot grow the batch.
+    fn nobody_else_due(&self) -> bool {
+        let pending = &self.pending;
+        self.sessions
+            .due_excluding(|id| pending.iter().any(|p| p.request.user_header().session_id == id))
+            == 0
+    }
+
+    fn housekeeping(&mut self, now: Instant) -> Signal {
+        let _span = trace_span!("housekeeping").entered();
+        if self.stop.load(Ordering::Relaxed) || self.transport.check_signals() == Signal::Stop {
+            info!("termination requested");
+            return Signal::Stop;
+        }
+        if self.config.wait_mode == WaitMode::Poll {
+            self.transport.drain_notifications();
+        }
+        if !self.sessions.is_empty() {
+            let mut alive = std::mem::take(&mut self.alive);
+            let transport = &self.transport;
+            let dead = self.sessions.release_dead(|out| {
+                alive.clear();
+                transport.alive_clients(&mut alive);
+                out.extend_from_slice(&alive);
+            });
+            self.alive = alive;
+            let idle = self.sessions.expire_idle(now, self.config.idle_timeout());
+            if dead + idle > 0 {
+                info!(dead, idle, open = self.sessions.len(), "sessions released");
+            }
+            self.metrics.add(Metric::SessionsReleasedDead, dead as u64);
+            self.metrics.add(Metric::SessionsReleasedIdle, idle as u64);
+        }
+        Signal::None
+    }
+
+    fn handle(&mut self, request: Request, received: Instant) {
+        self.metrics.add(Metric::Requests, 1);
+        let header = *request.user_header();
+        let kind = {
+            let _span = trace_span!("validate").entered();
+            validate::kind(&header)
+        };
+        match kind {
+            Err(e) => self.reply_error(request, &header, e.status(), &e.to_string()),
+            Ok(RequestKind::Health) => {
+                let values = self.metrics.snapshot(self.sessions.len());
+                for (chunk, v) in self.staging.chunks_exact_mut(8).zip(values) {
+                    chunk.copy_from_slice(&v.to_le_bytes());
+                }
+                let mut resp = response_for(&header, Status::Ok);
+                let len = values.len() * 8;
+                self.send(request, &mut resp, len, received);
+            }
+            Ok(RequestKind::EndSession) => {
+                self.sessions.remove(header.session_id);
+                let mut resp = response_for(&header, Status::Ok);
+                self.send(request, &mut resp, 0, received);
+            }
+            Ok(RequestKind::Step) => self.handle_step(request, header, received),
+        }
+    }
+
+    fn handle_step(&mut self, request: Request, header: RequestHeader, received: Instant) {
+        let mut timings = [0u32; NUM_STAGES];
+        // Validate against the slice and the model; keep only facts, so `request` can move.
+        let checked = {
+            let _span = trace_span!("validate").entered();
+            match validate::step(request.user_header(), request.payload()) {
+                Err(e) => Err((e.status(), e.to_string())),
+                Ok(step) => self.check_fits_model(&step),
+            }
+        };
+        if let Err((status, message)) = checked {
+            return self.reply_error(request, &header, status, &message);
+        }
+        let after_validate = Instant::now();
+        timings[Stage::Validate as usize] = us(after_validate - received);
+
+        let span = trace_span!("session", session = header.session_id, step = header.step_index);
+        let guard = span.enter();
+        if header.flags & samtm_shm_schemas::client_to_service::FLAG_EPISODE_START != 0 {
+            if let Err((status, message)) = self.start_session(&request, &header, after_validate) {
+                drop(guard);
+                return self.reply_error(request, &header, status, &message);
+            }
+        }
+        let session = match self.sessions.get_for_step(header.session_id, header.step_index, after_validate) {
+            Ok(s) => s,
+            Err(e) => {
+                let status = match e {
+                    SessionError::Unknown(_) => Status::UnknownSession,
+                    SessionError::Full(_) => Status::Rejected,
+                    _ => Status::InvalidInput,
+                };
+                drop(guard);
+                return self.reply_error(request, &header, status, &e.to_string());
+            }
+        };
+        let query = session.is_query_step(header.step_index) || session.ensembler.latest().is_none();
+        session.last_step = Some(header.step_index);
+        drop(guard);
+        let now = Instant::now();
+        timings[Stage::Session as usize] = us(now - after_validate);
+
+        if query {
+            if self.pending.is_empty() {
+                self.batch_started = Some(now);
+            }
+            self.pending.push(Pending { request, received, queued: now, timings });
+        } else {
+            self.reply_from_chunks(request, &header, received, timings);
+        }
+    }
+
+    fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), (Status, String)> {
+        let spec = self.engine.spec();
+        if step.num_views != spec.views.len() {
+            return Err((Status::InvalidInput,
+                format!("{} views sent, the model takes {}", step.num_views, spec.views.len())));
+        }
+        for (i, (view, role)) in step.views().zip(&spec.views).enumerate() {
+            if view.role != *role {
+                return Err((Status::InvalidInput, format!("view {i} is {:?}, the model expects {role:?}", view.role)));
+            }
+        }
+        if step.proprio_len() != spec.proprio_dim {
+            return Err((Status::InvalidInput,
+                format!("{} proprio values sent, the model takes {}", step.proprio_len(), spec.proprio_dim)));
+        }
+        if let Some(sampler) = &self.sampler {
+            query_points::check_masks(sampler, step).map_err(|e| (Status::MasksRequired, e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    fn start_session(&mut self, request: &Request, header: &RequestHeader, now: Instant) -> Result<(), (Status, String)> {
+        let spec = self.engine.spec();
+        let chunk = if header.override_chunk == 0 { spec.chunk } else { header.override_chunk as usize };
+        if chunk > spec.chunk {
+            return Err((Status::InvalidInput, format!("chunk override {chunk} exceeds the model's k = {}", spec.chunk)));
+        }
+        let period = if header.override_period == 0 { spec.period.min(chunk) } else { header.override_period as usize };
+        let decay = if header.flags & FLAG_OVERRIDE_DECAY != 0 { header.override_decay } else { spec.decay };
+        let params = EnsembleParams { chunk, period, action_dim: spec.action_dim, decay };
+        let origin = request.origin().value();
+        match self.sessions.start(header.session_id, header.episode_id, origin, header.step_index, header.seed, params, now) {
+            Ok(_) => {
+                debug!(session = header.session_id, chunk, period, decay, "session started");
+                Ok(())
+            }
+            Err(e @ SessionError::Full(_)) => Err((Status::Rejected, e.to_string())),
+            Err(e) => Err((Status::InvalidInput, e.to_string())),
+        }
+    }
+
+    fn reply_from_chunks(&mut self, request: Request, header: &RequestHeader, received: Instant, mut timings: [u32; NUM_STAGES]) {
+        let start = Instant::now();
+        let _span = trace_span!("ensemble", session = header.session_id).entered();
+        let Some(session) = self.sessions.get_mut(header.session_id) else {
+            return self.reply_error(request, header, Status::UnknownSession, "session released");
+        };
+        let params = *session.ensembler.params();
+        let layout = match ResponseLayout::plan(params.action_dim, params.chunk, 0, 0, 0) {
+            Ok(l) => l,
+            Err(e) => return self.reply_error(request, header, Status::Internal, &e.to_string()),
+        };
+        if let Err(e) = session.ensembler.action(header.step_index, &mut self.action) {
+            return self.reply_error(request, header, Status::Internal, &e.to_string());
+        }
+        let Some((chunk_start, chunk)) = session.ensembler.latest() else {
+            return self.reply_error(request, header, Status::Internal, "no chunk stored");
+        };
+        write_f32s(&mut self.staging, layout.action_offset, &self.action);
+        write_f32s(&mut self.staging, layout.chunk_offset, chunk);
+        let mut resp = response_for(header, Status::Ok);
+        layout.fill_header(&mut resp);
+        resp.chunk_row = (header.step_index - chunk_start) as u32;
+        resp.period = params.period as u32;
+        timings[Stage::Ensemble as usize] = us(start.elapsed());
+        resp.timings_us = timings;
+        self.send(request, &mut resp, layout.total_len, received);
+    }
+
+    fn run_batch(&mut self) {
+        self.batch_started = None;
+        let mut pending = std::mem::take(&mut self.pending);
+        let n = pending.len();
+        let span = info_span!("batch", size = n);
+        let _guard = span.enter();
+        let batch_start = Instant::now();
+        let spec = self.engine.spec();
+        let (k_model, a) = (spec.chunk, spec.action_dim);
+        let (views, points, track_len) = (spec.views.len(), spec.points_per_view, spec.track_len);
+        let qp_len = views * points * 2;
+        let tracks_len = views * points * track_len * 2;
+
+        // Sample query points; a request that no longer validates (its memory was changed
+        // after sending) or cannot be sampled is answered with an error and leaves the batch.
+        let mut i = 0;
+        while i < pending.len() {
+            let p = &pending[i];
+            let header = *p.request.user_header();
+            let seed = self.sessions.get_mut(header.session_id).map_or(0, |s| s.seed);
+            let result = match validate::step(p.request.user_header(), p.request.payload()) {
+                Err(e) => Err((e.status(), e.to_string())),
+                Ok(step) => match &self.sampler {
+                    None => Ok(()),
+                    Some(sampler) => {
+                        let _s = trace_span!("query_points").entered();
+                        let b = i;
+                        query_points::sample(
+                            sampler,
+                            &mut self.scratch,
+                            &step,
+                            seed,
+                            &mut self.query_points[b * qp_len..(b + 1) * qp_len],
+                            &mut self.query_labels[b * views * points..(b + 1) * views * points],
+                        )
+                        .map_err(|e| match e {
+                            QueryPointError::MasksRequired(_) => (Status::MasksRequired, e.to_string()),
+                            QueryPointError::Sample(..) => (Status::InvalidInput, e.to_string()),
+                        })
+                    }
+                },
+            };
+            match result {
+                Ok(()) => i += 1,
+                Err((status, message)) => {
+                    let p = pending.remove(i);
+                    self.reply_error(p.request, &header, status, &message);
+                }
+            }
+        }
+        let sampled = Instant::now();
+
+        let mut states = std::mem::take(&mut self.states);
+        states.clear();
+        for p in &pending {
+            let id = p.request.user_header().session_id;
+            states.push(self.sessions.get_mut(id).map(|s| std::mem::take(&mut s.state)).unwrap_or_default());
+        }
+        let inputs: Vec<EngineInput<'_>> = pending
+            .iter()
+            .enumerate()
+            .filter_map(|(b, p)| {
+                validate::step(p.request.user_header(), p.request.payload()).ok().map(|step| EngineInput {
+                    step,
+                    query_points: &self.query_points[b * qp_len..(b + 1) * qp_len],
+                })
+            })
+            .collect();
+        let result = if inputs.len() == pending.len() && !inputs.is_empty() {
+            self.engine.run(&inputs, &mut states, &mut self.out)
+        } else {
+            Err(crate::engine::EngineError::Input("request changed while queued".into()))
+        };
+        drop(inputs);
+        let ran = Instant::now();
+        self.metrics.add(Metric::ModelRuns, 1);
+        self.metrics.add(Metric::ModelSteps, pending.len() as u64);
+
+        for (b, (p, state)) in pending.drain(..).zip(states.drain(..)).enumerate() {
+            let header = *p.request.user_header();
+            let timings = match &result {
+                Ok(t) => {
+                    let mut timings = p.timings;
+                    timings[Stage::BatchWait as usize] = us(batch_start - p.queued);
+                    timings[Stage::Preprocess as usize] = us(sampled - batch_start) + t.preprocess_us;
+                    timings[Stage::Planner as usize] = t.planner_us;
+                    timings[Stage::Policy as usize] = t.policy_us;
+                    timings
+                }
+                Err(e) => {
+                    warn!(error = %e, "batch failed");
+                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    continue;
+                }
+            };
+            let Some(session) = self.sessions.get_mut(header.session_id) else {
+                self.reply_error(p.request, &header, Status::UnknownSession, "session released while queued");
+                continue;
+            };
+            session.state = state;
+            let ens_start = Instant::now();
+            let params = *session.ensembler.params();
+            let chunk = &self.out.chunks[b * k_model * a..b * k_model * a + params.chunk * a];
+            let want_tracks = header.flags & FLAG_WANT_TRACKS != 0 && points > 0;
+            let tv = if want_tracks { views } else { 0 };
+            let pushed = session
+                .ensembler
+                .push(header.step_index, chunk)
+                .and_then(|()| session.ensembler.action(header.step_index, &mut self.action));
+            let layout = ResponseLayout::plan(a, params.chunk, tv, points, track_len);
+            let (layout, ()) = match (layout, pushed) {
+                (Ok(l), Ok(())) => (l, ()),
+                (Err(e), _) => {
+                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    continue;
+                }
+                (_, Err(e)) => {
+                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    continue;
+                }
+            };
+            write_f32s(&mut self.staging, layout.action_offset, &self.action);
+            write_f32s(&mut self.staging, layout.chunk_offset, chunk);
+            let mut resp = response_for(&header, Status::Ok);
+            resp.flags = RESP_FLAG_MODEL_RAN;
+            if want_tracks {
+                write_f32s(&mut self.staging, layout.tracks_offset, &self.out.tracks[b * tracks_len..(b + 1) * tracks_len]);
+                write_f32s(&mut self.staging, layout.query_points_offset, &self.query_points[b * qp_len..(b + 1) * qp_len]);
+                resp.flags |= RESP_FLAG_HAS_TRACKS;
+            }
+            layout.fill_header(&mut resp);
+            resp.period = params.period as u32;
+            let mut timings = timings;
+            timings[Stage::Ensemble as usize] = us(ens_start.elapsed());
+            resp.timings_us = timings;
+            self.send(p.request, &mut resp, layout.total_len, p.received);
+        }
+        debug!(size = n, us = us(ran - batch_start), "batch done");
+        self.pending = pending;
+        self.states = states;
+    }
+
+    fn reply_error(&mut self, request: Request, header: &RequestHeader, status: Status, message: &str) {
+        debug!(?status, message, session = header.session_id, "request refused");
+        self.metrics.add(Metric::Errors, 1);
+        let mut resp = response_for(header, status);
+        resp.set_message(message);
+        self.send(request, &mut resp, 0, Instant::now());
+    }
+
+    fn send(&mut self, request: Request, resp: &mut ResponseHeader, len: usize, received: Instant) {
+        let _span = trace_span!("send").entered();
+        let body = &self.staging[..len.min(self.staging.len())];
+        let flags = request.user_header().flags;
+        let listener = request.user_header().listener_id_u128();
+        resp.timings_us[Stage::Total as usize] = us(received.elapsed());
+        match request.loan_slice_uninit(body.len()) {
+            Ok(mut loan) => {
+                *loan.user_header_mut() = *resp;
+                if let Err(e) = loan.write_from_slice(body).send() {
+                    debug!(?e, "sending a response failed (client gone?)");
+                }
+            }
+            Err(e) => warn!(?e, "loaning a response failed"),
+        }
+        if resp.kind == RequestKind::Step as u32 && resp.status == Status::Ok as u32 {
+            self.metrics.record_latency(received.elapsed().as_nanos() as u64);
+        }
+        drop(request);
+        if flags & FLAG_NOTIFY != 0 {
+            self.transport.notify(listener);
+        }
+    }
+}
+
+fn response_for(header: &RequestHeader, status: Status) -> ResponseHeader {
+    ResponseHeader {
+        status: status as u32,
+        kind: header.kind,
+        session_id: header.session_id,
+        episode_id: header.episode_id,
+        step_index: header.step_index,
+        ..ResponseHeader::default()
+    }
+}

@@ -1,0 +1,197 @@
+//! Sessions: one per client episode stream, holding the step counter, the ensembler and the
+//! model's per-session state. Created at episode start, released on episode end, on client
+//! death or after the idle timeout.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use crate::ensembler::{EnsembleError, EnsembleParams, Ensembler};
+
+/// One session.
+#[derive(Debug)]
+pub struct Session<S> {
+    /// Client-chosen id.
+    pub id: u64,
+    /// Episode id of the current episode.
+    pub episode_id: u64,
+    /// `UniqueClientId` value of the client port that opened it.
+    pub origin: u128,
+    /// Step index of the episode's first step.
+    pub first_step: u64,
+    /// Step index of the last step served (None before the first).
+    pub last_step: Option<u64>,
+    /// Sampling seed for this episode.
+    pub seed: u64,
+    /// Chunks and their ensemble.
+    pub ensembler: Ensembler,
+    /// Model state (history).
+    pub state: S,
+    /// Last request time.
+    pub last_active: Instant,
+}
+
+impl<S> Session<S> {
+    /// Whether the model must run for `step` (every s steps from the episode's first step).
+    pub fn is_query_step(&self, step: u64) -> bool {
+        (step - self.first_step) % self.ensembler.params().period as u64 == 0
+    }
+}
+
+/// Why a session operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    /// No such session.
+    #[error("no session {0}; start an episode first")]
+    Unknown(u64),
+    /// The table is full.
+    #[error("{0} sessions are open, the most this service allows")]
+    Full(usize),
+    /// Bad overrides.
+    #[error(transparent)]
+    Params(#[from] EnsembleError),
+    /// The step is not the one after the last.
+    #[error("step {got} out of order; expected {expected}")]
+    OutOfOrder {
+        /// Got.
+        got: u64,
+        /// Expected.
+        expected: u64,
+    },
+}
+
+/// All sessions.
+#[derive(Debug)]
+pub struct SessionTable<S> {
+    sessions: HashMap<u64, Session<S>>,
+    max: usize,
+    alive_scratch: Vec<u128>,
+}
+
+impl<S: Default> SessionTable<S> {
+    /// An empty table for at most `max` sessions.
+    pub fn new(max: usize) -> Self {
+        Self { sessions: HashMap::with_capacity(max), max, alive_scratch: Vec::with_capacity(64) }
+    }
+
+    /// Open sessions.
+    pub fn len(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// True when no session is open.
+    pub fn is_empty(&self) -> bool {
+        self.sessions.is_empty()
+    }
+
+    /// (Re)starts session `id` at `step` with these parameters.
+    pub fn start(
+        &mut self,
+        id: u64,
+        episode_id: u64,
+        origin: u128,
+        step: u64,
+        seed: u64,
+        params: EnsembleParams,
+        now: Instant,
+    ) -> Result<&mut Session<S>, SessionError> {
+        if !self.sessions.contains_key(&id) && self.sessions.len() >= self.max {
+            return Err(SessionError::Full(self.max));
+        }
+        let ensembler = Ensembler::new(params)?;
+        let session = Session {
+            id,
+            episode_id,
+            origin,
+            first_step: step,
+            last_step: None,
+            seed,
+            ensembler,
+            state: S::default(),
+            last_active: now,
+        };
+        self.sessions.insert(id, session);
+        self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))
+    }
+
+    /// Looks up session `id` for `step`, checking the step order.
+    pub fn get_for_step(&mut self, id: u64, step: u64, now: Instant) -> Result<&mut Session<S>, SessionError> {
+        let session = self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))?;
+        let expected = session.last_step.map_or(session.first_step, |s| s + 1);
+        if step != expected {
+            return Err(SessionError::OutOfOrder { got: step, expected });
+        }
+        session.last_active = now;
+        Ok(session)
+    }
+
+    /// Sessions not in `queued` whose next step runs the model: the ones a batch may still
+    /// wait for.
+    pub fn due_excluding(&self, queued: impl Fn(u64) -> bool) -> usize {
+        self.sessions
+            .values()
+            .filter(|s| !queued(s.id))
+            .filter(|s| s.is_query_step(s.last_step.map_or(s.first_step, |t| t + 1)))
+            .count()
+    }
+
+    /// Mutable access by id.
+    pub fn get_mut(&mut self, id: u64) -> Option<&mut Session<S>> {
+        self.sessions.get_mut(&id)
+    }
+
+    /// Ends session `id`; true if it existed.
+    pub fn remove(&mut self, id: u64) -> bool {
+        self.sessions.remove(&id).is_some()
+    }
+
+    /// Releases sessions idle for longer than `timeout`; returns how many.
+    pub fn expire_idle(&mut self, now: Instant, timeout: Duration) -> usize {
+        let before = self.sessions.len();
+        self.sessions.retain(|_, s| now.duration_since(s.last_active) <= timeout);
+        before - self.sessions.len()
+    }
+
+    /// Releases sessions whose client is not among the ids `list_alive` reports.
+    pub fn release_dead(&mut self, list_alive: impl FnOnce(&mut Vec<u128>)) -> usize {
+        self.alive_scratch.clear();
+        list_alive(&mut self.alive_scratch);
+        let alive = &self.alive_scratch;
+        let before = self.sessions.len();
+        self.sessions.retain(|_, s| alive.contains(&s.origin));
+        before - self.sessions.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params() -> EnsembleParams {
+        EnsembleParams { chunk: 4, period: 2, action_dim: 1, decay: 0.0 }
+    }
+
+    #[test]
+    fn steps_must_follow_each_other() {
+        let mut t = SessionTable::<()>::new(2);
+        let now = Instant::now();
+        t.start(1, 0, 7, 5, 0, params(), now).unwrap();
+        assert!(t.get_for_step(1, 5, now).unwrap().is_query_step(5));
+        t.get_mut(1).unwrap().last_step = Some(5);
+        assert!(matches!(t.get_for_step(1, 7, now), Err(SessionError::OutOfOrder { expected: 6, .. })));
+        assert!(!t.get_for_step(1, 6, now).unwrap().is_query_step(6));
+        assert!(matches!(t.get_for_step(9, 0, now), Err(SessionError::Unknown(9))));
+    }
+
+    #[test]
+    fn full_table_rejects_and_dead_clients_are_released() {
+        let mut t = SessionTable::<()>::new(2);
+        let now = Instant::now();
+        t.start(1, 0, 7, 0, 0, params(), now).unwrap();
+        t.start(2, 0, 8, 0, 0, params(), now).unwrap();
+        assert!(matches!(t.start(3, 0, 9, 0, 0, params(), now), Err(SessionError::Full(2))));
+        assert_eq!(t.release_dead(|alive| alive.push(8)), 1);
+        assert_eq!(t.len(), 1);
+        assert_eq!(t.expire_idle(now + Duration::from_secs(10), Duration::from_secs(1)), 1);
+        assert!(t.is_empty());
+    }
+}

@@ -1,0 +1,169 @@
+//! The service's iceoryx2 side: node, step server, `request-ready` listener and `response-ready`
+//! notifier, plus the listener-key cache that lets one notifier wake exactly one client.
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::node::{Node, NodeBuilder, NodeWaitFailure};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::{ListenerKey, Notifier};
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, NodeName, PortFactory};
+use samtm_shm_schemas::domain;
+use samtm_shm_schemas::ports::{self, EventService, StepService};
+use samtm_shm_schemas::{RequestHeader, ResponseHeader};
+
+/// A received request.
+pub type Request = ActiveRequest<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
+
+/// Why the transport failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TransportError {
+    /// Bad domain.
+    #[error(transparent)]
+    Domain(#[from] domain::DomainError),
+    /// The node could not be created.
+    #[error("creating the iceoryx2 node: {0:?}")]
+    Node(iceoryx2::node::NodeCreationFailure),
+    /// A service could not be opened or created.
+    #[error(transparent)]
+    Ports(#[from] ports::PortsError),
+    /// A port could not be created.
+    #[error("creating the {0} port: {1}")]
+    Port(&'static str, String),
+    /// Receiving failed.
+    #[error("receiving a request: {0:?}")]
+    Receive(iceoryx2::port::ReceiveError),
+    /// Waiting on the listener failed.
+    #[error("waiting for requests: {0:?}")]
+    Wait(iceoryx2::port::listener::ListenerWaitError),
+}
+
+/// What the signal check found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Signal {
+    /// Keep serving.
+    None,
+    /// SIGTERM or SIGINT arrived.
+    Stop,
+}
+
+/// The service's ports.
+#[derive(Debug)]
+pub struct Transport {
+    node: Node<ipc::Service>,
+    step: StepService,
+    server: Server<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>,
+    _request_ready: EventService,
+    _response_ready: EventService,
+    listener: Listener<ipc::Service>,
+    notifier: Notifier<ipc::Service>,
+    listener_keys: HashMap<u128, ListenerKey>,
+}
+
+impl Transport {
+    /// Creates the node and every port of instance `name` in `domain`.
+    pub fn open(domain_name: &str, name: &str) -> Result<Self, TransportError> {
+        let config = domain::config(domain_name)?;
+        let node_name = NodeName::new(&format!("samtm-service-{name}"))
+            .map_err(|e| TransportError::Port("node name", format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .name(&node_name)
+            .create::<ipc::Service>()
+            .map_err(TransportError::Node)?;
+        // iceoryx2 installs its SIGTERM/SIGINT handler on the first wait; do it now, so a
+        // service blocked in a listener still shuts down cleanly.
+        let _ = node.wait(Duration::ZERO);
+        // A previous service instance killed with -9 leaves stale ports: clean them first.
+        node.try_cleanup_dead_nodes();
+        let step = ports::open_step_service(&node, name)?;
+        let server = step
+            .server_builder()
+            .initial_max_slice_len(16 * 1024)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| TransportError::Port("server", format!("{e:?}")))?;
+        let request_ready = ports::open_request_ready(&node, name)?;
+        let response_ready = ports::open_response_ready(&node, name)?;
+        let listener = request_ready
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::Port("request-ready listener", format!("{e:?}")))?;
+        let notifier = response_ready
+            .notifier_builder()
+            .default_event_id(ports::response_ready_id())
+            .create()
+            .map_err(|e| TransportError::Port("response-ready notifier", format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            step,
+            server,
+            _request_ready: request_ready,
+            _response_ready: response_ready,
+            listener,
+            notifier,
+            listener_keys: HashMap::with_capacity(ports::MAX_CLIENTS),
+        })
+    }
+
+    /// The next request, if any.
+    pub fn receive(&self) -> Result<Option<Request>, TransportError> {
+        self.server.receive().map_err(TransportError::Receive)
+    }
+
+    /// Sleeps until a client notifies `request-ready` or `timeout` passes.
+    pub fn wait_for_requests(&self, timeout: Duration) -> Result<(), TransportError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(TransportError::Wait)
+    }
+
+    /// Forgets pending `request-ready` notifications (poll mode ignores them).
+    pub fn drain_notifications(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// Whether SIGTERM or SIGINT arrived.
+    pub fn check_signals(&self) -> Signal {
+        match self.node.wait(Duration::ZERO) {
+            Ok(()) => Signal::None,
+            Err(NodeWaitFailure::Interrupt | NodeWaitFailure::TerminationRequest) => Signal::Stop,
+        }
+    }
+
+    /// Removes the resources of dead processes and lists the client ports still connected.
+    pub fn alive_clients(&self, out: &mut Vec<u128>) {
+        self.node.try_cleanup_dead_nodes();
+        self.step.dynamic_config().list_clients(|details| {
+            out.push(details.client_id.value());
+            CallbackProgression::Continue
+        });
+    }
+
+    /// Wakes the client whose `response-ready` listener has id `listener_id`.
+    pub fn notify(&mut self, listener_id: u128) {
+        if let Some(key) = self.listener_keys.get(&listener_id) {
+            if self.notifier.notify_single_listener(key).is_ok() {
+                return;
+            }
+        }
+        // Unknown or stale key: refresh the cache from the connected listeners.
+        let keys = &mut self.listener_keys;
+        keys.clear();
+        self.notifier.for_each_listener(|monofier, details| {
+            keys.insert(details.listener_id.value(), monofier.listener_key());
+            CallbackProgression::Continue
+        });
+        match self.listener_keys.get(&listener_id) {
+            Some(key) => {
+                if let Err(e) = self.notifier.notify_single_listener(key) {
+                    tracing::debug!(?e, "notifying a client failed");
+                }
+            }
+            None => tracing::debug!(listener_id, "no such response-ready listener"),
+        }
+    }
+}

@@ -1,0 +1,246 @@
+//! Faults (issue 6, part 2), over real processes and real shared memory:
+//! - clients killed with SIGKILL mid-request while 4 other clients run;
+//! - the service killed with SIGKILL and restarted while clients run;
+//! - SIGTERM and SIGINT: clean exit, no stale files;
+//! - truncated or corrupted checkpoints: a clear error at start-up.
+//!
+//! Counts: `SAMTM_RELIABILITY_KILLS` (default 100), `SAMTM_RELIABILITY_RESTARTS` (default 20).
+//! Each test prints its figures on stderr (`cargo test ... -- --nocapture`).
+
+mod reliability_support;
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use reliability_support::*;
+use samtm_client::{EpisodeOptions, Metric, StepError};
+use samtm_tests::{connect, proprio_dim, unique_domain, ClientProcess, SyntheticEpisode};
+
+fn count(var: &str, default: usize) -> usize {
+    std::env::var(var).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+}
+
+#[test]
+fn killed_clients_disturb_no_other_and_leak_nothing() {
+    let kills = count("SAMTM_RELIABILITY_KILLS", 100);
+    let domain = unique_domain("kill9");
+    let name = "kill9";
+    let service = ReadyService::start(&domain, name, &[]);
+    let stop = AtomicBool::new(false);
+    let errors = Mutex::new(Vec::<String>::new());
+    let steps: Vec<AtomicU64> = (0..4).map(|_| AtomicU64::new(0)).collect();
+    std::thread::scope(|scope| {
+        for (i, counter) in steps.iter().enumerate() {
+            let (domain, stop, errors) = (&domain, &stop, &errors);
+            scope.spawn(move || {
+                let mut client = connect(domain, name).unwrap();
+                client.start_episode(EpisodeOptions { seed: 100 + i as u64, period: Some(1), ..Default::default() });
+                let mut ep = SyntheticEpisode::new(100 + i as u64, proprio_dim());
+                while !stop.load(Ordering::Relaxed) {
+                    ep.render(client.next_step());
+                    let views = ep.views();
+                    match client.step(&ep.observation(&views, false)) {
+                        Ok(_) => {
+                            counter.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Err(e) => errors.lock().unwrap().push(format!("client {i}: {e}")),
+                    }
+                }
+            });
+        }
+        let mut health = connect(&domain, name).unwrap();
+        let wait_open = |health: &mut samtm_client::Client, n: u64| {
+            let deadline = Instant::now() + Duration::from_secs(20);
+            loop {
+                let h = health.health().unwrap();
+                if h.get(Metric::OpenSessions) == n {
+                    return h;
+                }
+                assert!(Instant::now() < deadline, "open sessions stay at {}, expected {n}", h.get(Metric::OpenSessions));
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        };
+        let kill_one = |seed: u64| {
+            let mut victim = ClientProcess::spawn(CLIENT, &domain, name, seed, 0);
+            // Let it serve 1 to 3 steps; it is inside its next request when the signal lands.
+            for _ in 0..1 + seed % 3 {
+                let line = victim.next_line().expect("victim output");
+                assert!(line.starts_with("step "), "{line}");
+            }
+            victim.kill();
+        };
+        wait_open(&mut health, 4);
+        // Warm-up kills, so the figures below compare steady states.
+        for seed in 0..3 {
+            kill_one(1000 + seed);
+        }
+        let base = wait_open(&mut health, 4);
+        let files_before = settle_domain_files(&domain, None);
+        let rss_before = rss_kib(service.pid());
+        let steps_before: u64 = steps.iter().map(|s| s.load(Ordering::Relaxed)).sum();
+        let started = Instant::now();
+        for k in 0..kills as u64 {
+            kill_one(2000 + k);
+        }
+        let kill_time = started.elapsed();
+        let after = wait_open(&mut health, 4);
+        let files_after = settle_domain_files(&domain, Some(files_before.len()));
+        let rss_after = rss_kib(service.pid());
+        let served = steps.iter().map(|s| s.load(Ordering::Relaxed)).sum::<u64>() - steps_before;
+        stop.store(true, Ordering::Relaxed);
+        let released = after.get(Metric::SessionsReleasedDead) - base.get(Metric::SessionsReleasedDead);
+        eprintln!(
+            "FIGURE kill9: {kills} clients killed in {:.1} s; others served {served} steps, {} errors; \
+             sessions released {released}; shm+meta files {} -> {}; service RSS {rss_before} -> {rss_after} KiB",
+            kill_time.as_secs_f64(),
+            errors.lock().unwrap().len(),
+            files_before.len(),
+            files_after.len()
+        );
+        assert_eq!(released, kills as u64, "every killed client's session is released");
+        assert_eq!(files_after, files_before, "shared-memory or metadata files leaked");
+        // A leak of one client's data segment per kill (>= 128 KiB) would add >= 12 MiB.
+        assert!(rss_after < rss_before + 6 * 1024, "service RSS grew {rss_before} -> {rss_after} KiB");
+        assert!(steps.iter().all(|s| s.load(Ordering::Relaxed) > 0));
+        assert!(served > kills as u64, "the other clients were starved: {served} steps");
+    });
+    let errors = errors.into_inner().unwrap();
+    assert!(errors.is_empty(), "other clients saw errors: {errors:?}");
+}
+
+#[test]
+fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
+    let restarts = count("SAMTM_RELIABILITY_RESTARTS", 20);
+    let domain = unique_domain("restart9");
+    let name = "restart9";
+    let mut service = ReadyService::start(&domain, name, &[]);
+    let stop = AtomicBool::new(false);
+    // Per client: instants of served steps after each failure (first success after an error).
+    let recoveries: Vec<Mutex<Vec<Instant>>> = (0..4).map(|_| Mutex::new(Vec::new())).collect();
+    let unexpected = Mutex::new(Vec::<String>::new());
+    let served: Vec<AtomicU64> = (0..4).map(|_| AtomicU64::new(0)).collect();
+    let ready_times = Arc::new(Mutex::new(Vec::<Instant>::new()));
+    std::thread::scope(|scope| {
+        for i in 0..4usize {
+            let (domain, stop, recoveries, unexpected, served) = (&domain, &stop, &recoveries, &unexpected, &served);
+            scope.spawn(move || {
+                let mut client = connect(domain, name).unwrap();
+                let mut ep = SyntheticEpisode::new(200 + i as u64, proprio_dim());
+                let mut failed = false;
+                while !stop.load(Ordering::Relaxed) {
+                    ep.render(client.next_step());
+                    let views = ep.views();
+                    match client.step(&ep.observation(&views, false)) {
+                        Ok(_) => {
+                            if failed {
+                                recoveries[i].lock().unwrap().push(Instant::now());
+                                failed = false;
+                            }
+                            served[i].fetch_add(1, Ordering::Relaxed);
+                        }
+                        // What a client sees when the service dies: gone, or (a request lost
+                        // with the process) a timeout. Either way it reconnects by itself.
+                        Err(StepError::ServiceGone | StepError::Timeout(_) | StepError::UnknownSession(_)) => {
+                            failed = true;
+                            while !stop.load(Ordering::Relaxed) && client.reconnect(Duration::from_millis(200)).is_err() {}
+                        }
+                        Err(e) => unexpected.lock().unwrap().push(format!("client {i}: {e}")),
+                    }
+                }
+            });
+        }
+        let all_served_since = |marks: &[u64]| served.iter().zip(marks).all(|(s, m)| s.load(Ordering::Relaxed) > *m + 2);
+        for _ in 0..restarts {
+            let marks: Vec<u64> = served.iter().map(|s| s.load(Ordering::Relaxed)).collect();
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while !all_served_since(&marks) {
+                assert!(Instant::now() < deadline, "clients were not served after a restart");
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            service.kill9();
+            service = ReadyService::start(&domain, name, &[]);
+            ready_times.lock().unwrap().push(service.ready_at());
+        }
+        let marks: Vec<u64> = served.iter().map(|s| s.load(Ordering::Relaxed)).collect();
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !all_served_since(&marks) {
+            assert!(Instant::now() < deadline, "clients were not served after the last restart");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        stop.store(true, Ordering::Relaxed);
+    });
+    let ready = ready_times.lock().unwrap().clone();
+    let mut worst = Duration::ZERO;
+    for (i, r) in recoveries.iter().enumerate() {
+        let r = r.lock().unwrap();
+        assert_eq!(r.len(), restarts, "client {i} recovered {} times for {restarts} restarts", r.len());
+        for (ready_at, back) in ready.iter().zip(r.iter()) {
+            worst = worst.max(back.saturating_duration_since(*ready_at));
+        }
+    }
+    let unexpected = unexpected.into_inner().unwrap();
+    eprintln!(
+        "FIGURE restart9: {restarts} SIGKILL restarts, 4 clients; worst time from the new service serving \
+         to a client served again: {:.0} ms; service start-up (spawn to serving) mean {:.0} ms",
+        worst.as_secs_f64() * 1e3,
+        service.startup().as_secs_f64() * 1e3
+    );
+    assert!(unexpected.is_empty(), "{unexpected:?}");
+    assert!(worst < Duration::from_secs(1), "a client needed {worst:?} to be served again");
+    drop(service);
+    // Every file of the killed instances was cleaned up by the restarted ones.
+    let left = settle_domain_files(&domain, Some(0));
+    assert!(left.is_empty(), "stale files after the last instance stopped: {left:?}");
+}
+
+#[test]
+fn sigterm_and_sigint_exit_cleanly_without_stale_files() {
+    for (sig, tag) in [(libc::SIGTERM, "term"), (libc::SIGINT, "int")] {
+        let domain = unique_domain(tag);
+        let mut service = ReadyService::start(&domain, tag, &[]);
+        let mut client = connect(&domain, tag).unwrap();
+        let mut ep = SyntheticEpisode::new(7, proprio_dim());
+        ep.render(0);
+        let views = ep.views();
+        client.step(&ep.observation(&views, false)).unwrap();
+        let sent = Instant::now();
+        service.signal(sig);
+        let status = service.wait_exit(Duration::from_secs(10)).expect("no exit within 10 s");
+        let took = sent.elapsed();
+        assert!(status.success(), "{tag}: {status:?}");
+        assert!(matches!(client.health(), Err(StepError::ServiceGone)));
+        drop(client);
+        let left = settle_domain_files(&domain, Some(0));
+        eprintln!("FIGURE {tag}: exit {status:?} after {:.0} ms, {} files left", took.as_secs_f64() * 1e3, left.len());
+        assert!(left.is_empty(), "{tag}: stale files {left:?}");
+    }
+}
+
+#[test]
+fn corrupted_checkpoints_are_refused_at_start_up_with_a_clear_error() {
+    let cases: [(&str, &str, fn(&std::path::Path)); 6] = [
+        ("truncated policy weights", "policy.safetensors", |d| truncate(&d.join("policy.safetensors"), 0.5)),
+        ("truncated planner weights", "planner.safetensors", |d| truncate(&d.join("planner.safetensors"), 0.9)),
+        ("corrupted weights header", "policy.safetensors", |d| overwrite(&d.join("policy.safetensors"), 8, b"{\"garbage\":")),
+        ("truncated config", "config.json", |d| truncate(&d.join("config.json"), 0.5)),
+        ("missing planner", "planner.safetensors", |d| std::fs::remove_file(d.join("planner.safetensors")).unwrap()),
+        ("empty weights", "policy.safetensors", |d| truncate(&d.join("policy.safetensors"), 0.0)),
+    ];
+    for (what, file, corrupt) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        copy_dir(samtm_tests::checkpoint(), dir.path());
+        corrupt(dir.path());
+        let domain = unique_domain("ckpt");
+        let started = Instant::now();
+        let out = run_service_to_exit(dir.path(), &domain, "ckpt", Duration::from_secs(60));
+        let took = started.elapsed();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        eprintln!("FIGURE ckpt {what}: exit {:?} after {:.0} ms: {}", out.status.code(), took.as_secs_f64() * 1e3,
+                  stderr.lines().last().unwrap_or(""));
+        assert!(!out.status.success(), "{what}: the service started");
+        assert!(!stderr.contains("panicked"), "{what}: panic instead of an error: {stderr}");
+        assert!(stderr.contains("checkpoint") && stderr.contains(file), "{what}: the error names neither the checkpoint nor {file}: {stderr}");
+        assert!(domain_files(&domain).is_empty(), "{what}: files left behind");
+    }
+}
