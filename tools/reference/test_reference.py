@@ -23,7 +23,7 @@ from samtm_ref.config import planner_from_dict, policy_from_dict  # noqa: E402
 from samtm_ref.export import load_exported  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[2] / "models" / "tests" / "fixtures"
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # tiny models: threads only add contention
 
 
 def n_params(params):
@@ -31,19 +31,22 @@ def n_params(params):
 
 
 def test_planner_parameter_counts_match_atm():
-    m = TrackPlanner(ATM_PLANNER)
+    with torch.device("meta"):  # shapes only
+        m = TrackPlanner(ATM_PLANNER)
     assert n_params(m.parameters()) == 13_032_200
     assert n_params(p for p in m.parameters() if p.requires_grad) == 13_007_624
 
 
 @pytest.mark.parametrize("dims", [ATM_POLICY, ATM_BC_POLICY])
 def test_policy_trainable_parameters_match_atm(dims):
-    m = TrackPolicy(dims, ATM_PLANNER)
+    with torch.device("meta"):
+        m = TrackPolicy(dims, ATM_PLANNER)
+        planner_keys = len(TrackPlanner(ATM_PLANNER).state_dict())
     assert n_params(p for p in m.parameters() if p.requires_grad) == 8_904_679
     keys = m.state_dict().keys()
     assert "track_patch_pos_embed" in keys and m.track_patch_pos_embed.shape == (1, 2, 112)
     assert "temporal_position_encoding_fn.inv_freq" in keys
-    assert sum(1 for k in keys if k.startswith("track.")) == len(TrackPlanner(ATM_PLANNER).state_dict())
+    assert sum(1 for k in keys if k.startswith("track.")) == planner_keys
 
 
 def test_img_embed_is_column_then_row_sincos():
@@ -148,8 +151,10 @@ def test_planner_fixture_detects_kv_from_normalised_input():
     assert (tracks - io["tracks"]).abs().max() > 1e-2
 
 
-def policy_diff(name, patch):
-    model, io = load_case(name)
+def policy_diff(name, patch, _cache={}):
+    if name not in _cache:
+        _cache[name] = load_case(name)
+    model, io = _cache[name]  # every patch restores what it changed
     with patch(model):
         acts = run_policy(model, io)
     return (acts - io["actions"]).abs().max().item()
