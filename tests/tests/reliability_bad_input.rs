@@ -169,8 +169,8 @@ fn wrong_dimensions_are_refused() {
                     let out = d.borrow_mut().decode(&r.header, &r.slice);
                     match n {
                         0 | 5.. => prop_assert_eq!(&out, &Err(Refusal::Validation(ValidationError::ViewCount(n)))),
-                        2 => prop_assert!(out.is_ok()),
-                        _ => prop_assert!(matches!(out, Err(Refusal::ViewCount { want: 2, .. }) | Err(Refusal::Validation(_)))),
+                        2 => prop_assert!(out.is_ok(), "{:?}", out),
+                        _ => prop_assert!(matches!(out, Err(Refusal::ViewCount { want: 2, .. }) | Err(Refusal::Validation(_))), "{:?}", out),
                     }
                     out
                 }
@@ -180,7 +180,7 @@ fn wrong_dimensions_are_refused() {
                     let out = d.borrow_mut().decode(&r.header, &r.slice);
                     match role {
                         0 => prop_assert_eq!(&out, &Err(Refusal::Role(1))),
-                        1 => prop_assert!(out.is_ok()),
+                        1 => prop_assert!(out.is_ok(), "{:?}", out),
                         _ => prop_assert_eq!(&out, &Err(Refusal::Validation(ValidationError::Role(1, role)))),
                     }
                     out
@@ -408,6 +408,10 @@ fn service_request() -> impl Strategy<Value = Request> {
             set_proprio(&mut r, i, v);
             r
         }),
+        valid_request(3).prop_map(|mut r| {
+            r.header.views[0].seg_offset = NO_SEGMENTATION;
+            r
+        }),
         wire_bytes().prop_map(|b| {
             let (header, slice) = header_from_bytes(&b);
             Request { header, slice: slice.to_vec() }
@@ -472,7 +476,7 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
         }
     };
     let started = Instant::now();
-    runner(12_000)
+    runner(20_000)
         .run(&service_request(), |mut r| {
             // Fresh session per case; the protocol fields under test stay as generated.
             r.header.session_id = next_session.get();

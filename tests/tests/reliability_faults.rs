@@ -237,7 +237,7 @@ fn corrupted_checkpoints_are_refused_at_start_up_with_a_clear_error() {
         let took = started.elapsed();
         let stderr = String::from_utf8_lossy(&out.stderr);
         eprintln!("FIGURE ckpt {what}: exit {:?} after {:.0} ms: {}", out.status.code(), took.as_secs_f64() * 1e3,
-                  stderr.lines().last().unwrap_or(""));
+                  stderr.lines().rev().find(|l| l.contains("Error")).unwrap_or(""));
         assert!(!out.status.success(), "{what}: the service started");
         assert!(!stderr.contains("panicked"), "{what}: panic instead of an error: {stderr}");
         assert!(stderr.contains("checkpoint") && stderr.contains(file), "{what}: the error names neither the checkpoint nor {file}: {stderr}");

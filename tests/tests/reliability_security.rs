@@ -28,6 +28,12 @@ fn shared_memory_and_metadata_files_are_owner_only() {
     // SAFETY: geteuid(2) has no preconditions.
     #[allow(unsafe_code)]
     let me = unsafe { libc::geteuid() };
+    // The one exception, iceoryx2's own: its node-id counter is world-writable by design.
+    let counter = node_id_counter(&domain).expect("iceoryx2 node-id counter");
+    let meta = std::fs::metadata(&counter).unwrap();
+    assert_eq!(meta.len(), 16, "{} is no longer the 16-byte id counter", counter.display());
+    eprintln!("FIGURE perms: exception {} mode {:o}, {} bytes (iceoryx2 node-id counter)",
+              counter.display(), meta.permissions().mode() & 0o777, meta.len());
     for path in &files {
         let meta = std::fs::symlink_metadata(path).unwrap();
         let mode = meta.permissions().mode() & 0o777;
@@ -83,17 +89,25 @@ fn another_user_cannot_take_over_join_or_read_a_service() {
         cmd.args(["--reuid", &uid.to_string(), "--regid", &gid.to_string(), "--clear-groups", "--"])
             .args(args)
             .env("NO_COLOR", "1")
+            .env("RUST_BACKTRACE", "0")
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         let child = cmd.spawn().expect("setpriv");
         wait_output(child, Duration::from_secs(60))
     };
     // 1. The other user starts a service on the same name: it must fail, clearly, not serve.
-    let ckpt = samtm_tests::checkpoint().as_os_str().to_owned();
+    // It gets a checkpoint it can read, so the name is the only obstacle.
+    let readable = tempfile::tempdir().unwrap();
+    copy_dir(samtm_tests::checkpoint(), readable.path());
+    std::fs::set_permissions(readable.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+    for entry in std::fs::read_dir(readable.path()).unwrap().flatten() {
+        std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(0o644)).unwrap();
+    }
+    let ckpt = readable.path().as_os_str().to_owned();
     let out = as_other(&[SERVICE.as_ref(), "serve".as_ref(), "--checkpoint".as_ref(), &ckpt, "--domain".as_ref(),
         domain.as_ref(), "--name".as_ref(), name.as_ref()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    eprintln!("FIGURE other-user serve: exit {:?}: {}", out.status.code(), stderr.lines().last().unwrap_or(""));
+    eprintln!("FIGURE other-user serve: exit {:?}: {}", out.status.code(), last_error(&stderr));
     assert!(!out.status.success() && out.status.code().is_some(), "the other user's service ran or was killed: {stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(!stderr.contains("serving"), "the other user's service served: {stderr}");
@@ -101,7 +115,7 @@ fn another_user_cannot_take_over_join_or_read_a_service() {
     let out = as_other(&[CLIENT.as_ref(), "--domain".as_ref(), domain.as_ref(), "--name".as_ref(), name.as_ref(),
         "--seed".as_ref(), "1".as_ref(), "--steps".as_ref(), "1".as_ref()]);
     eprintln!("FIGURE other-user client: exit {:?}: {}", out.status.code(),
-              String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+              last_error(&String::from_utf8_lossy(&out.stderr)));
     assert!(!out.status.success() && out.stdout.is_empty(), "the other user's client was served");
     // 3. The other user cannot read any segment of the domain.
     for path in shm_files(&domain) {
@@ -113,6 +127,10 @@ fn another_user_cannot_take_over_join_or_read_a_service() {
     let views = ep.views();
     client.step(&ep.observation(&views, false)).unwrap();
     assert_eq!(client.health().unwrap().get(samtm_client::Metric::Errors), 0);
+}
+
+fn last_error(stderr: &str) -> &str {
+    stderr.lines().rev().find(|l| l.contains("Error") || l.contains("error")).unwrap_or("")
 }
 
 fn wait_output(mut child: std::process::Child, timeout: Duration) -> std::process::Output {

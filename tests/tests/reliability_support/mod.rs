@@ -131,14 +131,33 @@ fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
     }
 }
 
-/// Every file of `domain`: shared memory in `/dev/shm`, metadata under `/tmp/iceoryx2`.
-pub fn domain_files(domain: &str) -> Vec<PathBuf> {
+/// iceoryx2's per-prefix node-id counter (`/dev/shm/<prefix>..._node.0_10_0.global_mgmt`,
+/// 16 bytes, mode 0666): created on the first node, never removed, by iceoryx2's design.
+pub const IOX2_NODE_ID_COUNTER: &str = "_node.0_10_0.global_mgmt";
+
+fn all_domain_files(domain: &str) -> Vec<PathBuf> {
     let prefix = samtm_shm_schemas::domain::prefix(domain);
     let mut out = Vec::new();
     walk(Path::new("/dev/shm"), &prefix, &mut out);
     walk(Path::new("/tmp/iceoryx2"), &prefix, &mut out);
     out.sort();
     out
+}
+
+/// Every file of `domain` (shared memory in `/dev/shm`, metadata under `/tmp/iceoryx2`) except
+/// iceoryx2's node-id counter, which outlives every node on purpose.
+pub fn domain_files(domain: &str) -> Vec<PathBuf> {
+    all_domain_files(domain).into_iter().filter(|p| !is_node_id_counter(p)).collect()
+}
+
+/// The node-id counter of `domain`, if it exists.
+pub fn node_id_counter(domain: &str) -> Option<PathBuf> {
+    all_domain_files(domain).into_iter().find(|p| is_node_id_counter(p))
+}
+
+/// Whether `path` is iceoryx2's node-id counter.
+pub fn is_node_id_counter(path: &Path) -> bool {
+    path.starts_with("/dev/shm") && path.to_string_lossy().ends_with(IOX2_NODE_ID_COUNTER)
 }
 
 /// The shared-memory segments of `domain` (`/dev/shm` only).
@@ -204,6 +223,7 @@ pub fn run_service_to_exit(dir: &Path, domain: &str, name: &str, timeout: Durati
         .arg(dir)
         .args(["--domain", domain, "--name", name])
         .env("NO_COLOR", "1")
+        .env("RUST_BACKTRACE", "0")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -292,6 +312,7 @@ impl RawClient {
 
     /// Whether a server is attached (after cleaning up dead nodes).
     pub fn service_alive(&self) -> bool {
+        use iceoryx2::prelude::PortFactory;
         self._node.try_cleanup_dead_nodes();
         self.step.dynamic_config().number_of_servers() > 0
     }
