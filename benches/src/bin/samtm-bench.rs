@@ -3,6 +3,11 @@
 use clap::{Parser, Subcommand};
 use samtm_benches::{infer, ipc};
 
+// candle allocates a fresh buffer per op; glibc malloc maps and unmaps the large ones every
+// time (docs/candle-cpu-notes.md), mimalloc keeps them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Debug, Parser)]
 #[command(name = "samtm-bench", about = "samtm benchmarks, baselines measured in the same run")]
 struct Cli {
