@@ -60,7 +60,13 @@ fn eight_clients_at_full_rate_with_zero_errors() {
             });
         }
         let mut health = connect(&domain, name).unwrap();
+        // Warm-in: every client served a few steps (full batches seen), and at least 3 s.
         std::thread::sleep(warm_in);
+        let warm_deadline = Instant::now() + Duration::from_secs(120);
+        while health.health().unwrap().get(Metric::ModelSteps) < 4 * CLIENTS as u64 {
+            assert!(Instant::now() < warm_deadline, "clients not served during the warm-in");
+            std::thread::sleep(Duration::from_millis(50));
+        }
         let before = health.health().unwrap();
         rss_start = rss_kib(service.pid());
         measuring.store(true, Ordering::Relaxed);

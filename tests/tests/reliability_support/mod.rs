@@ -343,3 +343,21 @@ pub fn synthetic_request(ep: &samtm_tests::SyntheticEpisode) -> (samtm_shm_schem
     }
     (header, slice)
 }
+
+/// Resident KiB of `pid`'s mappings of `/dev/shm` files that were already removed (segments of
+/// peers that are gone), and how many such mappings there are (`/proc/<pid>/smaps`).
+pub fn deleted_shm_mappings(pid: u32) -> (usize, u64) {
+    let smaps = std::fs::read_to_string(format!("/proc/{pid}/smaps")).unwrap_or_default();
+    let (mut count, mut kib, mut inside) = (0, 0, false);
+    for line in smaps.lines() {
+        if line.contains(" /dev/shm/") {
+            inside = line.ends_with("(deleted)");
+            count += usize::from(inside);
+        } else if line.split_whitespace().count() > 5 && line.contains('-') {
+            inside = false; // the header line of another mapping
+        } else if let (true, Some(v)) = (inside, line.strip_prefix("Rss:")) {
+            kib += v.trim().trim_end_matches("kB").trim().parse::<u64>().unwrap_or(0);
+        }
+    }
+    (count, kib)
+}
