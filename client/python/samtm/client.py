@@ -340,6 +340,11 @@ class Client:
                 next_liveness = now + 0.25
                 ports.cleanup_dead()
                 if not pending.is_connected or not ports.server_connected():
+                    # Answered requests read as disconnected too: look once more.
+                    response = pending.receive()
+                    if response is not None:
+                        del pending
+                        return response
                     pending.delete()
                     raise errors.ServiceGone(f"samtm service {self.name!r} went away during the request")
             if now >= deadline:
