@@ -8,9 +8,13 @@
 //! protocol's invariants; a broken invariant panics (a finding), as does any panic inside the
 //! code under test.
 
-use samtm_sampler::{LabelMap, SampleError, Sampler, SamplingConfig, SamplingMode, Scratch, GRID_LABEL};
+use samtm_sampler::{
+    LabelMap, SampleError, Sampler, SamplingConfig, SamplingMode, Scratch, GRID_LABEL,
+};
 use samtm_shm_schemas::validate::{self, StepRef, ValidationError};
-use samtm_shm_schemas::{RequestHeader, RequestKind, Status, ViewDesc, ViewRole, MAX_PROPRIO, MAX_VIEWS};
+use samtm_shm_schemas::{
+    RequestHeader, RequestKind, Status, ViewDesc, ViewRole, MAX_PROPRIO, MAX_VIEWS,
+};
 
 /// Size of the request header on the wire.
 pub const HEADER_LEN: usize = std::mem::size_of::<RequestHeader>();
@@ -87,7 +91,11 @@ impl Decoder {
     /// The shape of the `samtm-small` test checkpoint: external + wrist view, 9 proprio values,
     /// PullCubeTool quotas (labels 1, 2, 3), grid on the wrist view.
     pub fn pull_cube_tool() -> Self {
-        Self::new(vec![ViewRole::External, ViewRole::Wrist], 9, SamplingConfig::pull_cube_tool())
+        Self::new(
+            vec![ViewRole::External, ViewRole::Wrist],
+            9,
+            SamplingConfig::pull_cube_tool(),
+        )
     }
 
     /// A decoder for any shape; panics on an invalid sampling config (a harness bug).
@@ -106,7 +114,12 @@ impl Decoder {
 
     /// Labels the sampler has quotas for.
     pub fn known_labels(&self) -> Vec<u8> {
-        self.sampler.config().quotas.iter().map(|q| q.label).collect()
+        self.sampler
+            .config()
+            .quotas
+            .iter()
+            .map(|q| q.label)
+            .collect()
     }
 
     /// Decodes one request like the service does; panics only on a broken invariant.
@@ -123,7 +136,10 @@ impl Decoder {
 
     fn fits_model(&self, step: &StepRef<'_>) -> Result<(), Refusal> {
         if step.num_views != self.views.len() {
-            return Err(Refusal::ViewCount { got: step.num_views, want: self.views.len() });
+            return Err(Refusal::ViewCount {
+                got: step.num_views,
+                want: self.views.len(),
+            });
         }
         for (i, (view, role)) in step.views().zip(&self.views).enumerate() {
             if view.role != *role {
@@ -131,7 +147,10 @@ impl Decoder {
             }
         }
         if step.proprio_len() != self.proprio_dim {
-            return Err(Refusal::Proprio { got: step.proprio_len(), want: self.proprio_dim });
+            return Err(Refusal::Proprio {
+                got: step.proprio_len(),
+                want: self.proprio_dim,
+            });
         }
         let config = self.sampler.config();
         if config.mode == SamplingMode::Masks {
@@ -153,18 +172,35 @@ impl Decoder {
             let data = view.segmentation.unwrap_or(&view.rgb[..w * h]);
             let map = LabelMap::new(data, w, h).map_err(|e| Refusal::Sample(i, e))?;
             self.sampler
-                .sample_view(sampler_role(view.role), &map, i as u64, &mut self.scratch, &mut self.xy, &mut self.labels)
+                .sample_view(
+                    sampler_role(view.role),
+                    &map,
+                    i as u64,
+                    &mut self.scratch,
+                    &mut self.xy,
+                    &mut self.labels,
+                )
                 .map_err(|e| Refusal::Sample(i, e))?;
             for (xy, &label) in self.xy.chunks_exact(2).zip(&self.labels) {
                 let (x, y) = (xy[0], xy[1]);
-                assert!(x > 0.0 && x < 1.0 && y > 0.0 && y < 1.0, "query point ({x}, {y}) outside view {i}");
+                assert!(
+                    x > 0.0 && x < 1.0 && y > 0.0 && y < 1.0,
+                    "query point ({x}, {y}) outside view {i}"
+                );
                 if label == GRID_LABEL {
                     continue;
                 }
-                assert!(known.contains(&label), "point labelled {label}, not a class of the checkpoint");
+                assert!(
+                    known.contains(&label),
+                    "point labelled {label}, not a class of the checkpoint"
+                );
                 let (col, row) = ((x * w as f32) as usize, (y * h as f32) as usize);
                 let seg = view.segmentation.expect("mask points need a mask");
-                assert_eq!(seg[row * w + col], label, "point ({col}, {row}) of view {i} is not on its class");
+                assert_eq!(
+                    seg[row * w + col],
+                    label,
+                    "point ({col}, {row}) of view {i} is not on its class"
+                );
                 mask_points += 1;
             }
         }
@@ -175,20 +211,32 @@ impl Decoder {
 /// Every accepted part must lie inside the request's slice, with the size its header names.
 fn check_borrows(step: &StepRef<'_>, slice: &[u8]) {
     let inside = |part: &[u8]| {
-        let (start, end) = (slice.as_ptr() as usize, slice.as_ptr() as usize + slice.len());
+        let (start, end) = (
+            slice.as_ptr() as usize,
+            slice.as_ptr() as usize + slice.len(),
+        );
         let p = part.as_ptr() as usize;
         part.is_empty() || (p >= start && p + part.len() <= end)
     };
     assert!(step.num_views >= 1 && step.num_views <= MAX_VIEWS);
     for view in step.views() {
         let pixels = view.width as usize * view.height as usize;
-        assert!(inside(view.rgb) && view.rgb.len() == pixels * 3, "image outside the slice");
+        assert!(
+            inside(view.rgb) && view.rgb.len() == pixels * 3,
+            "image outside the slice"
+        );
         if let Some(seg) = view.segmentation {
-            assert!(inside(seg) && seg.len() == pixels, "segmentation outside the slice");
+            assert!(
+                inside(seg) && seg.len() == pixels,
+                "segmentation outside the slice"
+            );
         }
     }
     assert!(inside(step.proprio) && step.proprio_len() <= MAX_PROPRIO);
-    assert!((0..step.proprio_len()).all(|i| step.proprio_at(i).is_finite()), "non-finite proprio accepted");
+    assert!(
+        (0..step.proprio_len()).all(|i| step.proprio_at(i).is_finite()),
+        "non-finite proprio accepted"
+    );
 }
 
 fn u32_at(b: &[u8], at: usize) -> u32 {

@@ -22,18 +22,30 @@ use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
 use samtm_sampler::SamplingConfig;
 use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
-use samtm_shm_schemas::client_to_service::{FLAG_EPISODE_START, FLAG_OVERRIDE_DECAY, NO_SEGMENTATION, TASK_EMBEDDING};
+use samtm_shm_schemas::client_to_service::{
+    FLAG_EPISODE_START, FLAG_OVERRIDE_DECAY, NO_SEGMENTATION, TASK_EMBEDDING,
+};
 use samtm_shm_schemas::payload::{RequestLayout, TaskSpec, ViewSpec};
 use samtm_shm_schemas::validate::ValidationError;
-use samtm_shm_schemas::{domain, ports, RequestHeader, RequestKind, Status, ViewRole, PROTOCOL_VERSION};
+use samtm_shm_schemas::{
+    domain, ports, RequestHeader, RequestKind, Status, ViewRole, PROTOCOL_VERSION,
+};
 
 fn cases(n: u32) -> u32 {
-    let scale: f64 = std::env::var("SAMTM_PROPTEST_SCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(1.0);
+    let scale: f64 = std::env::var("SAMTM_PROPTEST_SCALE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1.0);
     ((n as f64 * scale) as u32).max(1)
 }
 
 fn runner(n: u32) -> TestRunner {
-    TestRunner::new(Config { cases: cases(n), failure_persistence: None, max_shrink_iters: 2000, ..Config::default() })
+    TestRunner::new(Config {
+        cases: cases(n),
+        failure_persistence: None,
+        max_shrink_iters: 2000,
+        ..Config::default()
+    })
 }
 
 /// A well-formed request for the test checkpoint's shape: external view with a mask, wrist
@@ -45,7 +57,15 @@ struct Request {
 }
 
 fn valid_request(max_label: u8) -> impl Strategy<Value = Request> {
-    (1u32..=40, 1u32..=40, 1u32..=24, 1u32..=24, any::<u64>(), any::<u64>(), 0..=max_label)
+    (
+        1u32..=40,
+        1u32..=40,
+        1u32..=24,
+        1u32..=24,
+        any::<u64>(),
+        any::<u64>(),
+        0..=max_label,
+    )
         .prop_flat_map(move |(w, h, ww, wh, session, step, fill)| {
             let px = (w * h) as usize;
             (
@@ -56,11 +76,25 @@ fn valid_request(max_label: u8) -> impl Strategy<Value = Request> {
         })
         .prop_map(|((w, h, ww, wh, session, step), seg, proprio)| {
             let views = [
-                ViewSpec { role: ViewRole::External, width: w, height: h, has_segmentation: true },
-                ViewSpec { role: ViewRole::Wrist, width: ww, height: wh, has_segmentation: false },
+                ViewSpec {
+                    role: ViewRole::External,
+                    width: w,
+                    height: h,
+                    has_segmentation: true,
+                },
+                ViewSpec {
+                    role: ViewRole::Wrist,
+                    width: ww,
+                    height: wh,
+                    has_segmentation: false,
+                },
             ];
             let layout = RequestLayout::plan(&views, 9, TaskSpec::None).expect("valid plan");
-            let mut header = RequestHeader { session_id: session, step_index: step >> 2, ..RequestHeader::default() };
+            let mut header = RequestHeader {
+                session_id: session,
+                step_index: step >> 2,
+                ..RequestHeader::default()
+            };
             layout.fill_header(&mut header);
             let mut slice = vec![0u8; layout.total_len];
             for (i, b) in slice.iter_mut().enumerate() {
@@ -82,7 +116,12 @@ fn set_proprio(r: &mut Request, i: usize, v: f32) {
 }
 
 fn non_finite() -> impl Strategy<Value = f32> {
-    prop_oneof![Just(f32::NAN), Just(f32::INFINITY), Just(f32::NEG_INFINITY), any::<u32>().prop_map(|b| f32::from_bits(b | 0x7f80_0000))]
+    prop_oneof![
+        Just(f32::NAN),
+        Just(f32::INFINITY),
+        Just(f32::NEG_INFINITY),
+        any::<u32>().prop_map(|b| f32::from_bits(b | 0x7f80_0000))
+    ]
 }
 
 #[test]
@@ -100,7 +139,11 @@ fn valid_requests_are_accepted_with_points_on_known_classes() {
 #[test]
 fn segmentation_with_only_unknown_classes_falls_back_to_the_grid() {
     let d = RefCell::new(Decoder::pull_cube_tool());
-    let strategy = (valid_request(0), proptest::collection::vec(4u8..=255, 1..8), any::<u64>());
+    let strategy = (
+        valid_request(0),
+        proptest::collection::vec(4u8..=255, 1..8),
+        any::<u64>(),
+    );
     runner(8_000)
         .run(&strategy, |(mut r, classes, pick)| {
             let at = r.header.views[0].seg_offset as usize;
@@ -109,7 +152,10 @@ fn segmentation_with_only_unknown_classes_falls_back_to_the_grid() {
                 *b = classes[(i + pick as usize) % classes.len()];
             }
             // Unknown classes are background by the sampler's rule: no point may land on one.
-            prop_assert_eq!(d.borrow_mut().decode(&r.header, &r.slice), Ok(Accepted::Step { mask_points: 0 }));
+            prop_assert_eq!(
+                d.borrow_mut().decode(&r.header, &r.slice),
+                Ok(Accepted::Step { mask_points: 0 })
+            );
             Ok(())
         })
         .unwrap();
@@ -119,22 +165,34 @@ fn segmentation_with_only_unknown_classes_falls_back_to_the_grid() {
 fn non_finite_proprio_or_embedding_is_refused() {
     let d = RefCell::new(Decoder::pull_cube_tool());
     runner(12_000)
-        .run(&(valid_request(3), 0usize..9, non_finite(), any::<bool>()), |(mut r, i, v, in_task)| {
-            if in_task {
-                // Append a 4-value task embedding with one bad value.
-                let at = r.slice.len();
-                r.slice.extend_from_slice(&[0u8; 16]);
-                r.slice[at + 4 * (i % 4)..at + 4 * (i % 4) + 4].copy_from_slice(&v.to_le_bytes());
-                r.header.task_kind = TASK_EMBEDDING;
-                r.header.task_offset = at as u32;
-                r.header.task_len = 16;
-                prop_assert_eq!(d.borrow_mut().decode(&r.header, &r.slice), Err(Refusal::Validation(ValidationError::NonFinite("task embedding"))));
-            } else {
-                set_proprio(&mut r, i, v);
-                prop_assert_eq!(d.borrow_mut().decode(&r.header, &r.slice), Err(Refusal::Validation(ValidationError::NonFinite("proprio"))));
-            }
-            Ok(())
-        })
+        .run(
+            &(valid_request(3), 0usize..9, non_finite(), any::<bool>()),
+            |(mut r, i, v, in_task)| {
+                if in_task {
+                    // Append a 4-value task embedding with one bad value.
+                    let at = r.slice.len();
+                    r.slice.extend_from_slice(&[0u8; 16]);
+                    r.slice[at + 4 * (i % 4)..at + 4 * (i % 4) + 4]
+                        .copy_from_slice(&v.to_le_bytes());
+                    r.header.task_kind = TASK_EMBEDDING;
+                    r.header.task_offset = at as u32;
+                    r.header.task_len = 16;
+                    prop_assert_eq!(
+                        d.borrow_mut().decode(&r.header, &r.slice),
+                        Err(Refusal::Validation(ValidationError::NonFinite(
+                            "task embedding"
+                        )))
+                    );
+                } else {
+                    set_proprio(&mut r, i, v);
+                    prop_assert_eq!(
+                        d.borrow_mut().decode(&r.header, &r.slice),
+                        Err(Refusal::Validation(ValidationError::NonFinite("proprio")))
+                    );
+                }
+                Ok(())
+            },
+        )
         .unwrap();
 }
 
@@ -143,17 +201,26 @@ fn wrong_protocol_versions_and_kinds_are_refused() {
     let d = RefCell::new(Decoder::pull_cube_tool());
     let version = any::<u32>().prop_filter("not ours", |v| *v != PROTOCOL_VERSION);
     runner(8_000)
-        .run(&(valid_request(3), version, 4u32.., any::<bool>()), |(mut r, v, kind, bad_version)| {
-            if bad_version {
-                r.header.protocol_version = v;
-                let out = d.borrow_mut().decode(&r.header, &r.slice);
-                prop_assert_eq!(out.as_ref().map_err(Refusal::status), Err(Status::VersionMismatch));
-            } else {
-                r.header.kind = kind;
-                prop_assert_eq!(d.borrow_mut().decode(&r.header, &r.slice), Err(Refusal::Validation(ValidationError::Kind(kind))));
-            }
-            Ok(())
-        })
+        .run(
+            &(valid_request(3), version, 4u32.., any::<bool>()),
+            |(mut r, v, kind, bad_version)| {
+                if bad_version {
+                    r.header.protocol_version = v;
+                    let out = d.borrow_mut().decode(&r.header, &r.slice);
+                    prop_assert_eq!(
+                        out.as_ref().map_err(Refusal::status),
+                        Err(Status::VersionMismatch)
+                    );
+                } else {
+                    r.header.kind = kind;
+                    prop_assert_eq!(
+                        d.borrow_mut().decode(&r.header, &r.slice),
+                        Err(Refusal::Validation(ValidationError::Kind(kind)))
+                    );
+                }
+                Ok(())
+            },
+        )
         .unwrap();
 }
 
@@ -161,69 +228,117 @@ fn wrong_protocol_versions_and_kinds_are_refused() {
 fn wrong_dimensions_are_refused() {
     let d = RefCell::new(Decoder::pull_cube_tool());
     runner(12_000)
-        .run(&(valid_request(3), 0u8..4, any::<u32>()), |(mut r, what, x)| {
-            let out = match what {
-                0 => {
-                    let n = x % 12;
-                    r.header.num_views = n;
-                    let out = d.borrow_mut().decode(&r.header, &r.slice);
-                    match n {
-                        0 | 5.. => prop_assert_eq!(&out, &Err(Refusal::Validation(ValidationError::ViewCount(n)))),
-                        2 => prop_assert!(out.is_ok(), "{:?}", out),
-                        _ => prop_assert!(matches!(out, Err(Refusal::ViewCount { want: 2, .. }) | Err(Refusal::Validation(_))), "{:?}", out),
+        .run(
+            &(valid_request(3), 0u8..4, any::<u32>()),
+            |(mut r, what, x)| {
+                let out = match what {
+                    0 => {
+                        let n = x % 12;
+                        r.header.num_views = n;
+                        let out = d.borrow_mut().decode(&r.header, &r.slice);
+                        match n {
+                            0 | 5.. => prop_assert_eq!(
+                                &out,
+                                &Err(Refusal::Validation(ValidationError::ViewCount(n)))
+                            ),
+                            2 => prop_assert!(out.is_ok(), "{:?}", out),
+                            _ => prop_assert!(
+                                matches!(
+                                    out,
+                                    Err(Refusal::ViewCount { want: 2, .. })
+                                        | Err(Refusal::Validation(_))
+                                ),
+                                "{:?}",
+                                out
+                            ),
+                        }
+                        out
                     }
-                    out
-                }
-                1 => {
-                    let role = x % 5;
-                    r.header.views[1].role = role;
-                    let out = d.borrow_mut().decode(&r.header, &r.slice);
-                    match role {
-                        0 => prop_assert_eq!(&out, &Err(Refusal::Role(1))),
-                        1 => prop_assert!(out.is_ok(), "{:?}", out),
-                        _ => prop_assert_eq!(&out, &Err(Refusal::Validation(ValidationError::Role(1, role)))),
+                    1 => {
+                        let role = x % 5;
+                        r.header.views[1].role = role;
+                        let out = d.borrow_mut().decode(&r.header, &r.slice);
+                        match role {
+                            0 => prop_assert_eq!(&out, &Err(Refusal::Role(1))),
+                            1 => prop_assert!(out.is_ok(), "{:?}", out),
+                            _ => prop_assert_eq!(
+                                &out,
+                                &Err(Refusal::Validation(ValidationError::Role(1, role)))
+                            ),
+                        }
+                        out
                     }
-                    out
-                }
-                2 => {
-                    let len = x % 9; // fewer values than the model takes: still inside the slice
-                    r.header.proprio_len = len;
-                    let out = d.borrow_mut().decode(&r.header, &r.slice);
-                    prop_assert_eq!(&out, &Err(Refusal::Proprio { got: len as usize, want: 9 }));
-                    out
-                }
-                _ => {
-                    let len = 65 + x % 1000;
-                    r.header.proprio_len = len;
-                    let out = d.borrow_mut().decode(&r.header, &r.slice);
-                    prop_assert_eq!(&out, &Err(Refusal::Validation(ValidationError::Proprio(len))));
-                    out
-                }
-            };
-            let _ = out;
-            Ok(())
-        })
+                    2 => {
+                        let len = x % 9; // fewer values than the model takes: still inside the slice
+                        r.header.proprio_len = len;
+                        let out = d.borrow_mut().decode(&r.header, &r.slice);
+                        prop_assert_eq!(
+                            &out,
+                            &Err(Refusal::Proprio {
+                                got: len as usize,
+                                want: 9
+                            })
+                        );
+                        out
+                    }
+                    _ => {
+                        let len = 65 + x % 1000;
+                        r.header.proprio_len = len;
+                        let out = d.borrow_mut().decode(&r.header, &r.slice);
+                        prop_assert_eq!(
+                            &out,
+                            &Err(Refusal::Validation(ValidationError::Proprio(len)))
+                        );
+                        out
+                    }
+                };
+                let _ = out;
+                Ok(())
+            },
+        )
         .unwrap();
 }
 
 #[test]
 fn oversized_or_empty_views_are_refused() {
     let d = RefCell::new(Decoder::pull_cube_tool());
-    let size = prop_oneof![Just((0u32, 10u32)), Just((10, 0)), (641u32.., 1u32..=480), (1u32..=640, 481u32..), (any::<u32>(), any::<u32>())];
+    let size = prop_oneof![
+        Just((0u32, 10u32)),
+        Just((10, 0)),
+        (641u32.., 1u32..=480),
+        (1u32..=640, 481u32..),
+        (any::<u32>(), any::<u32>())
+    ];
     runner(10_000)
-        .run(&(valid_request(3), 0usize..2, size), |(mut r, v, (w, h))| {
-            r.header.views[v].width = w;
-            r.header.views[v].height = h;
-            let out = d.borrow_mut().decode(&r.header, &r.slice);
-            let in_bounds = (1..=640).contains(&w) && (1..=480).contains(&h);
-            if in_bounds {
-                // Legal size: the data for it is then missing from the slice, or it fits.
-                prop_assert!(matches!(out, Ok(_) | Err(Refusal::Validation(ValidationError::OutOfBounds { .. }))), "{out:?}");
-            } else {
-                prop_assert_eq!(out, Err(Refusal::Validation(ValidationError::ViewSize { index: v, width: w, height: h })));
-            }
-            Ok(())
-        })
+        .run(
+            &(valid_request(3), 0usize..2, size),
+            |(mut r, v, (w, h))| {
+                r.header.views[v].width = w;
+                r.header.views[v].height = h;
+                let out = d.borrow_mut().decode(&r.header, &r.slice);
+                let in_bounds = (1..=640).contains(&w) && (1..=480).contains(&h);
+                if in_bounds {
+                    // Legal size: the data for it is then missing from the slice, or it fits.
+                    prop_assert!(
+                        matches!(
+                            out,
+                            Ok(_) | Err(Refusal::Validation(ValidationError::OutOfBounds { .. }))
+                        ),
+                        "{out:?}"
+                    );
+                } else {
+                    prop_assert_eq!(
+                        out,
+                        Err(Refusal::Validation(ValidationError::ViewSize {
+                            index: v,
+                            width: w,
+                            height: h
+                        }))
+                    );
+                }
+                Ok(())
+            },
+        )
         .unwrap();
 }
 
@@ -231,43 +346,56 @@ fn oversized_or_empty_views_are_refused() {
 fn truncated_or_inconsistent_slices_are_refused() {
     let d = RefCell::new(Decoder::pull_cube_tool());
     runner(15_000)
-        .run(&(valid_request(3), 0u8..5, any::<u32>(), any::<prop::sample::Index>()), |(mut r, what, x, at)| {
-            let len = r.slice.len();
-            let part = match what {
-                0 => {
-                    r.slice.truncate(at.index(len)); // any cut loses proprio bytes at least
-                    None
-                }
-                1 => {
-                    r.header.views[0].image_offset = (len as u32).saturating_sub(2).max(x);
-                    Some("image")
-                }
-                2 => {
-                    r.header.views[0].seg_offset = (len as u32).max(x).min(NO_SEGMENTATION - 1);
-                    Some("segmentation")
-                }
-                3 => {
-                    r.header.proprio_offset = (len as u32 - 35).max(x);
-                    Some("proprio")
-                }
-                _ => {
-                    r.header.task_kind = 2;
-                    r.header.task_len = 1 + x % 4096;
-                    r.header.task_offset = len as u32 - r.header.task_len.min(len as u32) + 1 + x % 7;
-                    Some("task")
-                }
-            };
-            let out = d.borrow_mut().decode(&r.header, &r.slice);
-            match out {
-                Err(Refusal::Validation(ValidationError::OutOfBounds { part: got, .. })) => {
-                    if let Some(want) = part {
-                        prop_assert_eq!(got, want);
+        .run(
+            &(
+                valid_request(3),
+                0u8..5,
+                any::<u32>(),
+                any::<prop::sample::Index>(),
+            ),
+            |(mut r, what, x, at)| {
+                let len = r.slice.len();
+                let part = match what {
+                    0 => {
+                        r.slice.truncate(at.index(len)); // any cut loses proprio bytes at least
+                        None
+                    }
+                    1 => {
+                        r.header.views[0].image_offset = (len as u32).saturating_sub(2).max(x);
+                        Some("image")
+                    }
+                    2 => {
+                        r.header.views[0].seg_offset = (len as u32).max(x).min(NO_SEGMENTATION - 1);
+                        Some("segmentation")
+                    }
+                    3 => {
+                        r.header.proprio_offset = (len as u32 - 35).max(x);
+                        Some("proprio")
+                    }
+                    _ => {
+                        r.header.task_kind = 2;
+                        r.header.task_len = 1 + x % 4096;
+                        r.header.task_offset =
+                            len as u32 - r.header.task_len.min(len as u32) + 1 + x % 7;
+                        Some("task")
+                    }
+                };
+                let out = d.borrow_mut().decode(&r.header, &r.slice);
+                match out {
+                    Err(Refusal::Validation(ValidationError::OutOfBounds {
+                        part: got, ..
+                    })) => {
+                        if let Some(want) = part {
+                            prop_assert_eq!(got, want);
+                        }
+                    }
+                    other => {
+                        prop_assert!(false, "expected an out-of-bounds refusal, got {:?}", other)
                     }
                 }
-                other => prop_assert!(false, "expected an out-of-bounds refusal, got {:?}", other),
-            }
-            Ok(())
-        })
+                Ok(())
+            },
+        )
         .unwrap();
 }
 
@@ -277,7 +405,10 @@ fn missing_masks_are_refused() {
     runner(5_000)
         .run(&valid_request(3), |mut r| {
             r.header.views[0].seg_offset = NO_SEGMENTATION;
-            prop_assert_eq!(d.borrow_mut().decode(&r.header, &r.slice), Err(Refusal::MasksRequired(0)));
+            prop_assert_eq!(
+                d.borrow_mut().decode(&r.header, &r.slice),
+                Err(Refusal::MasksRequired(0))
+            );
             Ok(())
         })
         .unwrap();
@@ -285,17 +416,25 @@ fn missing_masks_are_refused() {
 
 /// Raw bytes: a valid request's wire image with random bytes overwritten, or pure noise.
 fn wire_bytes() -> impl Strategy<Value = Vec<u8>> {
-    let mutated = (valid_request(6), proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..24)).prop_map(|(r, edits)| {
-        let mut bytes = header_bytes(&r.header);
-        bytes.extend_from_slice(&r.slice);
-        let n = bytes.len();
-        for (i, b) in edits {
-            // Aim most edits at the header, where the offsets and sizes are.
-            let at = if i.index(4) == 0 { i.index(n) } else { i.index(HEADER_LEN) };
-            bytes[at] = b;
-        }
-        bytes
-    });
+    let mutated = (
+        valid_request(6),
+        proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..24),
+    )
+        .prop_map(|(r, edits)| {
+            let mut bytes = header_bytes(&r.header);
+            bytes.extend_from_slice(&r.slice);
+            let n = bytes.len();
+            for (i, b) in edits {
+                // Aim most edits at the header, where the offsets and sizes are.
+                let at = if i.index(4) == 0 {
+                    i.index(n)
+                } else {
+                    i.index(HEADER_LEN)
+                };
+                bytes[at] = b;
+            }
+            bytes
+        });
     prop_oneof![4 => mutated, 1 => proptest::collection::vec(any::<u8>(), 0..1024)]
 }
 
@@ -304,15 +443,37 @@ fn header_bytes(h: &RequestHeader) -> Vec<u8> {
     for v in [h.protocol_version, h.kind, h.flags, h.num_views] {
         b.extend_from_slice(&v.to_le_bytes());
     }
-    for v in [h.session_id, h.episode_id, h.step_index, h.listener_id[0], h.listener_id[1], h.seed] {
+    for v in [
+        h.session_id,
+        h.episode_id,
+        h.step_index,
+        h.listener_id[0],
+        h.listener_id[1],
+        h.seed,
+    ] {
         b.extend_from_slice(&v.to_le_bytes());
     }
-    for v in [h.proprio_offset, h.proprio_len, h.task_kind, h.task_offset, h.task_len, h.override_chunk, h.override_period] {
+    for v in [
+        h.proprio_offset,
+        h.proprio_len,
+        h.task_kind,
+        h.task_offset,
+        h.task_len,
+        h.override_chunk,
+        h.override_period,
+    ] {
         b.extend_from_slice(&v.to_le_bytes());
     }
     b.extend_from_slice(&h.override_decay.to_le_bytes());
     for v in &h.views {
-        for x in [v.role, v.width, v.height, v.image_offset, v.seg_offset, v.reserved] {
+        for x in [
+            v.role,
+            v.width,
+            v.height,
+            v.image_offset,
+            v.seg_offset,
+            v.reserved,
+        ] {
             b.extend_from_slice(&x.to_le_bytes());
         }
     }
@@ -338,7 +499,10 @@ fn arbitrary_wire_bytes_never_panic() {
         })
         .unwrap();
     let (accepted, refused) = (accepted.get(), refused.get());
-    assert!(accepted > 0 && refused > 0, "the generator must reach both outcomes: {accepted} accepted, {refused} refused");
+    assert!(
+        accepted > 0 && refused > 0,
+        "the generator must reach both outcomes: {accepted} accepted, {refused} refused"
+    );
 }
 
 /// A `Server<NoopEngine>` with the test checkpoint's shape and sampler, in a thread.
@@ -366,8 +530,13 @@ impl InProcessService {
             tx.send(server.stop_flag()).expect("send stop flag");
             server.serve().expect("serve");
         });
-        let stop = rx.recv_timeout(Duration::from_secs(30)).expect("server started");
-        Self { stop, thread: Some(thread) }
+        let stop = rx
+            .recv_timeout(Duration::from_secs(30))
+            .expect("server started");
+        Self {
+            stop,
+            thread: Some(thread),
+        }
     }
 }
 
@@ -389,8 +558,16 @@ fn expected_status(d: &mut Decoder, h: &RequestHeader, slice: &[u8]) -> Status {
         Ok(Accepted::Step { .. }) if h.flags & FLAG_EPISODE_START == 0 => Status::UnknownSession,
         Ok(Accepted::Step { .. }) => {
             let k = 8; // NoopEngine::default_spec()
-            let chunk = if h.override_chunk == 0 { k } else { h.override_chunk };
-            let period = if h.override_period == 0 { 1 } else { h.override_period };
+            let chunk = if h.override_chunk == 0 {
+                k
+            } else {
+                h.override_chunk
+            };
+            let period = if h.override_period == 0 {
+                1
+            } else {
+                h.override_period
+            };
             let decay_ok = h.flags & FLAG_OVERRIDE_DECAY == 0 || h.override_decay.is_finite();
             if chunk <= k && period <= chunk && decay_ok {
                 Status::Ok
@@ -414,11 +591,21 @@ fn service_request() -> impl Strategy<Value = Request> {
         }),
         wire_bytes().prop_map(|b| {
             let (header, slice) = header_from_bytes(&b);
-            Request { header, slice: slice.to_vec() }
+            Request {
+                header,
+                slice: slice.to_vec(),
+            }
         }),
     ];
-    (steps, any::<bool>(), 0u32..12, 0u32..12, prop_oneof![Just(f32::NAN), -2.0f32..2.0], any::<bool>()).prop_map(
-        |(mut r, start, chunk, period, decay, override_decay)| {
+    (
+        steps,
+        any::<bool>(),
+        0u32..12,
+        0u32..12,
+        prop_oneof![Just(f32::NAN), -2.0f32..2.0],
+        any::<bool>(),
+    )
+        .prop_map(|(mut r, start, chunk, period, decay, override_decay)| {
             if start {
                 r.header.flags |= FLAG_EPISODE_START;
             }
@@ -432,8 +619,7 @@ fn service_request() -> impl Strategy<Value = Request> {
             // reliability_defects.rs.
             r.header.step_index &= (1 << 62) - 1;
             r
-        },
-    )
+        })
 }
 
 #[test]
@@ -442,7 +628,10 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
     let name = "fuzzsvc";
     let _service = InProcessService::start(&domain, name);
     let config = domain::config(&domain).unwrap();
-    let node = NodeBuilder::new().config(&config).create::<ipc::Service>().unwrap();
+    let node = NodeBuilder::new()
+        .config(&config)
+        .create::<ipc::Service>()
+        .unwrap();
     let step = ports::open_step_service(&node, name).unwrap();
     let port = step
         .client_builder()
@@ -450,7 +639,12 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .create()
         .unwrap();
-    let notifier = ports::open_request_ready(&node, name).unwrap().notifier_builder().default_event_id(ports::request_ready_id()).create().unwrap();
+    let notifier = ports::open_request_ready(&node, name)
+        .unwrap()
+        .notifier_builder()
+        .default_event_id(ports::request_ready_id())
+        .create()
+        .unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
     while step.dynamic_config().number_of_servers() == 0 {
         assert!(Instant::now() < deadline, "service did not appear");
@@ -471,7 +665,10 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
                 let h = resp.user_header();
                 return (h.status, h.message());
             }
-            assert!(Instant::now() < deadline, "no answer within 5 s: the service died or hung on {header:?}");
+            assert!(
+                Instant::now() < deadline,
+                "no answer within 5 s: the service died or hung on {header:?}"
+            );
             std::thread::yield_now();
         }
     };
@@ -491,7 +688,11 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
             }
             statuses.borrow_mut()[want as usize] += 1;
             if want == Status::Ok && r.header.kind == RequestKind::Step as u32 {
-                let end = RequestHeader { kind: RequestKind::EndSession as u32, session_id: r.header.session_id, ..RequestHeader::default() };
+                let end = RequestHeader {
+                    kind: RequestKind::EndSession as u32,
+                    session_id: r.header.session_id,
+                    ..RequestHeader::default()
+                };
                 prop_assert_eq!(roundtrip(end, &[]).0, Status::Ok as u32);
             }
             Ok(())
@@ -499,9 +700,21 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
         .unwrap();
     let statuses = statuses.into_inner();
     eprintln!("service cases by status (Ok, Version, Invalid, Unknown, Masks, Rejected, Internal): {statuses:?} in {:?}", started.elapsed());
-    for s in [Status::Ok, Status::VersionMismatch, Status::InvalidInput, Status::UnknownSession, Status::MasksRequired] {
-        assert!(statuses[s as usize] > 0, "the generator never reached {s:?}");
+    for s in [
+        Status::Ok,
+        Status::VersionMismatch,
+        Status::InvalidInput,
+        Status::UnknownSession,
+        Status::MasksRequired,
+    ] {
+        assert!(
+            statuses[s as usize] > 0,
+            "the generator never reached {s:?}"
+        );
     }
-    let health = RequestHeader { kind: RequestKind::Health as u32, ..RequestHeader::default() };
+    let health = RequestHeader {
+        kind: RequestKind::Health as u32,
+        ..RequestHeader::default()
+    };
     assert_eq!(roundtrip(health, &[]).0, Status::Ok as u32);
 }

@@ -18,7 +18,10 @@ use samtm_client::{EpisodeOptions, Metric, StepError};
 use samtm_tests::{connect, proprio_dim, unique_domain, ClientProcess, SyntheticEpisode};
 
 fn count(var: &str, default: usize) -> usize {
-    std::env::var(var).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+    std::env::var(var)
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
 }
 
 #[test]
@@ -35,7 +38,11 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
             let (domain, stop, errors) = (&domain, &stop, &errors);
             scope.spawn(move || {
                 let mut client = connect(domain, name).unwrap();
-                client.start_episode(EpisodeOptions { seed: 100 + i as u64, period: Some(1), ..Default::default() });
+                client.start_episode(EpisodeOptions {
+                    seed: 100 + i as u64,
+                    period: Some(1),
+                    ..Default::default()
+                });
                 let mut ep = SyntheticEpisode::new(100 + i as u64, proprio_dim());
                 while !stop.load(Ordering::Relaxed) {
                     ep.render(client.next_step());
@@ -57,14 +64,21 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
                 if h.get(Metric::OpenSessions) == n {
                     return h;
                 }
-                assert!(Instant::now() < deadline, "open sessions stay at {}, expected {n}", h.get(Metric::OpenSessions));
+                assert!(
+                    Instant::now() < deadline,
+                    "open sessions stay at {}, expected {n}",
+                    h.get(Metric::OpenSessions)
+                );
                 std::thread::sleep(Duration::from_millis(20));
             }
         };
         // Victims run 4 at a time; each serves 1 or 2 steps and is inside its next request
         // when the signal lands.
         let kill_batch = |seeds: std::ops::Range<u64>| {
-            let mut victims: Vec<ClientProcess> = seeds.clone().map(|s| ClientProcess::spawn(CLIENT, &domain, name, s, 0)).collect();
+            let mut victims: Vec<ClientProcess> = seeds
+                .clone()
+                .map(|s| ClientProcess::spawn(CLIENT, &domain, name, s, 0))
+                .collect();
             for (victim, seed) in victims.iter_mut().zip(seeds) {
                 for _ in 0..1 + seed % 2 {
                     let line = victim.next_line().expect("victim output");
@@ -91,7 +105,8 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
         let (mapped, mapped_kib) = deleted_shm_mappings(service.pid());
         let served = steps.iter().map(|s| s.load(Ordering::Relaxed)).sum::<u64>() - steps_before;
         stop.store(true, Ordering::Relaxed);
-        let released = after.get(Metric::SessionsReleasedDead) - base.get(Metric::SessionsReleasedDead);
+        let released =
+            after.get(Metric::SessionsReleasedDead) - base.get(Metric::SessionsReleasedDead);
         eprintln!(
             "FIGURE kill9: {kills} clients killed in {:.1} s; others served {served} steps, {} errors; \
              sessions released {released}; shm+meta files {} -> {}; service RSS {rss_before} -> {rss_after} KiB; \
@@ -102,12 +117,24 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
             files_after.len(),
             files_after.iter().filter(|f| !files_before.contains(f)).map(|f| f.extension().map(|e| e.to_string_lossy().into_owned())).collect::<Vec<_>>()
         );
-        assert_eq!(released, kills as u64, "every killed client's session is released");
-        assert_eq!(files_after, files_before, "shared-memory or metadata files leaked");
+        assert_eq!(
+            released, kills as u64,
+            "every killed client's session is released"
+        );
+        assert_eq!(
+            files_after, files_before,
+            "shared-memory or metadata files leaked"
+        );
         // A leak of one client's data segment per kill (>= 128 KiB) would add >= 12 MiB.
-        assert!(rss_after < rss_before + 6 * 1024, "service RSS grew {rss_before} -> {rss_after} KiB");
+        assert!(
+            rss_after < rss_before + 6 * 1024,
+            "service RSS grew {rss_before} -> {rss_after} KiB"
+        );
         assert!(steps.iter().all(|s| s.load(Ordering::Relaxed) > 0));
-        assert!(served > kills as u64, "the other clients were starved: {served} steps");
+        assert!(
+            served > kills as u64,
+            "the other clients were starved: {served} steps"
+        );
     });
     let errors = errors.into_inner().unwrap();
     assert!(errors.is_empty(), "other clients saw errors: {errors:?}");
@@ -129,7 +156,8 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
     let ready_times = Arc::new(Mutex::new(Vec::<Instant>::new()));
     std::thread::scope(|scope| {
         for i in 0..4usize {
-            let (domain, stop, recoveries, unexpected, served, kinds) = (&domain, &stop, &recoveries, &unexpected, &served, &kinds);
+            let (domain, stop, recoveries, unexpected, served, kinds) =
+                (&domain, &stop, &recoveries, &unexpected, &served, &kinds);
             let reconnected = &reconnected;
             scope.spawn(move || {
                 let mut client = connect(domain, name).unwrap();
@@ -148,14 +176,21 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
                         }
                         // What a client sees when the service dies: gone, or (a request lost
                         // with the process) a timeout. Either way it reconnects by itself.
-                        Err(e @ (StepError::ServiceGone | StepError::Timeout(_) | StepError::UnknownSession(_))) => {
+                        Err(
+                            e @ (StepError::ServiceGone
+                            | StepError::Timeout(_)
+                            | StepError::UnknownSession(_)),
+                        ) => {
                             failed = true;
                             kinds[i].lock().unwrap().push(match e {
                                 StepError::ServiceGone => "gone",
                                 StepError::Timeout(_) => "timeout",
                                 _ => "unknown session",
                             });
-                            while !stop.load(Ordering::Relaxed) && client.reconnect(Duration::from_millis(200)).is_err() {}
+                            while !stop.load(Ordering::Relaxed)
+                                && client.reconnect(Duration::from_millis(200)).is_err()
+                            {
+                            }
                             reconnected[i].lock().unwrap().push(Instant::now());
                         }
                         Err(e) => unexpected.lock().unwrap().push(format!("client {i}: {e}")),
@@ -163,12 +198,20 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
                 }
             });
         }
-        let all_served_since = |marks: &[u64]| served.iter().zip(marks).all(|(s, m)| s.load(Ordering::Relaxed) > *m + 2);
+        let all_served_since = |marks: &[u64]| {
+            served
+                .iter()
+                .zip(marks)
+                .all(|(s, m)| s.load(Ordering::Relaxed) > *m + 2)
+        };
         for _ in 0..restarts {
             let marks: Vec<u64> = served.iter().map(|s| s.load(Ordering::Relaxed)).collect();
             let deadline = Instant::now() + Duration::from_secs(30);
             while !all_served_since(&marks) {
-                assert!(Instant::now() < deadline, "clients were not served after a restart");
+                assert!(
+                    Instant::now() < deadline,
+                    "clients were not served after a restart"
+                );
                 std::thread::sleep(Duration::from_millis(5));
             }
             service.kill9();
@@ -178,7 +221,10 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
         let marks: Vec<u64> = served.iter().map(|s| s.load(Ordering::Relaxed)).collect();
         let deadline = Instant::now() + Duration::from_secs(30);
         while !all_served_since(&marks) {
-            assert!(Instant::now() < deadline, "clients were not served after the last restart");
+            assert!(
+                Instant::now() < deadline,
+                "clients were not served after the last restart"
+            );
             std::thread::sleep(Duration::from_millis(5));
         }
         stop.store(true, Ordering::Relaxed);
@@ -190,13 +236,22 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
     for (i, r) in recoveries.iter().enumerate() {
         let r = r.lock().unwrap();
         let k = kinds[i].lock().unwrap();
-        assert_eq!(r.len(), restarts, "client {i} recovered {} times for {restarts} restarts", r.len());
+        assert_eq!(
+            r.len(),
+            restarts,
+            "client {i} recovered {} times for {restarts} restarts",
+            r.len()
+        );
         for (n, (ready_at, back)) in ready.iter().zip(r.iter()).enumerate() {
             let took = back.saturating_duration_since(*ready_at);
             worst = worst.max(took);
             all.push(took);
             if took >= Duration::from_secs(1) {
-                slow.push(format!("restart {n} client {i}: {:.2} s after {:?}", took.as_secs_f64(), k.get(n)));
+                slow.push(format!(
+                    "restart {n} client {i}: {:.2} s after {:?}",
+                    took.as_secs_f64(),
+                    k.get(n)
+                ));
             }
         }
     }
@@ -216,7 +271,12 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
         worst_rejoin.as_secs_f64() * 1e3,
         rejoin.len()
     );
-    let counts = |what: &str| kinds.iter().map(|k| k.lock().unwrap().iter().filter(|x| **x == what).count()).sum::<usize>();
+    let counts = |what: &str| {
+        kinds
+            .iter()
+            .map(|k| k.lock().unwrap().iter().filter(|x| **x == what).count())
+            .sum::<usize>()
+    };
     eprintln!(
         "FIGURE restart9 recoveries: median {:.0} ms, {} of {} under 1 s; errors seen: {} gone, {} timeout, {} unknown session; slow: {slow:?}",
         all[all.len() / 2].as_secs_f64() * 1e3,
@@ -235,13 +295,22 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
     );
     assert!(unexpected.is_empty(), "{unexpected:?}");
     assert_eq!(rejoin.len(), 4 * restarts);
-    assert!(worst_rejoin < Duration::from_secs(1), "a client needed {worst_rejoin:?} to reconnect");
+    assert!(
+        worst_rejoin < Duration::from_secs(1),
+        "a client needed {worst_rejoin:?} to reconnect"
+    );
     // Served again: reconnect plus one model step (an episode start), seconds on a loaded box.
-    assert!(worst < Duration::from_secs(10), "a client needed {worst:?} to be served again");
+    assert!(
+        worst < Duration::from_secs(10),
+        "a client needed {worst:?} to be served again"
+    );
     drop(service);
     // Every file of the killed instances was cleaned up by the restarted ones.
     let left = settle_domain_files(&domain, Some(0));
-    assert!(left.is_empty(), "stale files after the last instance stopped: {left:?}");
+    assert!(
+        left.is_empty(),
+        "stale files after the last instance stopped: {left:?}"
+    );
 }
 
 #[test]
@@ -256,13 +325,19 @@ fn sigterm_and_sigint_exit_cleanly_without_stale_files() {
         client.step(&ep.observation(&views, false)).unwrap();
         let sent = Instant::now();
         service.signal(sig);
-        let status = service.wait_exit(Duration::from_secs(10)).expect("no exit within 10 s");
+        let status = service
+            .wait_exit(Duration::from_secs(10))
+            .expect("no exit within 10 s");
         let took = sent.elapsed();
         assert!(status.success(), "{tag}: {status:?}");
         assert!(matches!(client.health(), Err(StepError::ServiceGone)));
         drop(client);
         let left = settle_domain_files(&domain, Some(0));
-        eprintln!("FIGURE {tag}: exit {status:?} after {:.0} ms, {} files left", took.as_secs_f64() * 1e3, left.len());
+        eprintln!(
+            "FIGURE {tag}: exit {status:?} after {:.0} ms, {} files left",
+            took.as_secs_f64() * 1e3,
+            left.len()
+        );
         assert!(left.is_empty(), "{tag}: stale files {left:?}");
     }
 }
@@ -270,12 +345,24 @@ fn sigterm_and_sigint_exit_cleanly_without_stale_files() {
 #[test]
 fn corrupted_checkpoints_are_refused_at_start_up_with_a_clear_error() {
     let cases: [(&str, &str, fn(&std::path::Path)); 6] = [
-        ("truncated policy weights", "policy.safetensors", |d| truncate(&d.join("policy.safetensors"), 0.5)),
-        ("truncated planner weights", "planner.safetensors", |d| truncate(&d.join("planner.safetensors"), 0.9)),
-        ("corrupted weights header", "policy.safetensors", |d| overwrite(&d.join("policy.safetensors"), 8, b"{\"garbage\":")),
-        ("truncated config", "config.json", |d| truncate(&d.join("config.json"), 0.5)),
-        ("missing planner", "planner.safetensors", |d| std::fs::remove_file(d.join("planner.safetensors")).unwrap()),
-        ("empty weights", "policy.safetensors", |d| truncate(&d.join("policy.safetensors"), 0.0)),
+        ("truncated policy weights", "policy.safetensors", |d| {
+            truncate(&d.join("policy.safetensors"), 0.5)
+        }),
+        ("truncated planner weights", "planner.safetensors", |d| {
+            truncate(&d.join("planner.safetensors"), 0.9)
+        }),
+        ("corrupted weights header", "policy.safetensors", |d| {
+            overwrite(&d.join("policy.safetensors"), 8, b"{\"garbage\":")
+        }),
+        ("truncated config", "config.json", |d| {
+            truncate(&d.join("config.json"), 0.5)
+        }),
+        ("missing planner", "planner.safetensors", |d| {
+            std::fs::remove_file(d.join("planner.safetensors")).unwrap()
+        }),
+        ("empty weights", "policy.safetensors", |d| {
+            truncate(&d.join("policy.safetensors"), 0.0)
+        }),
     ];
     for (what, file, corrupt) in cases {
         let dir = tempfile::tempdir().unwrap();
@@ -286,11 +373,28 @@ fn corrupted_checkpoints_are_refused_at_start_up_with_a_clear_error() {
         let out = run_service_to_exit(dir.path(), &domain, "ckpt", Duration::from_secs(60));
         let took = started.elapsed();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        eprintln!("FIGURE ckpt {what}: exit {:?} after {:.0} ms: {}", out.status.code(), took.as_secs_f64() * 1e3,
-                  stderr.lines().rev().find(|l| l.contains("Error")).unwrap_or(""));
+        eprintln!(
+            "FIGURE ckpt {what}: exit {:?} after {:.0} ms: {}",
+            out.status.code(),
+            took.as_secs_f64() * 1e3,
+            stderr
+                .lines()
+                .rev()
+                .find(|l| l.contains("Error"))
+                .unwrap_or("")
+        );
         assert!(!out.status.success(), "{what}: the service started");
-        assert!(!stderr.contains("panicked"), "{what}: panic instead of an error: {stderr}");
-        assert!(stderr.contains("checkpoint") && stderr.contains(file), "{what}: the error names neither the checkpoint nor {file}: {stderr}");
-        assert!(domain_files(&domain).is_empty(), "{what}: files left behind");
+        assert!(
+            !stderr.contains("panicked"),
+            "{what}: panic instead of an error: {stderr}"
+        );
+        assert!(
+            stderr.contains("checkpoint") && stderr.contains(file),
+            "{what}: the error names neither the checkpoint nor {file}: {stderr}"
+        );
+        assert!(
+            domain_files(&domain).is_empty(),
+            "{what}: files left behind"
+        );
     }
 }

@@ -24,20 +24,25 @@ fn percentile(sorted: &[Duration], q: f64) -> Duration {
 
 #[test]
 fn eight_clients_at_full_rate_with_zero_errors() {
-    let seconds: u64 = std::env::var("SAMTM_RELIABILITY_LOAD_S").ok().and_then(|s| s.parse().ok()).unwrap_or(30);
+    let seconds: u64 = std::env::var("SAMTM_RELIABILITY_LOAD_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(30);
     let domain = unique_domain("load");
     let name = "load";
     let service = ReadyService::start(&domain, name, &[]);
     let stop = AtomicBool::new(false);
     let measuring = AtomicBool::new(false);
-    let latencies: Vec<Mutex<Vec<Duration>>> = (0..CLIENTS).map(|_| Mutex::new(Vec::new())).collect();
+    let latencies: Vec<Mutex<Vec<Duration>>> =
+        (0..CLIENTS).map(|_| Mutex::new(Vec::new())).collect();
     let errors = Mutex::new(Vec::<String>::new());
     let warm_in = Duration::from_secs(3);
     let (mut rss_start, mut rss_peak, mut rss_end) = (0, 0, 0);
     let mut measured = Duration::ZERO;
     let (before, after) = std::thread::scope(|scope| {
         for i in 0..CLIENTS {
-            let (domain, stop, measuring, latencies, errors) = (&domain, &stop, &measuring, &latencies, &errors);
+            let (domain, stop, measuring, latencies, errors) =
+                (&domain, &stop, &measuring, &latencies, &errors);
             scope.spawn(move || {
                 let mut client = connect(domain, name).unwrap();
                 let mut ep = SyntheticEpisode::new(300 + i as u64, proprio_dim());
@@ -47,12 +52,18 @@ fn eight_clients_at_full_rate_with_zero_errors() {
                     // Episodes of 200 steps, so session starts are part of the load.
                     if client.next_step() % 200 == 0 {
                         episode += 1;
-                        client.start_episode(EpisodeOptions { episode_id: episode, seed: 300 + i as u64, ..Default::default() });
+                        client.start_episode(EpisodeOptions {
+                            episode_id: episode,
+                            seed: 300 + i as u64,
+                            ..Default::default()
+                        });
                     }
                     ep.render(client.next_step());
                     let views = ep.views();
                     match client.step_into(&ep.observation(&views, false), &mut out) {
-                        Ok(()) if measuring.load(Ordering::Relaxed) => latencies[i].lock().unwrap().push(out.round_trip),
+                        Ok(()) if measuring.load(Ordering::Relaxed) => {
+                            latencies[i].lock().unwrap().push(out.round_trip)
+                        }
                         Ok(()) => {}
                         Err(e) => errors.lock().unwrap().push(format!("client {i}: {e}")),
                     }
@@ -64,7 +75,10 @@ fn eight_clients_at_full_rate_with_zero_errors() {
         std::thread::sleep(warm_in);
         let warm_deadline = Instant::now() + Duration::from_secs(120);
         while health.health().unwrap().get(Metric::ModelSteps) < 4 * CLIENTS as u64 {
-            assert!(Instant::now() < warm_deadline, "clients not served during the warm-in");
+            assert!(
+                Instant::now() < warm_deadline,
+                "clients not served during the warm-in"
+            );
             std::thread::sleep(Duration::from_millis(50));
         }
         let before = health.health().unwrap();
@@ -74,12 +88,17 @@ fn eight_clients_at_full_rate_with_zero_errors() {
         let end = started + Duration::from_secs(seconds);
         let mut next_print = started + Duration::from_secs(60);
         while Instant::now() < end {
-            std::thread::sleep(Duration::from_millis(200).min(end.saturating_duration_since(Instant::now())));
+            std::thread::sleep(
+                Duration::from_millis(200).min(end.saturating_duration_since(Instant::now())),
+            );
             let rss = rss_kib(service.pid());
             rss_peak = rss_peak.max(rss);
             if Instant::now() >= next_print {
                 next_print += Duration::from_secs(60);
-                eprintln!("load t={:.0}s service RSS {rss} KiB", started.elapsed().as_secs_f64());
+                eprintln!(
+                    "load t={:.0}s service RSS {rss} KiB",
+                    started.elapsed().as_secs_f64()
+                );
             }
         }
         measuring.store(false, Ordering::Relaxed);
@@ -90,7 +109,10 @@ fn eight_clients_at_full_rate_with_zero_errors() {
         (before, after)
     });
     let per_client: Vec<usize> = latencies.iter().map(|l| l.lock().unwrap().len()).collect();
-    let mut all: Vec<Duration> = latencies.into_iter().flat_map(|l| l.into_inner().unwrap()).collect();
+    let mut all: Vec<Duration> = latencies
+        .into_iter()
+        .flat_map(|l| l.into_inner().unwrap())
+        .collect();
     all.sort();
     let total = all.len();
     let errors = errors.into_inner().unwrap();
@@ -110,10 +132,25 @@ fn eight_clients_at_full_rate_with_zero_errors() {
         after.get(Metric::ModelSteps) - before.get(Metric::ModelSteps),
         after.get(Metric::P99Ns) as f64 / 1e6,
     );
-    assert!(errors.is_empty(), "{} errors, first: {:?}", errors.len(), errors.first());
-    assert_eq!(after.get(Metric::Errors), before.get(Metric::Errors), "the service counted errors");
+    assert!(
+        errors.is_empty(),
+        "{} errors, first: {:?}",
+        errors.len(),
+        errors.first()
+    );
+    assert_eq!(
+        after.get(Metric::Errors),
+        before.get(Metric::Errors),
+        "the service counted errors"
+    );
     let mean = total / CLIENTS;
-    assert!(per_client.iter().all(|&n| n * 4 >= mean), "a client was starved: {per_client:?}");
+    assert!(
+        per_client.iter().all(|&n| n * 4 >= mean),
+        "a client was starved: {per_client:?}"
+    );
     // Memory stays flat once warm (after the 3 s warm-in): at most 2 MiB of allocator slack.
-    assert!(rss_end <= rss_start + 2048, "service RSS grew {rss_start} -> {rss_end} KiB over {total} steps");
+    assert!(
+        rss_end <= rss_start + 2048,
+        "service RSS grew {rss_start} -> {rss_end} KiB over {total} steps"
+    );
 }

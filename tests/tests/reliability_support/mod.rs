@@ -50,7 +50,10 @@ impl ReadyService {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 if line.ends_with("serving") || line.contains(" serving ") {
                     let _ = tx.send(Instant::now());
-                } else if line.contains("WARN") || line.contains("ERROR") || line.contains("panicked") {
+                } else if line.contains("WARN")
+                    || line.contains("ERROR")
+                    || line.contains("panicked")
+                {
                     let _ = writeln!(std::io::stderr(), "service: {line}");
                 }
             }
@@ -62,7 +65,11 @@ impl ReadyService {
                 panic!("the service did not log \"serving\" within 120 s");
             }
         };
-        Self { child, spawned_at, ready_at }
+        Self {
+            child,
+            spawned_at,
+            ready_at,
+        }
     }
 
     /// Process id.
@@ -119,7 +126,9 @@ impl Drop for ReadyService {
 }
 
 fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
     for entry in entries.flatten() {
         let path = entry.path();
         if entry.file_name().to_string_lossy().starts_with(prefix) {
@@ -147,12 +156,17 @@ fn all_domain_files(domain: &str) -> Vec<PathBuf> {
 /// Every file of `domain` (shared memory in `/dev/shm`, metadata under `/tmp/iceoryx2`) except
 /// iceoryx2's node-id counter, which outlives every node on purpose.
 pub fn domain_files(domain: &str) -> Vec<PathBuf> {
-    all_domain_files(domain).into_iter().filter(|p| !is_node_id_counter(p)).collect()
+    all_domain_files(domain)
+        .into_iter()
+        .filter(|p| !is_node_id_counter(p))
+        .collect()
 }
 
 /// The node-id counter of `domain`, if it exists.
 pub fn node_id_counter(domain: &str) -> Option<PathBuf> {
-    all_domain_files(domain).into_iter().find(|p| is_node_id_counter(p))
+    all_domain_files(domain)
+        .into_iter()
+        .find(|p| is_node_id_counter(p))
 }
 
 /// Whether `path` is iceoryx2's node-id counter.
@@ -162,7 +176,10 @@ pub fn is_node_id_counter(path: &Path) -> bool {
 
 /// The shared-memory segments of `domain` (`/dev/shm` only).
 pub fn shm_files(domain: &str) -> Vec<PathBuf> {
-    domain_files(domain).into_iter().filter(|p| p.starts_with("/dev/shm")).collect()
+    domain_files(domain)
+        .into_iter()
+        .filter(|p| p.starts_with("/dev/shm"))
+        .collect()
 }
 
 /// `domain_files` once it has `want` entries (or, without `want`, once it stopped changing),
@@ -266,7 +283,10 @@ impl RawClient {
         use iceoryx2::prelude::{AllocationStrategy, PortFactory};
         use samtm_shm_schemas::ports;
         let config = samtm_shm_schemas::domain::config(domain).unwrap();
-        let node = iceoryx2::node::NodeBuilder::new().config(&config).create::<iceoryx2::prelude::ipc::Service>().unwrap();
+        let node = iceoryx2::node::NodeBuilder::new()
+            .config(&config)
+            .create::<iceoryx2::prelude::ipc::Service>()
+            .unwrap();
         let step = ports::open_step_service(&node, name).unwrap();
         let port = step
             .client_builder()
@@ -285,7 +305,12 @@ impl RawClient {
             assert!(Instant::now() < end, "no service {name} in {domain}");
             std::thread::sleep(Duration::from_millis(5));
         }
-        Self { _node: node, step, port, notifier }
+        Self {
+            _node: node,
+            step,
+            port,
+            notifier,
+        }
     }
 
     /// Sends one request; its (status, message), or None when no answer came within `timeout`.
@@ -320,7 +345,9 @@ impl RawClient {
 
 /// The wire image of a synthetic observation of the test checkpoint's shape (external + wrist
 /// view 128x128 with masks, proprio): (header with the layout filled in, slice).
-pub fn synthetic_request(ep: &samtm_tests::SyntheticEpisode) -> (samtm_shm_schemas::RequestHeader, Vec<u8>) {
+pub fn synthetic_request(
+    ep: &samtm_tests::SyntheticEpisode,
+) -> (samtm_shm_schemas::RequestHeader, Vec<u8>) {
     use samtm_shm_schemas::payload::{RequestLayout, TaskSpec};
     let views = ep.views();
     let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
@@ -356,7 +383,12 @@ pub fn deleted_shm_mappings(pid: u32) -> (usize, u64) {
         } else if line.split_whitespace().count() > 5 && line.contains('-') {
             inside = false; // the header line of another mapping
         } else if let (true, Some(v)) = (inside, line.strip_prefix("Rss:")) {
-            kib += v.trim().trim_end_matches("kB").trim().parse::<u64>().unwrap_or(0);
+            kib += v
+                .trim()
+                .trim_end_matches("kB")
+                .trim()
+                .parse::<u64>()
+                .unwrap_or(0);
         }
     }
     (count, kib)
