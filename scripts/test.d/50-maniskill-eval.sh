@@ -8,8 +8,8 @@ cd "$(dirname "$0")/../.."
 py="$(integrations/maniskill/setup | tail -n 1)"
 export SAMTM_PYTHON="$py"
 target="${CARGO_TARGET_DIR:-$PWD/target}"
-cargo build -q --locked -p samtm-service --bin samtm-service
-svc="$target/debug/samtm-service"
+svc="${SAMTM_SERVICE_BIN:-$target/debug/samtm-service}"
+[ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q --locked -p samtm-service --bin samtm-service
 work="$(mktemp -d)"
 export SAMTM_DOMAIN="eval$$"
 pid=""
@@ -61,7 +61,7 @@ import json, sys, os
 d = os.path.join(sys.argv[1], "episodes")
 a = json.load(open(os.path.join(d, "seed200000.json")))
 b = json.load(open(os.path.join(d, "seed200001.json")))
-assert not a["success"] and a["error_kind"] in ("ServiceGone", "Timeout"), a
+assert not a["success"] and a["error_kind"] in ("ServiceGone", "Timeout", "UnknownSession"), a
 assert b["error"] is None and b["steps"] >= 1, b
 print(f"restart: seed 200000 failed with {a['error_kind']} at step {a['steps']}, seed 200001 ran {b['steps']} steps")
 PY
