@@ -30,6 +30,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--proprio", type=int, default=9)
+    p.add_argument("--period", type=int, default=0, help="query period override (0: checkpoint's)")
     args = p.parse_args()
     rng = np.random.default_rng(0)
     s = args.size
@@ -42,7 +43,7 @@ def main() -> None:
         with samtm.Client(args.service, timeout=10.0, domain=args.domain, wait=wait) as c:
             lat, svc = [], []
             for t in range(args.steps + 50):
-                r = c.step(images, seg, proprio, episode_start=(t % 200 == 0))
+                r = c.step(images, seg, proprio, episode_start=(t % 200 == 0), period=args.period)
                 if t >= 50:  # warm-up
                     lat.append(r.latency_us)
                     svc.append(r.timings_us["total"])
