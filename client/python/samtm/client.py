@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import errors
-from .request import ViewInput, plan_request, prepare_views
+from .request import plan_request, prepare_views
 from .schema import (
     MESSAGE_LEN,
     PROTOCOL_VERSION,
