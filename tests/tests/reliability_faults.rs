@@ -125,10 +125,13 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
             files_after, files_before,
             "shared-memory or metadata files leaked"
         );
-        // A leak of one client's data segment per kill (>= 128 KiB) would add >= 12 MiB.
-        assert!(
-            rss_after < rss_before + 6 * 1024,
-            "service RSS grew {rss_before} -> {rss_after} KiB"
+        // Service memory: RSS is reported, not asserted: it moves by tens of MiB with the batch
+        // sizes (allocator high-water mark, see docs/reliability.md). What a killed client
+        // could leak in the service is its data segment, still mapped after its removal:
+        // that is measured directly.
+        assert_eq!(
+            mapped, 0,
+            "the service still maps {mapped} removed segments ({mapped_kib} KiB resident)"
         );
         assert!(steps.iter().all(|s| s.load(Ordering::Relaxed) > 0));
         assert!(
