@@ -138,7 +138,8 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         for t in range(args.max_steps):
             images, seg, proprio = observer(obs)
             r = client.step(images=images, segmentation=seg, proprio=proprio,
-                            episode_start=(t == 0), want_tracks=strip, seed=seed)
+                            episode_start=(t == 0), want_tracks=strip, seed=seed,
+                            period=args.period if t == 0 else 0)
             latencies.append(r.latency_us)
             service_us.append(r.timings_us["total"])
             model_runs += int(r.model_ran)
@@ -238,6 +239,7 @@ def parse_args(argv):
     p.add_argument("--reconnect-timeout", type=float, default=60.0,
                    help="seconds to wait for the service at an episode start")
     p.add_argument("--wait", choices=["block", "poll"], default="block")
+    p.add_argument("--period", type=int, default=0, help="query period s for the episodes (0: checkpoint's)")
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
