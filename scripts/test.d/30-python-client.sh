@@ -8,7 +8,7 @@ py="$(integrations/maniskill/setup --python-only | tail -n 1)"
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 export CARGO_TARGET_DIR="$target"
 svc="${SAMTM_SERVICE_BIN:-$target/debug/samtm-service}"
-[ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q --locked -p samtm-service --bin samtm-service
+[ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q -p samtm-service --bin samtm-service
 "$py" -m pip install -q --no-deps --force-reinstall ./client/python
 "$py" -c "import samtm, numpy, iceoryx2" # dependencies come from setup
 cd client/python

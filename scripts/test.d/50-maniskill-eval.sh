@@ -9,7 +9,7 @@ py="$(integrations/maniskill/setup | tail -n 1)"
 export SAMTM_PYTHON="$py"
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 svc="${SAMTM_SERVICE_BIN:-$target/debug/samtm-service}"
-[ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q --locked -p samtm-service --bin samtm-service
+[ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q -p samtm-service --bin samtm-service
 work="$(mktemp -d)"
 export SAMTM_DOMAIN="eval$$"
 pid=""

@@ -6,4 +6,4 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 echo "-- cargo check of the fuzz target (stable, no sanitizer)"
 CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target}/fuzz-check" \
-  cargo check --locked --manifest-path fuzz/Cargo.toml --all-targets 2>&1
+  cargo check --manifest-path fuzz/Cargo.toml --all-targets 2>&1
