@@ -103,7 +103,8 @@ fn inputs(ck: &Checkpoint, b: usize) -> anyhow::Result<Inputs> {
         .iter()
         .map(|&d| Ok((Tensor::arange(0f32, (b * d) as f32, &dev)?.reshape((b, d))? * 0.1)?.sin()?))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let task = (Tensor::arange(0f32, (b * p.task_dim) as f32, &dev)?.reshape((b, p.task_dim))? * 0.01)?
+    let task = (Tensor::arange(0f32, (b * p.task_dim) as f32, &dev)?.reshape((b, p.task_dim))?
+        * 0.01)?
         .cos()?;
     Ok(Inputs {
         images,
@@ -129,10 +130,11 @@ fn plan(ck: &Checkpoint, x: &Inputs) -> anyhow::Result<Vec<Tensor>> {
     let images = Tensor::cat(&x.images, 0)?;
     let points = Tensor::cat(&x.points, 0)?;
     let task = x.task.repeat((v, 1))?;
-    let tracks = ck.planner.forward(&images, &points, &task, false, false)?.tracks;
-    (0..v)
-        .map(|i| Ok(tracks.narrow(0, i * b, b)?))
-        .collect()
+    let tracks = ck
+        .planner
+        .forward(&images, &points, &task, false, false)?
+        .tracks;
+    (0..v).map(|i| Ok(tracks.narrow(0, i * b, b)?)).collect()
 }
 
 fn bench_candle(ck: &Checkpoint, args: &InferArgs, preset: &str) -> anyhow::Result<Vec<Row>> {
@@ -165,7 +167,11 @@ fn bench_candle(ck: &Checkpoint, args: &InferArgs, preset: &str) -> anyhow::Resu
         policy_step(ck, &x, &t, &mut h)?;
         Ok(())
     })?;
-    Ok(vec![row("planner", planner), row("policy", policy), row("step", step)])
+    Ok(vec![
+        row("planner", planner),
+        row("policy", policy),
+        row("step", step),
+    ])
 }
 
 fn policy_step(
@@ -194,7 +200,7 @@ fn repo_root() -> PathBuf {
         .unwrap_or_else(|| PathBuf::from("."))
 }
 
-/// Runs the reference benchmark; Ok(None) with a reason when it cannot run here.
+/// Runs the reference benchmark; `Ok(Err(reason))` when it cannot run here.
 fn bench_pytorch(
     ckpt_dir: &Path,
     args: &InferArgs,
@@ -214,7 +220,10 @@ fn bench_pytorch(
         .output()
         .with_context(|| format!("running {}", python.display()))?;
     if !probe.status.success() {
-        return Ok(Err(format!("{} has no torch/safetensors", python.display())));
+        return Ok(Err(format!(
+            "{} has no torch/safetensors",
+            python.display()
+        )));
     }
     let out = Command::new(&python)
         .arg(&script)
@@ -290,7 +299,10 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    println!("{:<8} {:<8} {:>10} {:>10}", "stage", "impl", "p50 ms", "p99 ms");
+    println!(
+        "{:<8} {:<8} {:>10} {:>10}",
+        "stage", "impl", "p50 ms", "p99 ms"
+    );
     for r in &rows {
         println!(
             "{:<8} {:<8} {:>10.3} {:>10.3}",
