@@ -7,6 +7,8 @@
 //!
 //! Case counts: `SAMTM_PROPTEST_SCALE` (default 1.0) multiplies them.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 #[path = "../../fuzz/src/lib.rs"]
 #[allow(dead_code)]
 mod decoder;

@@ -2,6 +2,8 @@
 //! They fail until the service is fixed; `docs/reliability.md` ("Open defects") describes each
 //! bug and its fix.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 mod reliability_support;
 
 use std::time::{Duration, Instant};

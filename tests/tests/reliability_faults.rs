@@ -7,6 +7,8 @@
 //! Counts: `SAMTM_RELIABILITY_KILLS` (default 100), `SAMTM_RELIABILITY_RESTARTS` (default 20).
 //! Each test prints its figures on stderr (`cargo test ... -- --nocapture`).
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 mod reliability_support;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -345,9 +347,12 @@ fn sigterm_and_sigint_exit_cleanly_without_stale_files() {
     }
 }
 
+/// What is corrupted, the file the error must name, how.
+type Corruption = (&'static str, &'static str, fn(&std::path::Path));
+
 #[test]
 fn corrupted_checkpoints_are_refused_at_start_up_with_a_clear_error() {
-    let cases: [(&str, &str, fn(&std::path::Path)); 6] = [
+    let cases: [Corruption; 6] = [
         ("truncated policy weights", "policy.safetensors", |d| {
             truncate(&d.join("policy.safetensors"), 0.5)
         }),

@@ -6,6 +6,8 @@
 //! for the soak). Figures go to stderr as `FIGURE load ...` lines; during long runs the
 //! service's RSS is printed every minute.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 mod reliability_support;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -50,7 +52,7 @@ fn eight_clients_at_full_rate_with_zero_errors() {
                 let mut episode = 0u64;
                 while !stop.load(Ordering::Relaxed) {
                     // Episodes of 200 steps, so session starts are part of the load.
-                    if client.next_step() % 200 == 0 {
+                    if client.next_step().is_multiple_of(200) {
                         episode += 1;
                         client.start_episode(EpisodeOptions {
                             episode_id: episode,

@@ -2,6 +2,8 @@
 //! name owned by one user cannot be taken over, joined or read by another user. The second user
 //! is created with `useradd` when the test runs as root; otherwise the test says it skipped.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 mod reliability_support;
 
 use std::os::unix::fs::{MetadataExt, PermissionsExt};

@@ -2,7 +2,7 @@
 //! "serving" log line), the files of an iceoryx2 domain, process memory, checkpoint corruption.
 //! Everything else comes from `samtm_tests` (domains, the test checkpoint, clients).
 
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
