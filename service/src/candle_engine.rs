@@ -64,6 +64,7 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
         decay: config.ensembling.decay as f32,
         views: config.views.iter().map(|v| role(v.role)).collect(),
         proprio_dim: policy.proprio_dims.iter().sum(),
+        task_dim: policy.task_dim,
         points_per_view: points,
         track_len: if zero_tracks { 0 } else { config.planner.horizon },
         sampling: if zero_tracks { None } else { Some(config.sampling.clone()) },

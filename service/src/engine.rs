@@ -20,6 +20,8 @@ pub struct EngineSpec {
     pub views: Vec<ViewRole>,
     /// Proprio values the model expects.
     pub proprio_dim: usize,
+    /// Length of the task embedding the model takes.
+    pub task_dim: usize,
     /// Query points per view (0 for BC: no planner).
     pub points_per_view: usize,
     /// Time steps per predicted track.
@@ -122,6 +124,7 @@ impl NoopEngine {
             decay: 0.1,
             views: vec![ViewRole::External, ViewRole::Wrist],
             proprio_dim: 9,
+            task_dim: 0,
             points_per_view: 0,
             track_len: 0,
             sampling: None,

@@ -150,7 +150,7 @@ impl Ensembler {
         for j in 0..self.len {
             let slot = (self.head + j) % cap;
             let start = self.starts[slot];
-            if step < start || step >= start + k as u64 {
+            if step < start || step - start >= k as u64 {
                 continue;
             }
             let w = (-(self.params.decay as f64) * i as f64).exp();

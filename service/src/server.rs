@@ -11,7 +11,7 @@ use samtm_sampler::{Sampler, Scratch};
 use samtm_shm_schemas::client_to_service::{FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS};
 use samtm_shm_schemas::payload::{write_f32s, ResponseLayout};
 use samtm_shm_schemas::service_to_client::{RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN};
-use samtm_shm_schemas::validate::{self, StepRef};
+use samtm_shm_schemas::validate::{self, StepRef, TaskRef};
 use samtm_shm_schemas::{
     domain, Metric, RequestHeader, RequestKind, ResponseHeader, Stage, Status, MAX_RESPONSE_BYTES,
     NUM_STAGES,
@@ -323,6 +323,20 @@ impl<E: Engine> Server<E> {
             return Err((Status::InvalidInput,
                 format!("{} proprio values sent, the model takes {}", step.proprio_len(), spec.proprio_dim)));
         }
+        // Checked here, not in the engine: a bad task must fail its own step only, never the
+        // batch it would have joined.
+        match step.task {
+            TaskRef::None => {}
+            TaskRef::Embedding(bytes) if bytes.len() == spec.task_dim * 4 => {}
+            TaskRef::Embedding(bytes) => {
+                return Err((Status::InvalidInput,
+                    format!("task embedding has {} values, the model takes {}", bytes.len() / 4, spec.task_dim)));
+            }
+            TaskRef::Text(_) => {
+                return Err((Status::InvalidInput,
+                    "this checkpoint has no text encoder; send a task embedding".to_owned()));
+            }
+        }
         if let Some(sampler) = &self.sampler {
             query_points::check_masks(sampler, step).map_err(|e| (Status::MasksRequired, e.to_string()))?;
         }
@@ -468,6 +482,10 @@ impl<E: Engine> Server<E> {
                 }
                 Err(e) => {
                     warn!(error = %e, "batch failed");
+                    // the session keeps its history: a failed batch must not reset the episode
+                    if let Some(session) = self.sessions.get_mut(header.session_id) {
+                        session.state = state;
+                    }
                     self.reply_error(p.request, &header, Status::Internal, &e.to_string());
                     continue;
                 }

@@ -116,7 +116,8 @@ impl<S: Default> SessionTable<S> {
     /// Looks up session `id` for `step`, checking the step order.
     pub fn get_for_step(&mut self, id: u64, step: u64, now: Instant) -> Result<&mut Session<S>, SessionError> {
         let session = self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))?;
-        let expected = session.last_step.map_or(session.first_step, |s| s + 1);
+        // saturating: a step index near u64::MAX must be answered with an error, never overflow
+        let expected = session.last_step.map_or(session.first_step, |s| s.saturating_add(1));
         if step != expected {
             return Err(SessionError::OutOfOrder { got: step, expected });
         }
@@ -130,7 +131,7 @@ impl<S: Default> SessionTable<S> {
         self.sessions
             .values()
             .filter(|s| !queued(s.id))
-            .filter(|s| s.is_query_step(s.last_step.map_or(s.first_step, |t| t + 1)))
+            .filter(|s| s.is_query_step(s.last_step.map_or(s.first_step, |t| t.saturating_add(1))))
             .count()
     }
 
