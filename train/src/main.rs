@@ -147,6 +147,9 @@ struct PlannerCmd {
     /// Use only the first N episode files.
     #[arg(long)]
     max_episodes: Option<usize>,
+    /// Start from the weights of this planner folder (fine-tuning; same dimensions).
+    #[arg(long)]
+    init: Option<PathBuf>,
     #[command(flatten)]
     opts: LoopOpts,
 }
@@ -235,6 +238,7 @@ fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
     args.val_fraction = cmd.val_fraction;
     args.max_val_samples = cmd.max_val_samples;
     args.max_episodes = cmd.max_episodes;
+    args.init = cmd.init.clone();
     args.augment = cmd.opts.augment();
     let report = train_planner(args, &cmd.out, cmd.opts.run_options())?;
     println!(

@@ -39,6 +39,9 @@ pub struct PlannerArgs {
     pub recon_weight: f64,
     /// Largest query-to-tracked-point distance for a supervised point (pixels).
     pub max_match_px: f32,
+    /// Start from this planner folder's weights (fine-tuning) instead of a seeded init.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
     pub train: LoopConfig,
 }
 
@@ -57,6 +60,7 @@ impl PlannerArgs {
             track_weight: 10.0,
             recon_weight: 1.0,
             max_match_px: 3.0,
+            init: None,
             train,
         }
     }
@@ -159,6 +163,12 @@ impl PlannerTask {
         let (varmap, planner) = crate::model_init::seeded_varmap(args.train.seed, &device, |vb| {
             TrackPlanner::new(&cfg, vb)
         })?;
+        if let Some(init) = &args.init {
+            // Same dimensions required: every variable must be in the file with its shape.
+            let mut vm = varmap.clone();
+            vm.load(init.join(PLANNER_FILE))?;
+            tracing::info!(init = %init.display(), "planner initialised from a checkpoint");
+        }
         let mut queries = QueryBuilder::new(args.config.sampling.clone())?;
         queries.max_match_px = args.max_match_px;
         Ok(Self {

@@ -115,6 +115,8 @@ pub fn plot_losses(history: &History, title: &str, path: &Path) -> Result<(), Tr
             .x_desc("step")
             .y_desc("loss")
             .label_style((FAMILY, 13))
+            .light_line_style(RGBColor(246, 246, 246))
+            .x_label_formatter(&|v| format!("{v:.0}"))
             .y_label_formatter(&|v| format!("{v:.0e}"))
             .draw()
             .map_err(plot_err)?;
