@@ -24,7 +24,7 @@ use samtm_shm_schemas::{
 
 use crate::error::{ConnectError, StepError};
 use crate::observation::{EpisodeOptions, Observation};
-use crate::result::{Health, StepResult, Tracks};
+use crate::result::{Health, StepResult};
 
 /// How the client waits for a response.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -160,7 +160,11 @@ impl Client {
 
     fn wait_for_service(&mut self, timeout: Duration) -> Result<(), ConnectError> {
         let deadline = Instant::now() + timeout;
-        let timed_out = || ConnectError::Timeout { name: self.config.name.clone(), timeout };
+        let name = self.config.name.clone();
+        let timed_out = || ConnectError::Timeout {
+            name: name.clone(),
+            timeout,
+        };
         loop {
             if self.service_present() {
                 match self.health() {
@@ -223,7 +227,11 @@ impl Client {
     }
 
     /// Like `step`, reusing `out`'s buffers (no allocation once warm).
-    pub fn step_into(&mut self, obs: &Observation<'_>, out: &mut StepResult) -> Result<(), StepError> {
+    pub fn step_into(
+        &mut self,
+        obs: &Observation<'_>,
+        out: &mut StepResult,
+    ) -> Result<(), StepError> {
         let started = Instant::now();
         let mut specs = [samtm_shm_schemas::payload::ViewSpec {
             role: samtm_shm_schemas::ViewRole::External,
@@ -232,21 +240,34 @@ impl Client {
             has_segmentation: false,
         }; samtm_shm_schemas::MAX_VIEWS];
         if obs.views.is_empty() || obs.views.len() > specs.len() {
-            return Err(StepError::InvalidInput(format!("{} views; 1 to 4 are allowed", obs.views.len())));
+            return Err(StepError::InvalidInput(format!(
+                "{} views; 1 to 4 are allowed",
+                obs.views.len()
+            )));
         }
         for (i, (view, spec)) in obs.views.iter().zip(specs.iter_mut()).enumerate() {
             let pixels = view.width as usize * view.height as usize;
             if view.rgb.len() != pixels * 3 {
                 return Err(StepError::InvalidInput(format!(
-                    "view {i}: {} RGB bytes for {}x{}", view.rgb.len(), view.width, view.height)));
+                    "view {i}: {} RGB bytes for {}x{}",
+                    view.rgb.len(),
+                    view.width,
+                    view.height
+                )));
             }
             if view.segmentation.is_some_and(|s| s.len() != pixels) {
-                return Err(StepError::InvalidInput(format!("view {i}: segmentation size differs from the image")));
+                return Err(StepError::InvalidInput(format!(
+                    "view {i}: segmentation size differs from the image"
+                )));
             }
             *spec = view.spec();
         }
-        let layout = RequestLayout::plan(&specs[..obs.views.len()], obs.proprio.len(), obs.task.spec())
-            .map_err(|e| StepError::InvalidInput(e.to_string()))?;
+        let layout = RequestLayout::plan(
+            &specs[..obs.views.len()],
+            obs.proprio.len(),
+            obs.task.spec(),
+        )
+        .map_err(|e| StepError::InvalidInput(e.to_string()))?;
 
         let mut header = RequestHeader {
             kind: RequestKind::Step as u32,
@@ -269,7 +290,9 @@ impl Client {
                 header.override_decay = m;
             }
         }
-        let pending = self.send(header, layout.total_len, |buf| write_observation(buf, obs, &layout))?;
+        let pending = self.send(header, layout.total_len, |buf| {
+            write_observation(buf, obs, &layout)
+        })?;
         let response = self.wait(&pending)?;
         let result = decode_step(&response, out);
         drop(response);
@@ -283,14 +306,20 @@ impl Client {
 
     /// Asks the service for its health and metrics.
     pub fn health(&mut self) -> Result<Health, StepError> {
-        let header = RequestHeader { kind: RequestKind::Health as u32, ..RequestHeader::default() };
+        let header = RequestHeader {
+            kind: RequestKind::Health as u32,
+            ..RequestHeader::default()
+        };
         let pending = self.send(header, 0, |_| {})?;
         let response = self.wait(&pending)?;
         check_status(response.user_header())?;
         let mut health = Health::default();
         let bytes = response.payload();
         if bytes.len() < NUM_METRICS * 8 {
-            return Err(StepError::Protocol(format!("health response has {} bytes", bytes.len())));
+            return Err(StepError::Protocol(format!(
+                "health response has {} bytes",
+                bytes.len()
+            )));
         }
         for (v, c) in health.metrics.iter_mut().zip(bytes.chunks_exact(8)) {
             *v = u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
@@ -338,7 +367,9 @@ impl Client {
         // layout, padding included; header-only requests have an empty slice).
         #[allow(unsafe_code)]
         let request = unsafe { request.assume_init() };
-        let pending = request.send().map_err(|e| StepError::Ipc(format!("send: {e:?}")))?;
+        let pending = request
+            .send()
+            .map_err(|e| StepError::Ipc(format!("send: {e:?}")))?;
         if self.config.notify_service {
             let _ = self.notifier.notify();
         }
@@ -414,13 +445,17 @@ fn write_observation(buf: &mut [MaybeUninit<u8>], obs: &Observation<'_>, layout:
 
 fn check_status(h: &ResponseHeader) -> Result<(), StepError> {
     if h.protocol_version != PROTOCOL_VERSION {
-        return Err(StepError::VersionMismatch { service: h.protocol_version, client: PROTOCOL_VERSION });
+        return Err(StepError::VersionMismatch {
+            service: h.protocol_version,
+            client: PROTOCOL_VERSION,
+        });
     }
     match Status::from_u32(h.status) {
         Some(Status::Ok) => Ok(()),
-        Some(Status::VersionMismatch) => {
-            Err(StepError::VersionMismatch { service: h.protocol_version, client: PROTOCOL_VERSION })
-        }
+        Some(Status::VersionMismatch) => Err(StepError::VersionMismatch {
+            service: h.protocol_version,
+            client: PROTOCOL_VERSION,
+        }),
         Some(Status::InvalidInput) => Err(StepError::InvalidInput(h.message())),
         Some(Status::UnknownSession) => Err(StepError::UnknownSession(h.message())),
         Some(Status::MasksRequired) => Err(StepError::MasksRequired(h.message())),
@@ -445,11 +480,26 @@ fn decode_step(response: &Resp, out: &mut StepResult) -> Result<(), StepError> {
     out.model_ran = h.flags & RESP_FLAG_MODEL_RAN != 0;
     out.timings_us = h.timings_us;
     out.tracks = if h.flags & RESP_FLAG_HAS_TRACKS != 0 {
-        let (v, p, t) = (h.track_views as usize, h.track_points as usize, h.track_len as usize);
+        let (v, p, t) = (
+            h.track_views as usize,
+            h.track_points as usize,
+            h.track_len as usize,
+        );
         let mut tracks = out.tracks.take().unwrap_or_default();
-        read_f32s(bytes, h.tracks_offset as usize, v * p * t * 2, &mut tracks.tracks).ok_or_else(|| bad("tracks"))?;
-        read_f32s(bytes, h.query_points_offset as usize, v * p * 2, &mut tracks.query_points)
-            .ok_or_else(|| bad("query points"))?;
+        read_f32s(
+            bytes,
+            h.tracks_offset as usize,
+            v * p * t * 2,
+            &mut tracks.tracks,
+        )
+        .ok_or_else(|| bad("tracks"))?;
+        read_f32s(
+            bytes,
+            h.query_points_offset as usize,
+            v * p * 2,
+            &mut tracks.query_points,
+        )
+        .ok_or_else(|| bad("query points"))?;
         tracks.views = v;
         tracks.points = p;
         tracks.len = t;

@@ -50,7 +50,11 @@ fn role(r: samtm_sampler::ViewRole) -> ViewRole {
 fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
     let policy = &config.policy;
     let zero_tracks = policy.zero_tracks;
-    let points = if zero_tracks { 0 } else { config.sampling.points_per_view as usize };
+    let points = if zero_tracks {
+        0
+    } else {
+        config.sampling.points_per_view as usize
+    };
     if !zero_tracks && policy.points_per_view().iter().any(|&p| p != points) {
         return Err(LoadError::Unservable(format!(
             "policy view points {:?} differ from the sampler's {points} per view",
@@ -66,16 +70,29 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
         proprio_dim: policy.proprio_dims.iter().sum(),
         task_dim: policy.task_dim,
         points_per_view: points,
-        track_len: if zero_tracks { 0 } else { config.planner.horizon },
-        sampling: if zero_tracks { None } else { Some(config.sampling.clone()) },
+        track_len: if zero_tracks {
+            0
+        } else {
+            config.planner.horizon
+        },
+        sampling: if zero_tracks {
+            None
+        } else {
+            Some(config.sampling.clone())
+        },
         description: format!("{} {:?}", config.preset, config.variant),
     };
     use samtm_shm_schemas::*;
-    if spec.action_dim > MAX_ACTION_DIM || spec.chunk > MAX_CHUNK || spec.views.len() > MAX_VIEWS
-        || spec.proprio_dim > MAX_PROPRIO || spec.points_per_view > MAX_TRACK_POINTS
+    if spec.action_dim > MAX_ACTION_DIM
+        || spec.chunk > MAX_CHUNK
+        || spec.views.len() > MAX_VIEWS
+        || spec.proprio_dim > MAX_PROPRIO
+        || spec.points_per_view > MAX_TRACK_POINTS
         || spec.track_len > MAX_TRACK_LEN
     {
-        return Err(LoadError::Unservable(format!("shape {spec:?} exceeds the protocol limits")));
+        return Err(LoadError::Unservable(format!(
+            "shape {spec:?} exceeds the protocol limits"
+        )));
     }
     Ok(spec)
 }
@@ -117,10 +134,17 @@ impl CandleEngine {
             for (vi, view) in input.step.views().enumerate() {
                 // view-major: all sessions of view 0, then view 1 (one tensor per view).
                 let at = (vi * b + bi) * plane;
-                let ok = resize_rgb_chw(view.rgb, view.width as usize, view.height as usize, side,
-                    &mut self.images[at..at + plane]);
+                let ok = resize_rgb_chw(
+                    view.rgb,
+                    view.width as usize,
+                    view.height as usize,
+                    side,
+                    &mut self.images[at..at + plane],
+                );
                 if !ok {
-                    return Err(EngineError::Input(format!("view {vi} has inconsistent sizes")));
+                    return Err(EngineError::Input(format!(
+                        "view {vi} has inconsistent sizes"
+                    )));
                 }
             }
         }
@@ -132,7 +156,12 @@ impl CandleEngine {
                 *x = input.step.proprio_at(i);
             }
             let mut start = 0;
-            for (g, stats) in cfg.policy.proprio_dims.iter().zip(&cfg.normalization.proprio) {
+            for (g, stats) in cfg
+                .policy
+                .proprio_dims
+                .iter()
+                .zip(&cfg.normalization.proprio)
+            {
                 stats.normalize(&mut row[start..start + g]);
                 start += g;
             }
@@ -150,11 +179,14 @@ impl CandleEngine {
                 }
                 TaskRef::Embedding(bytes) => {
                     return Err(EngineError::Input(format!(
-                        "task embedding has {} values, the checkpoint takes {e}", bytes.len() / 4)))
+                        "task embedding has {} values, the checkpoint takes {e}",
+                        bytes.len() / 4
+                    )))
                 }
                 TaskRef::Text(_) => {
                     return Err(EngineError::Input(
-                        "this checkpoint has no text encoder; send a task embedding".into()))
+                        "this checkpoint has no text encoder; send a task embedding".into(),
+                    ))
                 }
             }
         }
@@ -162,7 +194,9 @@ impl CandleEngine {
         self.points.resize(v * b * p * 2, 0.0);
         for (bi, input) in inputs.iter().enumerate() {
             for vi in 0..v {
-                let src = input.query_points.get(vi * p * 2..(vi + 1) * p * 2)
+                let src = input
+                    .query_points
+                    .get(vi * p * 2..(vi + 1) * p * 2)
                     .ok_or_else(|| EngineError::Input("query points missing".into()))?;
                 let at = (vi * b + bi) * p * 2;
                 self.points[at..at + p * 2].copy_from_slice(src);
@@ -192,10 +226,14 @@ impl Engine for CandleEngine {
         let (b, v, side) = (inputs.len(), self.spec.views.len(), cfg.image_size);
         let (p, t_len) = (self.spec.points_per_view, self.spec.track_len);
         let plane = 3 * side * side;
-        let images_all = Tensor::from_slice(&self.images, (v * b, 3, side, side), &self.device).map_err(model_err)?;
-        let task = Tensor::from_slice(&self.task, (b, cfg.policy.task_dim), &self.device).map_err(model_err)?;
+        let images_all = Tensor::from_slice(&self.images, (v * b, 3, side, side), &self.device)
+            .map_err(model_err)?;
+        let task = Tensor::from_slice(&self.task, (b, cfg.policy.task_dim), &self.device)
+            .map_err(model_err)?;
         let mut proprio = Vec::with_capacity(cfg.policy.proprio_dims.len());
-        let proprio_all = Tensor::from_slice(&self.proprio, (b, self.spec.proprio_dim), &self.device).map_err(model_err)?;
+        let proprio_all =
+            Tensor::from_slice(&self.proprio, (b, self.spec.proprio_dim), &self.device)
+                .map_err(model_err)?;
         let mut start = 0;
         for &g in &cfg.policy.proprio_dims {
             proprio.push(proprio_all.narrow(1, start, g).map_err(model_err)?);
@@ -208,9 +246,14 @@ impl Engine for CandleEngine {
         let mut tracks_per_view = Vec::new();
         if !cfg.policy.zero_tracks {
             let _span = tracing::trace_span!("planner", batch = b * v).entered();
-            let points = Tensor::from_slice(&self.points, (v * b, p, 2), &self.device).map_err(model_err)?;
+            let points =
+                Tensor::from_slice(&self.points, (v * b, p, 2), &self.device).map_err(model_err)?;
             let task_rep = Tensor::cat(&vec![&task; v], 0).map_err(model_err)?;
-            let planned = self.checkpoint.planner.forward(&images_all, &points, &task_rep, false, false).map_err(model_err)?;
+            let planned = self
+                .checkpoint
+                .planner
+                .forward(&images_all, &points, &task_rep, false, false)
+                .map_err(model_err)?;
             for vi in 0..v {
                 tracks_per_view.push(planned.tracks.narrow(0, vi * b, b).map_err(model_err)?);
             }
@@ -222,13 +265,32 @@ impl Engine for CandleEngine {
         for vi in 0..v {
             images.push(images_all.narrow(0, vi * b, b).map_err(model_err)?);
         }
-        let step = samtm_models::PolicyStepInput { images: &images, tracks: &tracks_per_view, proprio: &proprio, task: &task };
-        let chunks = self.checkpoint.policy.step(&step, states).map_err(model_err)?;
-        let chunks: Vec<f32> = chunks.flatten_all().and_then(|t| t.to_vec1()).map_err(model_err)?;
+        let step = samtm_models::PolicyStepInput {
+            images: &images,
+            tracks: &tracks_per_view,
+            proprio: &proprio,
+            task: &task,
+        };
+        let chunks = self
+            .checkpoint
+            .policy
+            .step(&step, states)
+            .map_err(model_err)?;
+        let chunks: Vec<f32> = chunks
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(model_err)?;
         let (k, a) = (self.spec.chunk, self.spec.action_dim);
-        let dst = out.chunks.get_mut(..b * k * a).ok_or_else(|| EngineError::Input("batch too large".into()))?;
+        let dst = out
+            .chunks
+            .get_mut(..b * k * a)
+            .ok_or_else(|| EngineError::Input("batch too large".into()))?;
         if chunks.len() != dst.len() {
-            return Err(EngineError::Model(format!("policy returned {} values, expected {}", chunks.len(), dst.len())));
+            return Err(EngineError::Model(format!(
+                "policy returned {} values, expected {}",
+                chunks.len(),
+                dst.len()
+            )));
         }
         dst.copy_from_slice(&chunks);
         for row in dst.chunks_exact_mut(a) {
@@ -238,8 +300,12 @@ impl Engine for CandleEngine {
             let per = v * p * t_len * 2;
             for (vi, tracks) in tracks_per_view.iter().enumerate() {
                 // (B, T, N, 2) -> per session, view vi: points x T x 2
-                let t = tracks.permute((0, 2, 1, 3)).and_then(|t| t.contiguous()).and_then(|t| t.flatten_all())
-                    .and_then(|t| t.to_vec1::<f32>()).map_err(model_err)?;
+                let t = tracks
+                    .permute((0, 2, 1, 3))
+                    .and_then(|t| t.contiguous())
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .map_err(model_err)?;
                 for bi in 0..b {
                     let src = &t[bi * p * t_len * 2..(bi + 1) * p * t_len * 2];
                     let at = bi * per + vi * p * t_len * 2;
@@ -252,6 +318,10 @@ impl Engine for CandleEngine {
         let _ = plane;
         let t3 = Instant::now();
         let us = |d: std::time::Duration| d.as_micros().min(u32::MAX as u128) as u32;
-        Ok(EngineTimings { preprocess_us: us(t1 - t0), planner_us: us(t2 - t1), policy_us: us(t3 - t2) })
+        Ok(EngineTimings {
+            preprocess_us: us(t1 - t0),
+            planner_us: us(t2 - t1),
+            policy_us: us(t3 - t2),
+        })
     }
 }

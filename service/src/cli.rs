@@ -11,7 +11,10 @@ use crate::server::Server;
 
 /// Command line.
 #[derive(Debug, Parser)]
-#[command(name = "samtm-service", about = "Serves samtm checkpoints over iceoryx2 shared memory")]
+#[command(
+    name = "samtm-service",
+    about = "Serves samtm checkpoints over iceoryx2 shared memory"
+)]
 pub struct Cli {
     /// The command.
     #[command(subcommand)]
@@ -123,10 +126,12 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
 
 /// `init-checkpoint`.
 pub fn init_checkpoint(out: &Path, preset: &str, variant: &str, seed: u64) -> anyhow::Result<()> {
-    let preset: samtm_models::Preset = serde_json::from_value(serde_json::Value::String(preset.into()))
-        .with_context(|| format!("unknown preset {preset:?}"))?;
-    let variant: samtm_models::Variant = serde_json::from_value(serde_json::Value::String(variant.into()))
-        .with_context(|| format!("unknown variant {variant:?}"))?;
+    let preset: samtm_models::Preset =
+        serde_json::from_value(serde_json::Value::String(preset.into()))
+            .with_context(|| format!("unknown preset {preset:?}"))?;
+    let variant: samtm_models::Variant =
+        serde_json::from_value(serde_json::Value::String(variant.into()))
+            .with_context(|| format!("unknown variant {variant:?}"))?;
     let checkpoint = samtm_models::Checkpoint::init_random(preset, variant, seed)?;
     checkpoint.save(out)?;
     Ok(())
@@ -150,6 +155,11 @@ pub fn main() -> anyhow::Result<()> {
             println!("{}", samtm_shm_schemas::layout::layout_json());
             Ok(())
         }
-        Command::InitCheckpoint { out, variant, preset, seed } => init_checkpoint(&out, &preset, &variant, seed),
+        Command::InitCheckpoint {
+            out,
+            variant,
+            preset,
+            seed,
+        } => init_checkpoint(&out, &preset, &variant, seed),
     }
 }

@@ -30,7 +30,11 @@ pub struct BatchingConfig {
 
 impl Default for BatchingConfig {
     fn default() -> Self {
-        Self { enabled: true, max_batch: 8, max_wait_us: 500 }
+        Self {
+            enabled: true,
+            max_batch: 8,
+            max_wait_us: 500,
+        }
     }
 }
 
@@ -99,10 +103,14 @@ impl ServiceConfig {
     /// Reads and validates a JSON config file.
     pub fn read(path: &Path) -> Result<Self, ConfigError> {
         let shown = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { path: shown.clone(), source })?;
-        let config: Self = serde_json::from_str(&text)
-            .map_err(|source| ConfigError::Parse { path: shown, source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: shown.clone(),
+            source,
+        })?;
+        let config: Self = serde_json::from_str(&text).map_err(|source| ConfigError::Parse {
+            path: shown,
+            source,
+        })?;
         config.validate()?;
         Ok(config)
     }

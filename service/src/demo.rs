@@ -104,16 +104,29 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let episode = EpisodeData::load(&source, &config, args.steps)?;
 
     println!("samtm demo");
-    println!("  checkpoint: {} ({} {:?})", checkpoint.display(), config.preset, config.variant);
+    println!(
+        "  checkpoint: {} ({} {:?})",
+        checkpoint.display(),
+        config.preset,
+        config.variant
+    );
     if !trained {
-        println!("  NOTE: no trained checkpoint is bundled yet (assets/checkpoint); this is a FRESHLY");
-        println!("        INITIALISED, UNTRAINED samtm-small network: its actions are not meaningful.");
+        println!(
+            "  NOTE: no trained checkpoint is bundled yet (assets/checkpoint); this is a FRESHLY"
+        );
+        println!(
+            "        INITIALISED, UNTRAINED samtm-small network: its actions are not meaningful."
+        );
     }
     match &source {
-        EpisodeSource::File(p) => println!("  episode:    {} ({} steps)", p.display(), episode.steps),
+        EpisodeSource::File(p) => {
+            println!("  episode:    {} ({} steps)", p.display(), episode.steps)
+        }
         EpisodeSource::Synthetic => {
             println!("  episode:    SYNTHETIC ({} steps of moving coloured blocks; no recorded episode is", episode.steps);
-            println!("              bundled yet, so there are no recorded actions to compare with)");
+            println!(
+                "              bundled yet, so there are no recorded actions to compare with)"
+            );
         }
     }
 
@@ -132,28 +145,47 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         .spawn()
         .context("starting samtm-service serve")?;
     let _service = ServiceChild(child);
-    println!("  service:    samtm-service serve (pid {}), domain {domain}, {wait} mode", _service.0.id());
+    println!(
+        "  service:    samtm-service serve (pid {}), domain {domain}, {wait} mode",
+        _service.0.id()
+    );
 
     let mut client = Client::connect(ClientConfig {
         name: "demo".into(),
         domain: Some(domain.clone()),
         connect_timeout: Duration::from_secs(120),
         request_timeout: Duration::from_secs(10),
-        wait: if wait == "poll" { ClientWait::Poll } else { ClientWait::Blocking },
+        wait: if wait == "poll" {
+            ClientWait::Poll
+        } else {
+            ClientWait::Blocking
+        },
         ..ClientConfig::default()
     })
     .context("connecting to the service")?;
-    client.start_episode(EpisodeOptions { episode_id: 1, seed: 7, ..EpisodeOptions::default() });
+    client.start_episode(EpisodeOptions {
+        episode_id: 1,
+        seed: 7,
+        ..EpisodeOptions::default()
+    });
 
     println!();
-    println!("{:>4}  {:>5}  {:<44}  {:<44}  {:>9}", "step", "model", "served action (first 6)", "recorded action (first 6)", "rtt us");
+    println!(
+        "{:>4}  {:>5}  {:<44}  {:<44}  {:>9}",
+        "step", "model", "served action (first 6)", "recorded action (first 6)", "rtt us"
+    );
     let mut rtts = Vec::new();
     let mut model_rtts = Vec::new();
     let mut stage_sum = [0u64; samtm_shm_schemas::NUM_STAGES];
     let mut model_steps = 0u64;
     for t in 0..episode.steps {
         let views: Vec<View<'_>> = episode.views(t);
-        let obs = Observation { views: &views, proprio: episode.proprio(t), task: Default::default(), want_tracks: false };
+        let obs = Observation {
+            views: &views,
+            proprio: episode.proprio(t),
+            task: Default::default(),
+            want_tracks: false,
+        };
         let served = client.step(&obs).with_context(|| format!("step {t}"))?;
         let rtt = served.round_trip.as_secs_f64() * 1e6;
         rtts.push(rtt);
@@ -164,9 +196,15 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
                 *s += v as u64;
             }
         }
-        let recorded = episode.action(t).map_or_else(|| "n/a".to_owned(), |a| fmt_vec(a, 6));
-        println!("{t:>4}  {:>5}  {:<44}  {:<44}  {rtt:>9.0}", if served.model_ran { "ran" } else { "chunk" },
-            fmt_vec(&served.action, 6), recorded);
+        let recorded = episode
+            .action(t)
+            .map_or_else(|| "n/a".to_owned(), |a| fmt_vec(a, 6));
+        println!(
+            "{t:>4}  {:>5}  {:<44}  {:<44}  {rtt:>9.0}",
+            if served.model_ran { "ran" } else { "chunk" },
+            fmt_vec(&served.action, 6),
+            recorded
+        );
     }
     let health = client.health()?;
     client.end_session()?;
@@ -175,17 +213,25 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let non_model: Vec<f64> = Vec::new();
     let _ = non_model;
     println!();
-    println!("latency (client round trip, {} steps): p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-        rtts.len(), percentile(&rtts, 0.5), percentile(&rtts, 0.99), rtts.last().copied().unwrap_or(0.0));
+    println!(
+        "latency (client round trip, {} steps): p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        rtts.len(),
+        percentile(&rtts, 0.5),
+        percentile(&rtts, 0.99),
+        rtts.last().copied().unwrap_or(0.0)
+    );
     if model_steps > 0 {
         let mean = |i: samtm_shm_schemas::Stage| stage_sum[i as usize] as f64 / model_steps as f64;
         use samtm_shm_schemas::Stage;
         println!("  steps that ran the model ({model_steps}): p50 {:.0} us; service-side mean: preprocess {:.0} us, planner {:.0} us, policy {:.0} us, total {:.0} us",
             percentile(&model_rtts, 0.5), mean(Stage::Preprocess), mean(Stage::Planner), mean(Stage::Policy), mean(Stage::Total));
     }
-    println!("service metrics: {} requests, {} errors, {} model runs",
-        health.get(samtm_client::Metric::Requests), health.get(samtm_client::Metric::Errors),
-        health.get(samtm_client::Metric::ModelRuns));
+    println!(
+        "service metrics: {} requests, {} errors, {} model runs",
+        health.get(samtm_client::Metric::Requests),
+        health.get(samtm_client::Metric::Errors),
+        health.get(samtm_client::Metric::ModelRuns)
+    );
     if health.get(samtm_client::Metric::Errors) > 0 {
         bail!("the service reported errors");
     }

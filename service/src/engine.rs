@@ -158,7 +158,11 @@ impl Engine for NoopEngine {
                 .ok_or_else(|| EngineError::Input("batch larger than the output buffer".into()))?;
             for (j, row) in chunk.chunks_exact_mut(a).enumerate() {
                 for (i, v) in row.iter_mut().enumerate() {
-                    let p = if i < input.step.proprio_len() { input.step.proprio_at(i) } else { 0.0 };
+                    let p = if i < input.step.proprio_len() {
+                        input.step.proprio_at(i)
+                    } else {
+                        0.0
+                    };
                     *v = p + j as f32;
                 }
             }

@@ -113,7 +113,10 @@ impl Ensembler {
     pub fn push(&mut self, start: u64, chunk: &[f32]) -> Result<(), EnsembleError> {
         let n = self.params.chunk * self.params.action_dim;
         if chunk.len() != n {
-            return Err(EnsembleError::ChunkLen { got: chunk.len(), expected: n });
+            return Err(EnsembleError::ChunkLen {
+                got: chunk.len(),
+                expected: n,
+            });
         }
         let cap = self.starts.len();
         let slot = (self.head + self.len) % cap;
@@ -141,7 +144,10 @@ impl Ensembler {
     pub fn action(&self, step: u64, out: &mut [f32]) -> Result<(), EnsembleError> {
         let (k, a) = (self.params.chunk, self.params.action_dim);
         if out.len() != a {
-            return Err(EnsembleError::ChunkLen { got: out.len(), expected: a });
+            return Err(EnsembleError::ChunkLen {
+                got: out.len(),
+                expected: a,
+            });
         }
         out.fill(0.0);
         let cap = self.starts.len();
@@ -176,7 +182,12 @@ mod tests {
     use super::*;
 
     fn params(k: usize, s: usize, m: f32) -> EnsembleParams {
-        EnsembleParams { chunk: k, period: s, action_dim: 2, decay: m }
+        EnsembleParams {
+            chunk: k,
+            period: s,
+            action_dim: 2,
+            decay: m,
+        }
     }
 
     #[test]

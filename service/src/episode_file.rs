@@ -45,25 +45,52 @@ fn role_of(r: samtm_sampler::ViewRole) -> ViewRole {
 }
 
 fn f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+impl std::fmt::Debug for EpisodeData {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EpisodeData")
+            .field("steps", &self.steps)
+            .field("views", &self.views.len())
+            .finish()
+    }
 }
 
 impl EpisodeData {
     /// Loads at most `max_steps` steps.
-    pub fn load(source: &EpisodeSource, config: &CheckpointConfig, max_steps: usize) -> anyhow::Result<Self> {
+    pub fn load(
+        source: &EpisodeSource,
+        config: &CheckpointConfig,
+        max_steps: usize,
+    ) -> anyhow::Result<Self> {
         match source {
             EpisodeSource::File(path) => Self::from_file(path, config, max_steps),
             EpisodeSource::Synthetic => Ok(Self::synthetic(config, max_steps)),
         }
     }
 
-    fn from_file(path: &std::path::Path, config: &CheckpointConfig, max_steps: usize) -> anyhow::Result<Self> {
+    fn from_file(
+        path: &std::path::Path,
+        config: &CheckpointConfig,
+        max_steps: usize,
+    ) -> anyhow::Result<Self> {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let st = SafeTensors::deserialize(&bytes).with_context(|| format!("parsing {}", path.display()))?;
+        let st = SafeTensors::deserialize(&bytes)
+            .with_context(|| format!("parsing {}", path.display()))?;
         let get = |name: &str, dtype: Dtype| -> anyhow::Result<(Vec<usize>, &[u8])> {
-            let t = st.tensor(name).with_context(|| format!("{}: tensor {name:?}", path.display()))?;
+            let t = st
+                .tensor(name)
+                .with_context(|| format!("{}: tensor {name:?}", path.display()))?;
             if t.dtype() != dtype {
-                bail!("{}: tensor {name:?} is {:?}, expected {dtype:?}", path.display(), t.dtype());
+                bail!(
+                    "{}: tensor {name:?} is {:?}, expected {dtype:?}",
+                    path.display(),
+                    t.dtype()
+                );
             }
             Ok((t.shape().to_vec(), t.data()))
         };
@@ -73,7 +100,10 @@ impl EpisodeData {
         let proprio_dim = pshape.get(1).copied().unwrap_or(0);
         let want: usize = config.policy.proprio_dims.iter().sum();
         if proprio_dim != want {
-            bail!("{}: proprio has {proprio_dim} values, the checkpoint takes {want}", path.display());
+            bail!(
+                "{}: proprio has {proprio_dim} values, the checkpoint takes {want}",
+                path.display()
+            );
         }
         let mut views = Vec::new();
         for spec in &config.views {
@@ -98,13 +128,24 @@ impl EpisodeData {
             }
             Err(_) => None,
         };
-        Ok(Self { steps, views, proprio: f32s(&pdata[..steps * proprio_dim * 4]), proprio_dim, actions })
+        Ok(Self {
+            steps,
+            views,
+            proprio: f32s(&pdata[..steps * proprio_dim * 4]),
+            proprio_dim,
+            actions,
+        })
     }
 
     fn synthetic(config: &CheckpointConfig, steps: usize) -> Self {
         let (w, h) = (128usize, 128usize);
         let labels: Vec<u8> = config.sampling.quotas.iter().map(|q| q.label).collect();
-        let colours = [[220u8, 60, 60], [60, 200, 80], [70, 90, 230], [230, 200, 40]];
+        let colours = [
+            [220u8, 60, 60],
+            [60, 200, 80],
+            [70, 90, 230],
+            [230, 200, 40],
+        ];
         let mut views = Vec::new();
         for (vi, spec) in config.views.iter().enumerate() {
             let mut rgb = vec![0u8; steps * w * h * 3];
@@ -128,13 +169,25 @@ impl EpisodeData {
                     }
                 }
             }
-            views.push(ViewData { role: role_of(spec.role), width: w as u32, height: h as u32, rgb, seg: Some(seg) });
+            views.push(ViewData {
+                role: role_of(spec.role),
+                width: w as u32,
+                height: h as u32,
+                rgb,
+                seg: Some(seg),
+            });
         }
         let proprio_dim: usize = config.policy.proprio_dims.iter().sum();
         let proprio = (0..steps * proprio_dim)
             .map(|i| ((i / proprio_dim) as f32 * 0.05 + (i % proprio_dim) as f32).sin() * 0.5)
             .collect();
-        Self { steps, views, proprio, proprio_dim, actions: None }
+        Self {
+            steps,
+            views,
+            proprio,
+            proprio_dim,
+            actions: None,
+        }
     }
 
     /// The views of step `t`.

@@ -9,9 +9,9 @@ pub mod candle_engine;
 pub mod cli;
 pub mod config;
 pub mod demo;
-pub mod episode_file;
 pub mod engine;
 pub mod ensembler;
+pub mod episode_file;
 pub mod metrics;
 pub mod query_points;
 pub mod server;
@@ -21,5 +21,7 @@ pub mod transport;
 pub mod warmup;
 
 pub use config::{BatchingConfig, ServiceConfig, WaitMode};
-pub use engine::{BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoopEngine};
+pub use engine::{
+    BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoopEngine,
+};
 pub use server::{Server, ServerError};

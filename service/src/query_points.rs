@@ -59,7 +59,10 @@ pub fn sample(
         let (Some(xy), Some(labels)) = (xy, labels) else {
             return Err(QueryPointError::Sample(
                 i,
-                samtm_sampler::SampleError::PointsLen { got: out_xy.len(), expected: (i + 1) * 2 * p },
+                samtm_sampler::SampleError::PointsLen {
+                    got: out_xy.len(),
+                    expected: (i + 1) * 2 * p,
+                },
             ));
         };
         // Grid views ignore the map; give them an all-background map of their size.

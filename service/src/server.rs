@@ -162,7 +162,10 @@ impl<E: Engine> Server<E> {
                 }
             }
             if let Some(started) = self.batch_started {
-                if !self.config.batching.enabled || started.elapsed() >= max_wait || self.nobody_else_due() {
+                if !self.config.batching.enabled
+                    || started.elapsed() >= max_wait
+                    || self.nobody_else_due()
+                {
                     self.run_batch();
                     continue;
                 }
@@ -177,7 +180,10 @@ impl<E: Engine> Server<E> {
                     if let Some(started) = self.batch_started {
                         timeout = timeout.min(max_wait.saturating_sub(started.elapsed()));
                     }
-                    if let Err(e) = self.transport.wait_for_requests(timeout.max(Duration::from_micros(1))) {
+                    if let Err(e) = self
+                        .transport
+                        .wait_for_requests(timeout.max(Duration::from_micros(1)))
+                    {
                         warn!(error = %e, "waiting for requests failed");
                         std::thread::sleep(Duration::from_millis(1));
                     }
@@ -196,9 +202,11 @@ impl<E: Engine> Server<E> {
     /// cannot grow the batch.
     fn nobody_else_due(&self) -> bool {
         let pending = &self.pending;
-        self.sessions
-            .due_excluding(|id| pending.iter().any(|p| p.request.user_header().session_id == id))
-            == 0
+        self.sessions.due_excluding(|id| {
+            pending
+                .iter()
+                .any(|p| p.request.user_header().session_id == id)
+        }) == 0
     }
 
     fn housekeeping(&mut self, now: Instant) -> Signal {
@@ -272,7 +280,11 @@ impl<E: Engine> Server<E> {
         let after_validate = Instant::now();
         timings[Stage::Validate as usize] = us(after_validate - received);
 
-        let span = trace_span!("session", session = header.session_id, step = header.step_index);
+        let span = trace_span!(
+            "session",
+            session = header.session_id,
+            step = header.step_index
+        );
         let guard = span.enter();
         if header.flags & samtm_shm_schemas::client_to_service::FLAG_EPISODE_START != 0 {
             if let Err((status, message)) = self.start_session(&request, &header, after_validate) {
@@ -280,19 +292,24 @@ impl<E: Engine> Server<E> {
                 return self.reply_error(request, &header, status, &message);
             }
         }
-        let session = match self.sessions.get_for_step(header.session_id, header.step_index, after_validate) {
-            Ok(s) => s,
-            Err(e) => {
-                let status = match e {
-                    SessionError::Unknown(_) => Status::UnknownSession,
-                    SessionError::Full(_) => Status::Rejected,
-                    _ => Status::InvalidInput,
-                };
-                drop(guard);
-                return self.reply_error(request, &header, status, &e.to_string());
-            }
-        };
-        let query = session.is_query_step(header.step_index) || session.ensembler.latest().is_none();
+        let session =
+            match self
+                .sessions
+                .get_for_step(header.session_id, header.step_index, after_validate)
+            {
+                Ok(s) => s,
+                Err(e) => {
+                    let status = match e {
+                        SessionError::Unknown(_) => Status::UnknownSession,
+                        SessionError::Full(_) => Status::Rejected,
+                        _ => Status::InvalidInput,
+                    };
+                    drop(guard);
+                    return self.reply_error(request, &header, status, &e.to_string());
+                }
+            };
+        let query =
+            session.is_query_step(header.step_index) || session.ensembler.latest().is_none();
         session.last_step = Some(header.step_index);
         drop(guard);
         let now = Instant::now();
@@ -302,7 +319,12 @@ impl<E: Engine> Server<E> {
             if self.pending.is_empty() {
                 self.batch_started = Some(now);
             }
-            self.pending.push(Pending { request, received, queued: now, timings });
+            self.pending.push(Pending {
+                request,
+                received,
+                queued: now,
+                timings,
+            });
         } else {
             self.reply_from_chunks(request, &header, received, timings);
         }
@@ -311,17 +333,32 @@ impl<E: Engine> Server<E> {
     fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), (Status, String)> {
         let spec = self.engine.spec();
         if step.num_views != spec.views.len() {
-            return Err((Status::InvalidInput,
-                format!("{} views sent, the model takes {}", step.num_views, spec.views.len())));
+            return Err((
+                Status::InvalidInput,
+                format!(
+                    "{} views sent, the model takes {}",
+                    step.num_views,
+                    spec.views.len()
+                ),
+            ));
         }
         for (i, (view, role)) in step.views().zip(&spec.views).enumerate() {
             if view.role != *role {
-                return Err((Status::InvalidInput, format!("view {i} is {:?}, the model expects {role:?}", view.role)));
+                return Err((
+                    Status::InvalidInput,
+                    format!("view {i} is {:?}, the model expects {role:?}", view.role),
+                ));
             }
         }
         if step.proprio_len() != spec.proprio_dim {
-            return Err((Status::InvalidInput,
-                format!("{} proprio values sent, the model takes {}", step.proprio_len(), spec.proprio_dim)));
+            return Err((
+                Status::InvalidInput,
+                format!(
+                    "{} proprio values sent, the model takes {}",
+                    step.proprio_len(),
+                    spec.proprio_dim
+                ),
+            ));
         }
         // Checked here, not in the engine: a bad task must fail its own step only, never the
         // batch it would have joined.
@@ -329,33 +366,81 @@ impl<E: Engine> Server<E> {
             TaskRef::None => {}
             TaskRef::Embedding(bytes) if bytes.len() == spec.task_dim * 4 => {}
             TaskRef::Embedding(bytes) => {
-                return Err((Status::InvalidInput,
-                    format!("task embedding has {} values, the model takes {}", bytes.len() / 4, spec.task_dim)));
+                return Err((
+                    Status::InvalidInput,
+                    format!(
+                        "task embedding has {} values, the model takes {}",
+                        bytes.len() / 4,
+                        spec.task_dim
+                    ),
+                ));
             }
             TaskRef::Text(_) => {
-                return Err((Status::InvalidInput,
-                    "this checkpoint has no text encoder; send a task embedding".to_owned()));
+                return Err((
+                    Status::InvalidInput,
+                    "this checkpoint has no text encoder; send a task embedding".to_owned(),
+                ));
             }
         }
         if let Some(sampler) = &self.sampler {
-            query_points::check_masks(sampler, step).map_err(|e| (Status::MasksRequired, e.to_string()))?;
+            query_points::check_masks(sampler, step)
+                .map_err(|e| (Status::MasksRequired, e.to_string()))?;
         }
         Ok(())
     }
 
-    fn start_session(&mut self, request: &Request, header: &RequestHeader, now: Instant) -> Result<(), (Status, String)> {
+    fn start_session(
+        &mut self,
+        request: &Request,
+        header: &RequestHeader,
+        now: Instant,
+    ) -> Result<(), (Status, String)> {
         let spec = self.engine.spec();
-        let chunk = if header.override_chunk == 0 { spec.chunk } else { header.override_chunk as usize };
+        let chunk = if header.override_chunk == 0 {
+            spec.chunk
+        } else {
+            header.override_chunk as usize
+        };
         if chunk > spec.chunk {
-            return Err((Status::InvalidInput, format!("chunk override {chunk} exceeds the model's k = {}", spec.chunk)));
+            return Err((
+                Status::InvalidInput,
+                format!(
+                    "chunk override {chunk} exceeds the model's k = {}",
+                    spec.chunk
+                ),
+            ));
         }
-        let period = if header.override_period == 0 { spec.period.min(chunk) } else { header.override_period as usize };
-        let decay = if header.flags & FLAG_OVERRIDE_DECAY != 0 { header.override_decay } else { spec.decay };
-        let params = EnsembleParams { chunk, period, action_dim: spec.action_dim, decay };
+        let period = if header.override_period == 0 {
+            spec.period.min(chunk)
+        } else {
+            header.override_period as usize
+        };
+        let decay = if header.flags & FLAG_OVERRIDE_DECAY != 0 {
+            header.override_decay
+        } else {
+            spec.decay
+        };
+        let params = EnsembleParams {
+            chunk,
+            period,
+            action_dim: spec.action_dim,
+            decay,
+        };
         let origin = request.origin().value();
-        match self.sessions.start(header.session_id, header.episode_id, origin, header.step_index, header.seed, params, now) {
+        match self.sessions.start(
+            header.session_id,
+            header.episode_id,
+            origin,
+            header.step_index,
+            header.seed,
+            params,
+            now,
+        ) {
             Ok(_) => {
-                debug!(session = header.session_id, chunk, period, decay, "session started");
+                debug!(
+                    session = header.session_id,
+                    chunk, period, decay, "session started"
+                );
                 Ok(())
             }
             Err(e @ SessionError::Full(_)) => Err((Status::Rejected, e.to_string())),
@@ -363,7 +448,13 @@ impl<E: Engine> Server<E> {
         }
     }
 
-    fn reply_from_chunks(&mut self, request: Request, header: &RequestHeader, received: Instant, mut timings: [u32; NUM_STAGES]) {
+    fn reply_from_chunks(
+        &mut self,
+        request: Request,
+        header: &RequestHeader,
+        received: Instant,
+        mut timings: [u32; NUM_STAGES],
+    ) {
         let start = Instant::now();
         let _span = trace_span!("ensemble", session = header.session_id).entered();
         let Some(session) = self.sessions.get_mut(header.session_id) else {
@@ -374,7 +465,10 @@ impl<E: Engine> Server<E> {
             Ok(l) => l,
             Err(e) => return self.reply_error(request, header, Status::Internal, &e.to_string()),
         };
-        if let Err(e) = session.ensembler.action(header.step_index, &mut self.action) {
+        if let Err(e) = session
+            .ensembler
+            .action(header.step_index, &mut self.action)
+        {
             return self.reply_error(request, header, Status::Internal, &e.to_string());
         }
         let Some((chunk_start, chunk)) = session.ensembler.latest() else {
@@ -410,7 +504,10 @@ impl<E: Engine> Server<E> {
         while i < pending.len() {
             let p = &pending[i];
             let header = *p.request.user_header();
-            let seed = self.sessions.get_mut(header.session_id).map_or(0, |s| s.seed);
+            let seed = self
+                .sessions
+                .get_mut(header.session_id)
+                .map_or(0, |s| s.seed);
             let result = match validate::step(p.request.user_header(), p.request.payload()) {
                 Err(e) => Err((e.status(), e.to_string())),
                 Ok(step) => match &self.sampler {
@@ -427,7 +524,9 @@ impl<E: Engine> Server<E> {
                             &mut self.query_labels[b * views * points..(b + 1) * views * points],
                         )
                         .map_err(|e| match e {
-                            QueryPointError::MasksRequired(_) => (Status::MasksRequired, e.to_string()),
+                            QueryPointError::MasksRequired(_) => {
+                                (Status::MasksRequired, e.to_string())
+                            }
                             QueryPointError::Sample(..) => (Status::InvalidInput, e.to_string()),
                         })
                     }
@@ -447,22 +546,31 @@ impl<E: Engine> Server<E> {
         states.clear();
         for p in &pending {
             let id = p.request.user_header().session_id;
-            states.push(self.sessions.get_mut(id).map(|s| std::mem::take(&mut s.state)).unwrap_or_default());
+            states.push(
+                self.sessions
+                    .get_mut(id)
+                    .map(|s| std::mem::take(&mut s.state))
+                    .unwrap_or_default(),
+            );
         }
         let inputs: Vec<EngineInput<'_>> = pending
             .iter()
             .enumerate()
             .filter_map(|(b, p)| {
-                validate::step(p.request.user_header(), p.request.payload()).ok().map(|step| EngineInput {
-                    step,
-                    query_points: &self.query_points[b * qp_len..(b + 1) * qp_len],
-                })
+                validate::step(p.request.user_header(), p.request.payload())
+                    .ok()
+                    .map(|step| EngineInput {
+                        step,
+                        query_points: &self.query_points[b * qp_len..(b + 1) * qp_len],
+                    })
             })
             .collect();
         let result = if inputs.len() == pending.len() && !inputs.is_empty() {
             self.engine.run(&inputs, &mut states, &mut self.out)
         } else {
-            Err(crate::engine::EngineError::Input("request changed while queued".into()))
+            Err(crate::engine::EngineError::Input(
+                "request changed while queued".into(),
+            ))
         };
         drop(inputs);
         let ran = Instant::now();
@@ -475,7 +583,8 @@ impl<E: Engine> Server<E> {
                 Ok(t) => {
                     let mut timings = p.timings;
                     timings[Stage::BatchWait as usize] = us(batch_start - p.queued);
-                    timings[Stage::Preprocess as usize] = us(sampled - batch_start) + t.preprocess_us;
+                    timings[Stage::Preprocess as usize] =
+                        us(sampled - batch_start) + t.preprocess_us;
                     timings[Stage::Planner as usize] = t.planner_us;
                     timings[Stage::Policy as usize] = t.policy_us;
                     timings
@@ -491,7 +600,12 @@ impl<E: Engine> Server<E> {
                 }
             };
             let Some(session) = self.sessions.get_mut(header.session_id) else {
-                self.reply_error(p.request, &header, Status::UnknownSession, "session released while queued");
+                self.reply_error(
+                    p.request,
+                    &header,
+                    Status::UnknownSession,
+                    "session released while queued",
+                );
                 continue;
             };
             session.state = state;
@@ -503,7 +617,11 @@ impl<E: Engine> Server<E> {
             let pushed = session
                 .ensembler
                 .push(header.step_index, chunk)
-                .and_then(|()| session.ensembler.action(header.step_index, &mut self.action));
+                .and_then(|()| {
+                    session
+                        .ensembler
+                        .action(header.step_index, &mut self.action)
+                });
             let layout = ResponseLayout::plan(a, params.chunk, tv, points, track_len);
             let (layout, ()) = match (layout, pushed) {
                 (Ok(l), Ok(())) => (l, ()),
@@ -521,8 +639,16 @@ impl<E: Engine> Server<E> {
             let mut resp = response_for(&header, Status::Ok);
             resp.flags = RESP_FLAG_MODEL_RAN;
             if want_tracks {
-                write_f32s(&mut self.staging, layout.tracks_offset, &self.out.tracks[b * tracks_len..(b + 1) * tracks_len]);
-                write_f32s(&mut self.staging, layout.query_points_offset, &self.query_points[b * qp_len..(b + 1) * qp_len]);
+                write_f32s(
+                    &mut self.staging,
+                    layout.tracks_offset,
+                    &self.out.tracks[b * tracks_len..(b + 1) * tracks_len],
+                );
+                write_f32s(
+                    &mut self.staging,
+                    layout.query_points_offset,
+                    &self.query_points[b * qp_len..(b + 1) * qp_len],
+                );
                 resp.flags |= RESP_FLAG_HAS_TRACKS;
             }
             layout.fill_header(&mut resp);
@@ -537,8 +663,19 @@ impl<E: Engine> Server<E> {
         self.states = states;
     }
 
-    fn reply_error(&mut self, request: Request, header: &RequestHeader, status: Status, message: &str) {
-        debug!(?status, message, session = header.session_id, "request refused");
+    fn reply_error(
+        &mut self,
+        request: Request,
+        header: &RequestHeader,
+        status: Status,
+        message: &str,
+    ) {
+        debug!(
+            ?status,
+            message,
+            session = header.session_id,
+            "request refused"
+        );
         self.metrics.add(Metric::Errors, 1);
         let mut resp = response_for(header, status);
         resp.set_message(message);
@@ -561,7 +698,8 @@ impl<E: Engine> Server<E> {
             Err(e) => warn!(?e, "loaning a response failed"),
         }
         if resp.kind == RequestKind::Step as u32 && resp.status == Status::Ok as u32 {
-            self.metrics.record_latency(received.elapsed().as_nanos() as u64);
+            self.metrics
+                .record_latency(received.elapsed().as_nanos() as u64);
         }
         drop(request);
         if flags & FLAG_NOTIFY != 0 {

@@ -70,7 +70,11 @@ pub struct SessionTable<S> {
 impl<S: Default> SessionTable<S> {
     /// An empty table for at most `max` sessions.
     pub fn new(max: usize) -> Self {
-        Self { sessions: HashMap::with_capacity(max), max, alive_scratch: Vec::with_capacity(64) }
+        Self {
+            sessions: HashMap::with_capacity(max),
+            max,
+            alive_scratch: Vec::with_capacity(64),
+        }
     }
 
     /// Open sessions.
@@ -114,12 +118,25 @@ impl<S: Default> SessionTable<S> {
     }
 
     /// Looks up session `id` for `step`, checking the step order.
-    pub fn get_for_step(&mut self, id: u64, step: u64, now: Instant) -> Result<&mut Session<S>, SessionError> {
-        let session = self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))?;
+    pub fn get_for_step(
+        &mut self,
+        id: u64,
+        step: u64,
+        now: Instant,
+    ) -> Result<&mut Session<S>, SessionError> {
+        let session = self
+            .sessions
+            .get_mut(&id)
+            .ok_or(SessionError::Unknown(id))?;
         // saturating: a step index near u64::MAX must be answered with an error, never overflow
-        let expected = session.last_step.map_or(session.first_step, |s| s.saturating_add(1));
+        let expected = session
+            .last_step
+            .map_or(session.first_step, |s| s.saturating_add(1));
         if step != expected {
-            return Err(SessionError::OutOfOrder { got: step, expected });
+            return Err(SessionError::OutOfOrder {
+                got: step,
+                expected,
+            });
         }
         session.last_active = now;
         Ok(session)
@@ -148,7 +165,8 @@ impl<S: Default> SessionTable<S> {
     /// Releases sessions idle for longer than `timeout`; returns how many.
     pub fn expire_idle(&mut self, now: Instant, timeout: Duration) -> usize {
         let before = self.sessions.len();
-        self.sessions.retain(|_, s| now.duration_since(s.last_active) <= timeout);
+        self.sessions
+            .retain(|_, s| now.duration_since(s.last_active) <= timeout);
         before - self.sessions.len()
     }
 
@@ -168,7 +186,12 @@ mod tests {
     use super::*;
 
     fn params() -> EnsembleParams {
-        EnsembleParams { chunk: 4, period: 2, action_dim: 1, decay: 0.0 }
+        EnsembleParams {
+            chunk: 4,
+            period: 2,
+            action_dim: 1,
+            decay: 0.0,
+        }
     }
 
     #[test]
@@ -178,9 +201,15 @@ mod tests {
         t.start(1, 0, 7, 5, 0, params(), now).unwrap();
         assert!(t.get_for_step(1, 5, now).unwrap().is_query_step(5));
         t.get_mut(1).unwrap().last_step = Some(5);
-        assert!(matches!(t.get_for_step(1, 7, now), Err(SessionError::OutOfOrder { expected: 6, .. })));
+        assert!(matches!(
+            t.get_for_step(1, 7, now),
+            Err(SessionError::OutOfOrder { expected: 6, .. })
+        ));
         assert!(!t.get_for_step(1, 6, now).unwrap().is_query_step(6));
-        assert!(matches!(t.get_for_step(9, 0, now), Err(SessionError::Unknown(9))));
+        assert!(matches!(
+            t.get_for_step(9, 0, now),
+            Err(SessionError::Unknown(9))
+        ));
     }
 
     #[test]
@@ -189,10 +218,16 @@ mod tests {
         let now = Instant::now();
         t.start(1, 0, 7, 0, 0, params(), now).unwrap();
         t.start(2, 0, 8, 0, 0, params(), now).unwrap();
-        assert!(matches!(t.start(3, 0, 9, 0, 0, params(), now), Err(SessionError::Full(2))));
+        assert!(matches!(
+            t.start(3, 0, 9, 0, 0, params(), now),
+            Err(SessionError::Full(2))
+        ));
         assert_eq!(t.release_dead(|alive| alive.push(8)), 1);
         assert_eq!(t.len(), 1);
-        assert_eq!(t.expire_idle(now + Duration::from_secs(10), Duration::from_secs(1)), 1);
+        assert_eq!(
+            t.expire_idle(now + Duration::from_secs(10), Duration::from_secs(1)),
+            1
+        );
         assert!(t.is_empty());
     }
 }

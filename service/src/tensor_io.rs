@@ -3,8 +3,15 @@
 
 /// Resizes an RGB8 `width x height` image into `out` as channel-major (3, side, side) f32.
 /// `out` must hold `3 * side * side` values; returns false if sizes do not fit.
-pub fn resize_rgb_chw(rgb: &[u8], width: usize, height: usize, side: usize, out: &mut [f32]) -> bool {
-    if rgb.len() != width * height * 3 || out.len() != 3 * side * side || width == 0 || height == 0 {
+pub fn resize_rgb_chw(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    side: usize,
+    out: &mut [f32],
+) -> bool {
+    if rgb.len() != width * height * 3 || out.len() != 3 * side * side || width == 0 || height == 0
+    {
         return false;
     }
     let plane = side * side;

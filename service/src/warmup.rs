@@ -12,7 +12,12 @@ pub fn warm_up<E: Engine>(engine: &mut E, runs: usize) -> Result<(), EngineError
     let views: Vec<ViewSpec> = spec
         .views
         .iter()
-        .map(|&role| ViewSpec { role, width: 128, height: 128, has_segmentation: true })
+        .map(|&role| ViewSpec {
+            role,
+            width: 128,
+            height: 128,
+            has_segmentation: true,
+        })
         .collect();
     let layout = RequestLayout::plan(&views, spec.proprio_dim, TaskSpec::None)
         .map_err(|e| EngineError::Input(e.to_string()))?;
@@ -25,7 +30,10 @@ pub fn warm_up<E: Engine>(engine: &mut E, runs: usize) -> Result<(), EngineError
     }
     let step = validate::step(&header, &slice).map_err(|e| EngineError::Input(e.to_string()))?;
     let points = vec![0.5f32; spec.views.len() * spec.points_per_view * 2];
-    let inputs = [EngineInput { step, query_points: &points }];
+    let inputs = [EngineInput {
+        step,
+        query_points: &points,
+    }];
     let mut out = BatchOutput::with_capacity(&spec, 1);
     for _ in 0..runs {
         let mut states = [E::State::default()];

@@ -185,7 +185,12 @@ mod tests {
         assert_eq!(last["name"], "views");
         assert_eq!(last["offset"], 96);
         // Fields are in offset order and do not overlap.
-        let sizes = |t: &str| match t { "u8" => 1, "u32" | "f32" => 4, "u64" => 8, _ => 24 };
+        let sizes = |t: &str| match t {
+            "u8" => 1,
+            "u32" | "f32" => 4,
+            "u64" => 8,
+            _ => 24,
+        };
         let mut end = 0;
         for f in fields {
             let off = f["offset"].as_u64().unwrap();

@@ -270,14 +270,27 @@ mod tests {
         let mut header = RequestHeader::default();
         layout.fill_header(&mut header);
         let mut slice = vec![0u8; layout.total_len];
-        for (i, v) in slice[layout.proprio_offset..layout.proprio_offset + proprio * 4].chunks_exact_mut(4).enumerate() {
+        for (i, v) in slice[layout.proprio_offset..layout.proprio_offset + proprio * 4]
+            .chunks_exact_mut(4)
+            .enumerate()
+        {
             v.copy_from_slice(&(i as f32).to_le_bytes());
         }
         (header, slice)
     }
 
-    const EXT: ViewSpec = ViewSpec { role: ViewRole::External, width: 64, height: 48, has_segmentation: true };
-    const WRIST: ViewSpec = ViewSpec { role: ViewRole::Wrist, width: 32, height: 32, has_segmentation: false };
+    const EXT: ViewSpec = ViewSpec {
+        role: ViewRole::External,
+        width: 64,
+        height: 48,
+        has_segmentation: true,
+    };
+    const WRIST: ViewSpec = ViewSpec {
+        role: ViewRole::Wrist,
+        width: 32,
+        height: 32,
+        has_segmentation: false,
+    };
 
     #[test]
     fn planned_requests_validate_and_borrow_the_slice() {
@@ -286,7 +299,10 @@ mod tests {
         let step = step(&header, &slice).unwrap();
         assert_eq!(step.num_views, 2);
         let v: Vec<_> = step.views().collect();
-        assert_eq!((v[0].rgb.len(), v[0].segmentation.map(<[u8]>::len)), (64 * 48 * 3, Some(64 * 48)));
+        assert_eq!(
+            (v[0].rgb.len(), v[0].segmentation.map(<[u8]>::len)),
+            (64 * 48 * 3, Some(64 * 48))
+        );
         assert!(v[1].segmentation.is_none());
         assert_eq!(step.proprio_len(), 9);
         assert_eq!(step.proprio_at(8), 8.0);
@@ -296,10 +312,16 @@ mod tests {
     #[test]
     fn malformed_requests_are_typed_errors() {
         let (header, slice) = request(&[EXT], 4);
-        assert!(matches!(step(&header, &slice[..slice.len() - 1]), Err(ValidationError::OutOfBounds { .. })));
+        assert!(matches!(
+            step(&header, &slice[..slice.len() - 1]),
+            Err(ValidationError::OutOfBounds { .. })
+        ));
         let mut h = header;
         h.views[0].image_offset = u32::MAX - 2;
-        assert!(matches!(step(&h, &slice), Err(ValidationError::OutOfBounds { part: "image", .. })));
+        assert!(matches!(
+            step(&h, &slice),
+            Err(ValidationError::OutOfBounds { part: "image", .. })
+        ));
         let mut h = header;
         h.num_views = 5;
         assert_eq!(step(&h, &slice).unwrap_err(), ValidationError::ViewCount(5));
@@ -308,17 +330,26 @@ mod tests {
         assert_eq!(step(&h, &slice).unwrap_err(), ValidationError::Role(0, 9));
         let mut h = header;
         h.views[0].width = 641;
-        assert!(matches!(step(&h, &slice), Err(ValidationError::ViewSize { .. })));
+        assert!(matches!(
+            step(&h, &slice),
+            Err(ValidationError::ViewSize { .. })
+        ));
         let mut h = header;
         h.protocol_version = 99;
         assert_eq!(kind(&h).unwrap_err().status(), Status::VersionMismatch);
         let mut bad = slice.clone();
         let at = header.proprio_offset as usize;
         bad[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
-        assert_eq!(step(&header, &bad).unwrap_err(), ValidationError::NonFinite("proprio"));
+        assert_eq!(
+            step(&header, &bad).unwrap_err(),
+            ValidationError::NonFinite("proprio")
+        );
         let mut h = header;
         h.task_kind = 7;
-        assert!(matches!(step(&h, &slice), Err(ValidationError::Task { .. })));
+        assert!(matches!(
+            step(&h, &slice),
+            Err(ValidationError::Task { .. })
+        ));
     }
 
     #[test]
