@@ -184,7 +184,8 @@ impl<E: Engine> Server<E> {
                         .transport
                         .wait_for_requests(timeout.max(Duration::from_micros(1)))
                     {
-                        warn!(error = %e, "waiting for requests failed");
+                        // EINTR from SIGTERM/SIGINT lands here; the next housekeeping stops.
+                        debug!(error = %e, "waiting for requests failed");
                         std::thread::sleep(Duration::from_millis(1));
                     }
                 }
