@@ -91,7 +91,10 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<()> {
         }
     };
     if !args.json {
-        println!("samtm-bench ipc: {} timed round trips each (after {} warm-up)", args.iterations, args.warmup);
+        println!(
+            "samtm-bench ipc: {} timed round trips each (after {} warm-up)",
+            args.iterations, args.warmup
+        );
         println!("{}", Figures::header());
     }
     for payload in Payload::ALL {

@@ -15,7 +15,11 @@ use samtm_shm_schemas::ViewRole;
 pub fn unique_domain(tag: &str) -> String {
     static NEXT: AtomicU32 = AtomicU32::new(0);
     let n = NEXT.fetch_add(1, Ordering::Relaxed);
-    let tag: String = tag.chars().filter(|c| c.is_ascii_alphanumeric()).take(12).collect();
+    let tag: String = tag
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .take(12)
+        .collect();
     format!("t{}{tag}{n}", std::process::id())
 }
 
@@ -38,12 +42,16 @@ pub fn checkpoint() -> &'static Path {
 /// Proprio values of the checkpoint in `dir` (default: the samtm-small preset's).
 pub fn proprio_dim_of(dir: &Option<String>) -> usize {
     match dir {
-        Some(d) => samtm_models::CheckpointConfig::read(Path::new(d)).map_or(9, |c| c.policy.proprio_dims.iter().sum()),
-        None => samtm_models::CheckpointConfig::for_preset(samtm_models::Preset::SamtmSmall, samtm_models::Variant::Samtm)
-            .policy
-            .proprio_dims
-            .iter()
-            .sum(),
+        Some(d) => samtm_models::CheckpointConfig::read(Path::new(d))
+            .map_or(9, |c| c.policy.proprio_dims.iter().sum()),
+        None => samtm_models::CheckpointConfig::for_preset(
+            samtm_models::Preset::SamtmSmall,
+            samtm_models::Variant::Samtm,
+        )
+        .policy
+        .proprio_dims
+        .iter()
+        .sum(),
     }
 }
 
@@ -142,7 +150,12 @@ impl SyntheticEpisode {
     /// A new episode for `seed`.
     pub fn new(seed: u64, proprio_dim: usize) -> Self {
         let px = (Self::SIDE * Self::SIDE) as usize;
-        Self { seed, rgb: [vec![0; px * 3], vec![0; px * 3]], seg: [vec![0; px], vec![0; px]], proprio: vec![0.0; proprio_dim] }
+        Self {
+            seed,
+            rgb: [vec![0; px * 3], vec![0; px * 3]],
+            seg: [vec![0; px], vec![0; px]],
+            proprio: vec![0.0; proprio_dim],
+        }
     }
 
     /// Renders step `t` into the buffers.
@@ -162,7 +175,11 @@ impl SyntheticEpisode {
                     for x in cx.saturating_sub(9)..(cx + 9).min(side) {
                         let p = y * side + x;
                         self.seg[v][p] = label;
-                        self.rgb[v][p * 3..p * 3 + 3].copy_from_slice(&[80 * label, 250 - 60 * label, 40 * label]);
+                        self.rgb[v][p * 3..p * 3 + 3].copy_from_slice(&[
+                            80 * label,
+                            250 - 60 * label,
+                            40 * label,
+                        ]);
                     }
                 }
             }
@@ -174,13 +191,24 @@ impl SyntheticEpisode {
 
     /// The current views (external with mask, wrist with mask).
     pub fn views(&self) -> [View<'_>; 2] {
-        let mk = |v: usize, role| View { role, width: Self::SIDE, height: Self::SIDE, rgb: &self.rgb[v], segmentation: Some(&self.seg[v]) };
+        let mk = |v: usize, role| View {
+            role,
+            width: Self::SIDE,
+            height: Self::SIDE,
+            rgb: &self.rgb[v],
+            segmentation: Some(&self.seg[v]),
+        };
         [mk(0, ViewRole::External), mk(1, ViewRole::Wrist)]
     }
 
     /// The current observation.
     pub fn observation<'a>(&'a self, views: &'a [View<'a>], want_tracks: bool) -> Observation<'a> {
-        Observation { views, proprio: &self.proprio, task: Default::default(), want_tracks }
+        Observation {
+            views,
+            proprio: &self.proprio,
+            task: Default::default(),
+            want_tracks,
+        }
     }
 }
 
@@ -195,7 +223,16 @@ impl ClientProcess {
     /// Starts `bin --domain D --name N --seed S --steps K` (K = 0: until killed).
     pub fn spawn(bin: &str, domain: &str, name: &str, seed: u64, steps: u64) -> Self {
         let mut child = Command::new(bin)
-            .args(["--domain", domain, "--name", name, "--seed", &seed.to_string(), "--steps", &steps.to_string()])
+            .args([
+                "--domain",
+                domain,
+                "--name",
+                name,
+                "--seed",
+                &seed.to_string(),
+                "--steps",
+                &steps.to_string(),
+            ])
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()

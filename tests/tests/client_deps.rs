@@ -10,14 +10,43 @@ fn samtm_client_depends_on_neither_candle_nor_tokio() {
     let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/../Cargo.toml");
     // `cargo tree -p` resolves features for samtm-client alone, as `cargo build -p` would.
     let out = Command::new(cargo)
-        .args(["tree", "--offline", "--manifest-path", manifest, "-p", "samtm-client", "-e", "normal", "--prefix", "none", "--format", "{p}"])
+        .args([
+            "tree",
+            "--offline",
+            "--manifest-path",
+            manifest,
+            "-p",
+            "samtm-client",
+            "-e",
+            "normal",
+            "--prefix",
+            "none",
+            "--format",
+            "{p}",
+        ])
         .output()
         .expect("cargo tree");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let text = String::from_utf8(out.stdout).unwrap();
-    let crates: HashSet<&str> = text.lines().filter_map(|l| l.split_whitespace().next()).collect();
-    assert!(crates.contains("iceoryx2") && crates.contains("samtm-shm-schemas"), "unexpected tree: {crates:?}");
-    for banned in ["candle-core", "candle-nn", "tokio", "serde_json", "samtm-models"] {
+    let crates: HashSet<&str> = text
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    assert!(
+        crates.contains("iceoryx2") && crates.contains("samtm-shm-schemas"),
+        "unexpected tree: {crates:?}"
+    );
+    for banned in [
+        "candle-core",
+        "candle-nn",
+        "tokio",
+        "serde_json",
+        "samtm-models",
+    ] {
         assert!(!crates.contains(banned), "samtm-client depends on {banned}");
     }
 }

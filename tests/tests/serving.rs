@@ -4,7 +4,10 @@
 use std::time::{Duration, Instant};
 
 use samtm_client::{EpisodeOptions, Metric, StepError, StepResult};
-use samtm_tests::{checkpoint, connect, proprio_dim, unique_domain, ClientProcess, ServiceProcess, SyntheticEpisode};
+use samtm_tests::{
+    checkpoint, connect, proprio_dim, unique_domain, ClientProcess, ServiceProcess,
+    SyntheticEpisode,
+};
 
 const SERVICE: &str = env!("CARGO_BIN_EXE_samtm-service-under-test");
 const CLIENT: &str = env!("CARGO_BIN_EXE_samtm-test-client");
@@ -13,7 +16,12 @@ fn config() -> samtm_models::CheckpointConfig {
     samtm_models::CheckpointConfig::read(checkpoint()).unwrap()
 }
 
-fn run_steps(client: &mut samtm_client::Client, ep: &mut SyntheticEpisode, n: u64, tracks: bool) -> Vec<StepResult> {
+fn run_steps(
+    client: &mut samtm_client::Client,
+    ep: &mut SyntheticEpisode,
+    n: u64,
+    tracks: bool,
+) -> Vec<StepResult> {
     (0..n)
         .map(|_| {
             let t = client.next_step();
@@ -41,7 +49,14 @@ fn end_to_end_step_with_a_real_checkpoint() {
     // Ensembling of a single chunk returns its first row.
     assert_eq!(&first.action[..], &first.chunk[..a]);
     let tracks = first.tracks.as_ref().expect("tracks asked for");
-    assert_eq!((tracks.views, tracks.points, tracks.len), (2, cfg.sampling.points_per_view as usize, cfg.planner.horizon));
+    assert_eq!(
+        (tracks.views, tracks.points, tracks.len),
+        (
+            2,
+            cfg.sampling.points_per_view as usize,
+            cfg.planner.horizon
+        )
+    );
     assert_eq!(tracks.tracks.len(), 2 * tracks.points * tracks.len * 2);
     assert!(tracks.query_points.iter().all(|p| (0.0..=1.0).contains(p)));
     assert!(first.timings_us[samtm_client::Stage::Policy as usize] > 0);
@@ -58,7 +73,12 @@ fn ensembling_matches_a_plain_reference() {
     let mut client = connect(&domain, "ens").unwrap();
     let (k, a) = (config().chunk, config().policy.action_dim);
     let (s, m) = (2usize, 0.3f32);
-    client.start_episode(EpisodeOptions { period: Some(s as u32), decay: Some(m), seed: 5, ..Default::default() });
+    client.start_episode(EpisodeOptions {
+        period: Some(s as u32),
+        decay: Some(m),
+        seed: 5,
+        ..Default::default()
+    });
     let mut ep = SyntheticEpisode::new(2, proprio_dim());
     let served = run_steps(&mut client, &mut ep, 3 * k as u64, false);
     // Reference: every chunk predicted at step t0 (model ran) covers t0..t0+k.
@@ -67,7 +87,10 @@ fn ensembling_matches_a_plain_reference() {
         if r.model_ran {
             chunks.push((t, r.chunk.clone()));
         }
-        let covering: Vec<&(usize, Vec<f32>)> = chunks.iter().filter(|(t0, _)| *t0 <= t && t < t0 + k).collect();
+        let covering: Vec<&(usize, Vec<f32>)> = chunks
+            .iter()
+            .filter(|(t0, _)| *t0 <= t && t < t0 + k)
+            .collect();
         let mut num = vec![0.0f64; a];
         let mut den = 0.0f64;
         for (i, (t0, chunk)) in covering.iter().enumerate() {
@@ -79,9 +102,17 @@ fn ensembling_matches_a_plain_reference() {
         }
         for j in 0..a {
             let want = num[j] / den;
-            assert!((r.action[j] as f64 - want).abs() < 1e-5, "step {t} dim {j}: {} vs {want}", r.action[j]);
+            assert!(
+                (r.action[j] as f64 - want).abs() < 1e-5,
+                "step {t} dim {j}: {} vs {want}",
+                r.action[j]
+            );
         }
-        assert!(covering.len() == (t / s + 1).min(k.div_ceil(s)), "step {t}: {} chunks", covering.len());
+        assert!(
+            covering.len() == (t / s + 1).min(k.div_ceil(s)),
+            "step {t}: {} chunks",
+            covering.len()
+        );
     }
 }
 
@@ -92,14 +123,27 @@ fn chunk_and_period_semantics() {
     let mut client = connect(&domain, "chunk").unwrap();
     let a = config().policy.action_dim;
     let (k, s) = (4usize, 3usize);
-    client.start_episode(EpisodeOptions { chunk: Some(k as u32), period: Some(s as u32), decay: Some(0.0), ..Default::default() });
+    client.start_episode(EpisodeOptions {
+        chunk: Some(k as u32),
+        period: Some(s as u32),
+        decay: Some(0.0),
+        ..Default::default()
+    });
     let mut ep = SyntheticEpisode::new(3, proprio_dim());
     let served = run_steps(&mut client, &mut ep, 9, false);
     for (t, r) in served.iter().enumerate() {
         assert_eq!(r.model_ran, t % s == 0, "step {t}");
-        assert_eq!((r.chunk_len, r.period, r.chunk_row), (k, s, t % s), "step {t}");
+        assert_eq!(
+            (r.chunk_len, r.period, r.chunk_row),
+            (k, s, t % s),
+            "step {t}"
+        );
         if t % s != 0 {
-            assert_eq!(r.chunk, served[t - t % s].chunk, "between queries the chunk is reused");
+            assert_eq!(
+                r.chunk,
+                served[t - t % s].chunk,
+                "between queries the chunk is reused"
+            );
         }
     }
     // Step 3 is covered by the chunk of step 0 (row 3) and of step 3 (row 0), equal weights.
@@ -110,12 +154,25 @@ fn chunk_and_period_semantics() {
     let health = client.health().unwrap();
     assert_eq!(health.get(Metric::ModelSteps), 3);
     // Out-of-range overrides are typed errors.
-    client.start_episode(EpisodeOptions { chunk: Some(2), period: Some(3), ..Default::default() });
+    client.start_episode(EpisodeOptions {
+        chunk: Some(2),
+        period: Some(3),
+        ..Default::default()
+    });
     ep.render(0);
     let views = ep.views();
-    assert!(matches!(client.step(&ep.observation(&views, false)), Err(StepError::InvalidInput(_))));
-    client.start_episode(EpisodeOptions { chunk: Some(1000), ..Default::default() });
-    assert!(matches!(client.step(&ep.observation(&views, false)), Err(StepError::InvalidInput(_))));
+    assert!(matches!(
+        client.step(&ep.observation(&views, false)),
+        Err(StepError::InvalidInput(_))
+    ));
+    client.start_episode(EpisodeOptions {
+        chunk: Some(1000),
+        ..Default::default()
+    });
+    assert!(matches!(
+        client.step(&ep.observation(&views, false)),
+        Err(StepError::InvalidInput(_))
+    ));
 }
 
 #[test]
@@ -125,9 +182,16 @@ fn eight_concurrent_clients_get_their_own_sessions_actions() {
     let steps = 6u64;
     let run = |seed: u64| -> Vec<Vec<f32>> {
         let mut client = connect(&domain, "eight").unwrap();
-        client.start_episode(EpisodeOptions { seed, period: Some(1), ..Default::default() });
+        client.start_episode(EpisodeOptions {
+            seed,
+            period: Some(1),
+            ..Default::default()
+        });
         let mut ep = SyntheticEpisode::new(seed, proprio_dim());
-        run_steps(&mut client, &mut ep, steps, false).into_iter().map(|r| r.action).collect()
+        run_steps(&mut client, &mut ep, steps, false)
+            .into_iter()
+            .map(|r| r.action)
+            .collect()
     };
     // Reference: each episode alone.
     let alone: Vec<Vec<Vec<f32>>> = (0..8).map(run).collect();
@@ -150,7 +214,10 @@ fn eight_concurrent_clients_get_their_own_sessions_actions() {
     let runs = after.get(Metric::ModelRuns) - before.get(Metric::ModelRuns);
     let model_steps = after.get(Metric::ModelSteps) - before.get(Metric::ModelSteps);
     assert_eq!(model_steps, 8 * steps);
-    assert!(runs < model_steps, "no batching happened: {runs} runs for {model_steps} steps");
+    assert!(
+        runs < model_steps,
+        "no batching happened: {runs} runs for {model_steps} steps"
+    );
 }
 
 #[test]
@@ -174,7 +241,10 @@ fn a_killed_client_disturbs_no_other_and_its_session_is_released() {
             assert_eq!(h.get(Metric::SessionsReleasedDead), 1);
             break;
         }
-        assert!(Instant::now() < deadline, "the dead client's session was not released");
+        assert!(
+            Instant::now() < deadline,
+            "the dead client's session was not released"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     run_steps(&mut client, &mut ep, 2, false);
@@ -207,7 +277,9 @@ fn sigterm_stops_the_service_cleanly() {
     let mut ep = SyntheticEpisode::new(7, proprio_dim());
     run_steps(&mut client, &mut ep, 1, false);
     service.signal(libc::SIGTERM);
-    let status = service.wait_exit(Duration::from_secs(5)).expect("service did not stop on SIGTERM");
+    let status = service
+        .wait_exit(Duration::from_secs(5))
+        .expect("service did not stop on SIGTERM");
     assert!(status.success(), "{status:?}");
     assert!(matches!(client.health(), Err(StepError::ServiceGone)));
 }
@@ -222,16 +294,32 @@ fn bad_input_gets_typed_errors() {
     let views = ep.views();
     // One view where the model takes two.
     let one = &views[..1];
-    assert!(matches!(client.step(&ep.observation(one, false)), Err(StepError::InvalidInput(_))));
+    assert!(matches!(
+        client.step(&ep.observation(one, false)),
+        Err(StepError::InvalidInput(_))
+    ));
     // No mask on the external view of a mask-sampling checkpoint.
     let mut no_mask = views;
     no_mask[0].segmentation = None;
-    assert!(matches!(client.step(&ep.observation(&no_mask, false)), Err(StepError::MasksRequired(_))));
+    assert!(matches!(
+        client.step(&ep.observation(&no_mask, false)),
+        Err(StepError::MasksRequired(_))
+    ));
     // Wrong proprio length.
-    let obs = samtm_client::Observation { views: &views, proprio: &[0.0; 3], task: Default::default(), want_tracks: false };
+    let obs = samtm_client::Observation {
+        views: &views,
+        proprio: &[0.0; 3],
+        task: Default::default(),
+        want_tracks: false,
+    };
     assert!(matches!(client.step(&obs), Err(StepError::InvalidInput(_))));
     // The wrist view needs no mask (grid) and a good step still works afterwards.
     let mut no_wrist_mask = views;
     no_wrist_mask[1].segmentation = None;
-    assert!(client.step(&ep.observation(&no_wrist_mask, false)).unwrap().model_ran);
+    assert!(
+        client
+            .step(&ep.observation(&no_wrist_mask, false))
+            .unwrap()
+            .model_ran
+    );
 }

@@ -6,7 +6,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Duration;
 
-use samtm_client::{Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, View};
+use samtm_client::{
+    Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, View,
+};
 use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
 use samtm_shm_schemas::ViewRole;
 
@@ -58,7 +60,12 @@ fn no_payload_sized_allocation_per_request() {
     let domain = samtm_tests::unique_domain("zc");
     let mut spec = NoopEngine::default_spec();
     spec.proprio_dim = 9;
-    let config = ServiceConfig { name: "zc".into(), domain: Some(domain.clone()), wait_mode: WaitMode::Blocking, ..ServiceConfig::default() };
+    let config = ServiceConfig {
+        name: "zc".into(),
+        domain: Some(domain.clone()),
+        wait_mode: WaitMode::Blocking,
+        ..ServiceConfig::default()
+    };
     let (tx, rx) = std::sync::mpsc::channel();
     let server = std::thread::spawn(move || {
         let mut server = Server::new(config, NoopEngine::new(spec)).unwrap();
@@ -72,11 +79,28 @@ fn no_payload_sized_allocation_per_request() {
     let rgb = [vec![90u8; px * 3], vec![30u8; px * 3]];
     let seg = [vec![1u8; px], vec![2u8; px]];
     let views = [
-        View { role: ViewRole::External, width: side, height: side, rgb: &rgb[0], segmentation: Some(&seg[0]) },
-        View { role: ViewRole::Wrist, width: side, height: side, rgb: &rgb[1], segmentation: Some(&seg[1]) },
+        View {
+            role: ViewRole::External,
+            width: side,
+            height: side,
+            rgb: &rgb[0],
+            segmentation: Some(&seg[0]),
+        },
+        View {
+            role: ViewRole::Wrist,
+            width: side,
+            height: side,
+            rgb: &rgb[1],
+            segmentation: Some(&seg[1]),
+        },
     ];
     let payload = 2 * (px * 3 + px) + 9 * 4;
-    let obs = Observation { views: &views, proprio: &[0.5; 9], task: Default::default(), want_tracks: false };
+    let obs = Observation {
+        views: &views,
+        proprio: &[0.5; 9],
+        task: Default::default(),
+        want_tracks: false,
+    };
     let mut client = Client::connect(ClientConfig {
         name: "zc".into(),
         domain: Some(domain),
@@ -87,7 +111,10 @@ fn no_payload_sized_allocation_per_request() {
     })
     .unwrap();
     // Every other step runs the (no-op) model, the rest are answered from the chunks.
-    client.start_episode(EpisodeOptions { period: Some(2), ..Default::default() });
+    client.start_episode(EpisodeOptions {
+        period: Some(2),
+        ..Default::default()
+    });
     let mut out = StepResult::default();
     for _ in 0..50 {
         client.step_into(&obs, &mut out).unwrap();

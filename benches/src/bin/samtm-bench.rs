@@ -9,7 +9,10 @@ use samtm_benches::{infer, ipc};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Debug, Parser)]
-#[command(name = "samtm-bench", about = "samtm benchmarks, baselines measured in the same run")]
+#[command(
+    name = "samtm-bench",
+    about = "samtm benchmarks, baselines measured in the same run"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -29,7 +29,11 @@ impl tonic::server::UnaryService<Blob> for EchoMethod {
     type Future = BoxFuture<tonic::Response<Blob>, tonic::Status>;
     fn call(&mut self, request: tonic::Request<Blob>) -> Self::Future {
         let _ = request.into_inner();
-        Box::pin(async move { Ok(tonic::Response::new(Blob { data: vec![7u8; RESPONSE_BYTES] })) })
+        Box::pin(async move {
+            Ok(tonic::Response::new(Blob {
+                data: vec![7u8; RESPONSE_BYTES],
+            }))
+        })
     }
 }
 
@@ -49,14 +53,18 @@ where
     fn call(&mut self, req: http::Request<B>) -> Self::Future {
         if req.uri().path() == PATH {
             Box::pin(async move {
-                let mut grpc = tonic::server::Grpc::new(tonic_prost::ProstCodec::<Blob, Blob>::default())
-                    .apply_max_message_size_config(Some(64 << 20), Some(64 << 20));
+                let mut grpc =
+                    tonic::server::Grpc::new(tonic_prost::ProstCodec::<Blob, Blob>::default())
+                        .apply_max_message_size_config(Some(64 << 20), Some(64 << 20));
                 Ok(grpc.unary(EchoMethod, req).await)
             })
         } else {
             Box::pin(async move {
                 let mut response = http::Response::new(tonic::body::Body::default());
-                response.headers_mut().insert(tonic::Status::GRPC_STATUS, (tonic::Code::Unimplemented as i32).into());
+                response.headers_mut().insert(
+                    tonic::Status::GRPC_STATUS,
+                    (tonic::Code::Unimplemented as i32).into(),
+                );
                 Ok(response)
             })
         }
@@ -69,13 +77,16 @@ impl tonic::server::NamedService for EchoServer {
 
 /// gRPC unary round trips over TCP loopback (server and client on their own runtimes).
 pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Result<Figures> {
-    let server_rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let server_rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let listener = server_rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))?;
     let addr: SocketAddr = listener.local_addr()?;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = std::thread::spawn(move || -> anyhow::Result<()> {
         server_rt.block_on(async move {
-            let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+            let incoming =
+                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
             tonic::transport::Server::builder()
                 .add_service(EchoServer)
                 .serve_with_incoming_shutdown(incoming, async {
@@ -86,25 +97,40 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
         Ok(())
     });
 
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     let samples = rt.block_on(async move {
         let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
             .tcp_nodelay(true)
             .connect()
             .await?;
-        let mut grpc = tonic::client::Grpc::new(channel).max_encoding_message_size(64 << 20).max_decoding_message_size(64 << 20);
+        let mut grpc = tonic::client::Grpc::new(channel)
+            .max_encoding_message_size(64 << 20)
+            .max_decoding_message_size(64 << 20);
         let request_data = vec![3u8; payload.bytes()];
         let mut samples: Vec<Duration> = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
             let t = Instant::now();
-            grpc.ready().await.map_err(|e| anyhow::anyhow!("grpc not ready: {e}"))?;
+            grpc.ready()
+                .await
+                .map_err(|e| anyhow::anyhow!("grpc not ready: {e}"))?;
             // The client owns its message: one copy of the payload per call, as a real client.
-            let request = tonic::Request::new(Blob { data: request_data.clone() });
+            let request = tonic::Request::new(Blob {
+                data: request_data.clone(),
+            });
             let path = http::uri::PathAndQuery::from_static(PATH);
             let response: tonic::Response<Blob> = grpc
-                .unary(request, path, tonic_prost::ProstCodec::<Blob, Blob>::default())
+                .unary(
+                    request,
+                    path,
+                    tonic_prost::ProstCodec::<Blob, Blob>::default(),
+                )
                 .await?;
-            anyhow::ensure!(response.get_ref().data.len() == RESPONSE_BYTES, "short gRPC response");
+            anyhow::ensure!(
+                response.get_ref().data.len() == RESPONSE_BYTES,
+                "short gRPC response"
+            );
             if i >= warmup {
                 samples.push(t.elapsed());
             }
@@ -112,7 +138,14 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
         anyhow::Ok(samples)
     });
     let _ = stop_tx.send(());
-    server.join().map_err(|_| anyhow::anyhow!("gRPC server panicked"))??;
+    server
+        .join()
+        .map_err(|_| anyhow::anyhow!("gRPC server panicked"))??;
     let mut samples = samples?;
-    Ok(Figures::from_samples("grpc", "blocking", payload.name(), &mut samples))
+    Ok(Figures::from_samples(
+        "grpc",
+        "blocking",
+        payload.name(),
+        &mut samples,
+    ))
 }

@@ -4,7 +4,9 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use samtm_client::{Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, View};
+use samtm_client::{
+    Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, View,
+};
 use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
 use samtm_shm_schemas::ViewRole;
 
@@ -40,7 +42,12 @@ impl ObsBuffers {
             seg.push(s.then(|| (0..px).map(|j| ((j / 97) % 4) as u8).collect()));
             dims.push((w, h));
         }
-        Self { rgb, seg, dims, proprio: (0..PROPRIO).map(|i| i as f32 * 0.1).collect() }
+        Self {
+            rgb,
+            seg,
+            dims,
+            proprio: (0..PROPRIO).map(|i| i as f32 * 0.1).collect(),
+        }
     }
 
     /// The views.
@@ -51,7 +58,11 @@ impl ObsBuffers {
             .zip(&self.dims)
             .enumerate()
             .map(|(i, ((rgb, seg), &(width, height)))| View {
-                role: if i == 0 { ViewRole::External } else { ViewRole::Wrist },
+                role: if i == 0 {
+                    ViewRole::External
+                } else {
+                    ViewRole::Wrist
+                },
                 width,
                 height,
                 rgb,
@@ -67,10 +78,19 @@ pub fn start_noop_server(
     domain: &str,
     payload: Payload,
     wait_mode: WaitMode,
-) -> anyhow::Result<(std::sync::Arc<std::sync::atomic::AtomicBool>, std::thread::JoinHandle<anyhow::Result<()>>)> {
+) -> anyhow::Result<(
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::thread::JoinHandle<anyhow::Result<()>>,
+)> {
     let mut spec = NoopEngine::default_spec();
     spec.views = (0..payload.views().len())
-        .map(|i| if i == 0 { ViewRole::External } else { ViewRole::Wrist })
+        .map(|i| {
+            if i == 0 {
+                ViewRole::External
+            } else {
+                ViewRole::Wrist
+            }
+        })
         .collect();
     spec.proprio_dim = PROPRIO;
     let config = ServiceConfig {
@@ -91,24 +111,45 @@ pub fn start_noop_server(
 }
 
 /// Round-trip latency of the service path with a no-op network.
-pub fn latency(payload: Payload, mode: Mode, warmup: usize, iterations: usize) -> anyhow::Result<Figures> {
+pub fn latency(
+    payload: Payload,
+    mode: Mode,
+    warmup: usize,
+    iterations: usize,
+) -> anyhow::Result<Figures> {
     let domain = format!("bench{}", std::process::id());
     let name = format!("ipc-{}-{:?}", payload as u8, mode).to_lowercase();
-    let wait_mode = if mode == Mode::Poll { WaitMode::Poll } else { WaitMode::Blocking };
+    let wait_mode = if mode == Mode::Poll {
+        WaitMode::Poll
+    } else {
+        WaitMode::Blocking
+    };
     let (stop, handle) = start_noop_server(&name, &domain, payload, wait_mode)?;
     let result = (|| -> anyhow::Result<Vec<Duration>> {
         let mut client = Client::connect(ClientConfig {
             name: name.clone(),
             domain: Some(domain.clone()),
-            wait: if mode == Mode::Poll { ClientWait::Poll } else { ClientWait::Blocking },
+            wait: if mode == Mode::Poll {
+                ClientWait::Poll
+            } else {
+                ClientWait::Blocking
+            },
             notify_service: mode == Mode::Blocking,
             initial_request_bytes: payload.bytes(),
             ..ClientConfig::default()
         })?;
-        client.start_episode(EpisodeOptions { period: Some(1), ..EpisodeOptions::default() });
+        client.start_episode(EpisodeOptions {
+            period: Some(1),
+            ..EpisodeOptions::default()
+        });
         let buffers = ObsBuffers::new(payload);
         let views = buffers.views();
-        let obs = Observation { views: &views, proprio: &buffers.proprio, task: Default::default(), want_tracks: false };
+        let obs = Observation {
+            views: &views,
+            proprio: &buffers.proprio,
+            task: Default::default(),
+            want_tracks: false,
+        };
         let mut out = StepResult::default();
         let mut samples = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
@@ -121,8 +162,19 @@ pub fn latency(payload: Payload, mode: Mode, warmup: usize, iterations: usize) -
         Ok(samples)
     })();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    handle.join().map_err(|_| anyhow::anyhow!("service thread panicked"))??;
+    handle
+        .join()
+        .map_err(|_| anyhow::anyhow!("service thread panicked"))??;
     let mut samples = result?;
-    let mode_name = if mode == Mode::Poll { "poll" } else { "blocking" };
-    Ok(Figures::from_samples("samtm-shm", mode_name, payload.name(), &mut samples))
+    let mode_name = if mode == Mode::Poll {
+        "poll"
+    } else {
+        "blocking"
+    };
+    Ok(Figures::from_samples(
+        "samtm-shm",
+        mode_name,
+        payload.name(),
+        &mut samples,
+    ))
 }

@@ -23,7 +23,12 @@ fn serve<S: Read + Write>(mut stream: S) -> std::io::Result<()> {
     }
 }
 
-fn round_trips<S: Read + Write>(mut stream: S, payload: Payload, warmup: usize, iterations: usize) -> anyhow::Result<Vec<Duration>> {
+fn round_trips<S: Read + Write>(
+    mut stream: S,
+    payload: Payload,
+    warmup: usize,
+    iterations: usize,
+) -> anyhow::Result<Vec<Duration>> {
     let request = vec![3u8; payload.bytes()];
     let mut response = vec![0u8; RESPONSE_BYTES];
     let mut len = [0u8; 8];
@@ -52,8 +57,15 @@ pub fn uds_latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow
     });
     let stream = UnixStream::connect(&path)?;
     let mut samples = round_trips(stream, payload, warmup, iterations)?;
-    server.join().map_err(|_| anyhow::anyhow!("echo server panicked"))??;
-    Ok(Figures::from_samples("uds", "blocking", payload.name(), &mut samples))
+    server
+        .join()
+        .map_err(|_| anyhow::anyhow!("echo server panicked"))??;
+    Ok(Figures::from_samples(
+        "uds",
+        "blocking",
+        payload.name(),
+        &mut samples,
+    ))
 }
 
 /// TCP loopback round trips (TCP_NODELAY).
@@ -68,6 +80,13 @@ pub fn tcp_latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow
     let stream = TcpStream::connect(addr)?;
     stream.set_nodelay(true)?;
     let mut samples = round_trips(stream, payload, warmup, iterations)?;
-    server.join().map_err(|_| anyhow::anyhow!("echo server panicked"))??;
-    Ok(Figures::from_samples("tcp", "blocking", payload.name(), &mut samples))
+    server
+        .join()
+        .map_err(|_| anyhow::anyhow!("echo server panicked"))??;
+    Ok(Figures::from_samples(
+        "tcp",
+        "blocking",
+        payload.name(),
+        &mut samples,
+    ))
 }

@@ -68,17 +68,30 @@ impl Figures {
 
     /// Table header.
     pub fn header() -> String {
-        format!("{:<12} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}", "transport", "mode", "payload",
-            "p50 us", "p99 us", "p99.9 us", "max us", "throughput")
+        format!(
+            "{:<12} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}",
+            "transport", "mode", "payload", "p50 us", "p99 us", "p99.9 us", "max us", "throughput"
+        )
     }
 
     /// Table row.
     pub fn row(&self) -> String {
         let tp = self.throughput.map_or(String::new(), |(c, b, r)| {
-            format!("{c} clients, batching {}: {r:.0} steps/s", if b { "on" } else { "off" })
+            format!(
+                "{c} clients, batching {}: {r:.0} steps/s",
+                if b { "on" } else { "off" }
+            )
         });
-        format!("{:<12} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}", self.transport, self.mode,
-            self.payload, self.p50_us, self.p99_us, self.p999_us, self.max_us)
+        format!(
+            "{:<12} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}",
+            self.transport,
+            self.mode,
+            self.payload,
+            self.p50_us,
+            self.p99_us,
+            self.p999_us,
+            self.max_us
+        )
     }
 }
 
@@ -88,7 +101,10 @@ fn round(x: f64) -> f64 {
 
 /// Prints the goals against this run's figures.
 pub fn print_goals(all: &[Figures]) {
-    let find = |t: &str, m: &str, p: &str| all.iter().find(|f| f.transport == t && f.mode == m && f.payload == p);
+    let find = |t: &str, m: &str, p: &str| {
+        all.iter()
+            .find(|f| f.transport == t && f.mode == m && f.payload == p)
+    };
     println!();
     for payload in super::Payload::ALL.map(|p| p.name()) {
         let (Some(poll), Some(block), Some(uds), Some(grpc)) = (

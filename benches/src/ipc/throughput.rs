@@ -18,7 +18,12 @@ use super::{Figures, Payload};
 fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::Result<Figures> {
     let domain = format!("bench{}", std::process::id());
     let name = format!("tp-{clients}-{batching}");
-    let mut config = ServiceConfig { name: name.clone(), domain: Some(domain.clone()), wait_mode: WaitMode::Blocking, ..ServiceConfig::default() };
+    let mut config = ServiceConfig {
+        name: name.clone(),
+        domain: Some(domain.clone()),
+        wait_mode: WaitMode::Blocking,
+        ..ServiceConfig::default()
+    };
     config.batching.enabled = batching;
     config.batching.max_wait_us = 2_000;
     let dir = checkpoint.to_path_buf();
@@ -32,18 +37,36 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
         Ok(())
     });
     let stop = rx.recv().context("the service thread failed to start")?;
-    let proprio_dim: usize = samtm_models::CheckpointConfig::read(checkpoint)?.policy.proprio_dims.iter().sum();
+    let proprio_dim: usize = samtm_models::CheckpointConfig::read(checkpoint)?
+        .policy
+        .proprio_dims
+        .iter()
+        .sum();
     let barrier = Arc::new(Barrier::new(clients));
     let workers: Vec<_> = (0..clients)
         .map(|c| {
             let (name, domain, barrier) = (name.clone(), domain.clone(), barrier.clone());
             std::thread::spawn(move || -> anyhow::Result<Vec<Duration>> {
-                let mut client = Client::connect(ClientConfig { name, domain: Some(domain), connect_timeout: Duration::from_secs(60), ..ClientConfig::default() })?;
-                client.start_episode(EpisodeOptions { period: Some(1), seed: c as u64, ..EpisodeOptions::default() });
+                let mut client = Client::connect(ClientConfig {
+                    name,
+                    domain: Some(domain),
+                    connect_timeout: Duration::from_secs(60),
+                    ..ClientConfig::default()
+                })?;
+                client.start_episode(EpisodeOptions {
+                    period: Some(1),
+                    seed: c as u64,
+                    ..EpisodeOptions::default()
+                });
                 let mut buffers = ObsBuffers::new(Payload::TwoSmallViews);
                 buffers.proprio = vec![0.1 * c as f32; proprio_dim];
                 let views = buffers.views();
-                let obs = Observation { views: &views, proprio: &buffers.proprio, task: Default::default(), want_tracks: false };
+                let obs = Observation {
+                    views: &views,
+                    proprio: &buffers.proprio,
+                    task: Default::default(),
+                    want_tracks: false,
+                };
                 let mut out = StepResult::default();
                 client.step_into(&obs, &mut out)?; // first step outside the timing
                 barrier.wait();
@@ -67,7 +90,9 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
         }
     }
     stop.store(true, Ordering::Relaxed);
-    server.join().map_err(|_| anyhow::anyhow!("service thread panicked"))??;
+    server
+        .join()
+        .map_err(|_| anyhow::anyhow!("service thread panicked"))??;
     if let Some(e) = err {
         return Err(e);
     }
@@ -84,8 +109,12 @@ pub fn run(checkpoint: Option<&Path>, secs: f64) -> anyhow::Result<Vec<Figures>>
         Some(d) => d.to_path_buf(),
         None => {
             let dir = tmp.path().join("samtm-small");
-            samtm_models::Checkpoint::init_random(samtm_models::Preset::SamtmSmall, samtm_models::Variant::Samtm, 0)?
-                .save(&dir)?;
+            samtm_models::Checkpoint::init_random(
+                samtm_models::Preset::SamtmSmall,
+                samtm_models::Variant::Samtm,
+                0,
+            )?
+            .save(&dir)?;
             dir
         }
     };

@@ -5,8 +5,13 @@ use anyhow::Context;
 use samtm_tests::{connect, SyntheticEpisode};
 
 fn arg(args: &[String], name: &str) -> anyhow::Result<String> {
-    let i = args.iter().position(|a| a == name).with_context(|| format!("missing {name}"))?;
-    args.get(i + 1).cloned().with_context(|| format!("{name} needs a value"))
+    let i = args
+        .iter()
+        .position(|a| a == name)
+        .with_context(|| format!("missing {name}"))?;
+    args.get(i + 1)
+        .cloned()
+        .with_context(|| format!("{name} needs a value"))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -15,8 +20,15 @@ fn main() -> anyhow::Result<()> {
     let seed: u64 = arg(&args, "--seed")?.parse()?;
     let steps: u64 = arg(&args, "--steps")?.parse()?;
     let mut client = connect(&domain, &name)?;
-    client.start_episode(samtm_client::EpisodeOptions { seed, episode_id: seed, ..Default::default() });
-    let mut episode = SyntheticEpisode::new(seed, samtm_tests::proprio_dim_of(&arg(&args, "--checkpoint").ok()));
+    client.start_episode(samtm_client::EpisodeOptions {
+        seed,
+        episode_id: seed,
+        ..Default::default()
+    });
+    let mut episode = SyntheticEpisode::new(
+        seed,
+        samtm_tests::proprio_dim_of(&arg(&args, "--checkpoint").ok()),
+    );
     let mut t = 0u64;
     while steps == 0 || t < steps {
         episode.render(t);
