@@ -4,12 +4,14 @@
 use std::mem::MaybeUninit;
 use std::time::{Duration, Instant};
 
-use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::config::Config as IpcConfig;
+use iceoryx2::identifiers::{UniqueNodeId, UniqueServerId};
+use iceoryx2::node::{Node, NodeBuilder, NodeState, NodeView};
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IpcClient;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::prelude::{ipc, AllocationStrategy, PortFactory};
+use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, PortFactory};
 use iceoryx2::response::Response;
 use samtm_shm_schemas::client_to_service::{
     FLAG_EPISODE_START, FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS,
@@ -76,11 +78,21 @@ type Resp = Response<ipc::Service, [u8], ResponseHeader>;
 /// How often a waiting client checks whether the service still exists.
 const LIVENESS_CHECK: Duration = Duration::from_millis(100);
 
+/// Servers remembered per request; a name is served by one service, so a few are plenty.
+const TRACKED_SERVERS: usize = 4;
+
+/// The servers that were attached when a request went out (a fixed array: no allocation per
+/// step). A restarted service is a different server, so a request lost with the killed one is
+/// recognised at once instead of after the whole request timeout.
+type ServerSet = [Option<UniqueServerId>; TRACKED_SERVERS];
+
 /// A connected client with one session.
 #[derive(Debug)]
 pub struct Client {
     config: ClientConfig,
-    node: Node<ipc::Service>,
+    ipc_config: IpcConfig,
+    /// Owns the ports below (they live as long as their node).
+    _node: Node<ipc::Service>,
     step_service: StepService,
     port: Port,
     _request_ready: EventService,
@@ -115,7 +127,7 @@ impl Client {
     /// checks its protocol version with a health query.
     pub fn connect(config: ClientConfig) -> Result<Self, ConnectError> {
         let domain_name = domain::resolve(config.domain.as_deref());
-        let ipc_config = domain::config(&domain_name)?;
+        let ipc_config = domain::client_config(&domain_name)?;
         let node = NodeBuilder::new()
             .config(&ipc_config)
             .create::<ipc::Service>()
@@ -141,7 +153,8 @@ impl Client {
         let listener_id = listener.id().value();
         let mut client = Self {
             config,
-            node,
+            ipc_config,
+            _node: node,
             step_service,
             port,
             _request_ready: request_ready,
@@ -183,13 +196,57 @@ impl Client {
         }
     }
 
-    /// Whether a live server is attached to the step service (cleans up dead ones first).
+    /// Whether a server of a live process is attached to the step service.
     fn service_present(&self) -> bool {
-        if self.step_service.dynamic_config().number_of_servers() == 0 {
-            return false;
+        self.live_servers().iter().any(Option::is_some)
+    }
+
+    /// The servers attached to the step service whose processes are alive. A killed service's
+    /// server stays registered until the restarted service removes it: this client never
+    /// cleans up dead processes itself (`domain::client_config`, D3 in docs/reliability.md).
+    fn live_servers(&self) -> ServerSet {
+        let mut servers: [Option<(UniqueServerId, UniqueNodeId)>; TRACKED_SERVERS] =
+            [None; TRACKED_SERVERS];
+        let mut slots = servers.iter_mut();
+        self.step_service
+            .dynamic_config()
+            .list_servers(|details| match slots.next() {
+                Some(slot) => {
+                    *slot = Some((details.server_id, details.node_id));
+                    CallbackProgression::Continue
+                }
+                None => CallbackProgression::Stop,
+            });
+        let mut live: ServerSet = [None; TRACKED_SERVERS];
+        if servers[0].is_none() {
+            return live;
         }
-        self.node.try_cleanup_dead_nodes();
-        self.step_service.dynamic_config().number_of_servers() > 0
+        // When the nodes cannot be listed, the registered servers count as alive (the request
+        // timeout still applies).
+        let _ = Node::<ipc::Service>::list(&self.ipc_config, |state| {
+            if let NodeState::Dead(view) = state {
+                for slot in servers.iter_mut() {
+                    if slot.is_some_and(|(_, node)| node == *view.id()) {
+                        *slot = None;
+                    }
+                }
+            }
+            CallbackProgression::Continue
+        });
+        for (out, server) in live.iter_mut().zip(servers.iter().flatten()) {
+            *out = Some(server.0);
+        }
+        live
+    }
+
+    /// Whether one of the servers that received a request is still alive. False when the
+    /// service died, even if a restarted one is already attached.
+    fn any_server_alive(&self, received: &ServerSet) -> bool {
+        let now = self.live_servers();
+        received
+            .iter()
+            .flatten()
+            .any(|id| now.iter().flatten().any(|n| n == id))
     }
 
     /// After `StepError::ServiceGone`: waits up to `timeout` for a (restarted) service. The
@@ -379,6 +436,7 @@ impl Client {
     fn wait(&self, pending: &Pending) -> Result<Resp, StepError> {
         let deadline = Instant::now() + self.config.request_timeout;
         let mut next_check = Instant::now() + LIVENESS_CHECK;
+        let received = self.live_servers();
         loop {
             match pending.receive() {
                 Ok(Some(response)) => return Ok(response),
@@ -388,7 +446,12 @@ impl Client {
             let now = Instant::now();
             if now >= next_check {
                 next_check = now + LIVENESS_CHECK;
-                if !self.service_present() {
+                if !pending.is_connected() || !self.any_server_alive(&received) {
+                    // The server may have answered and released the request since the
+                    // receive above: a last look before calling it gone.
+                    if let Ok(Some(response)) = pending.receive() {
+                        return Ok(response);
+                    }
                     return Err(StepError::ServiceGone);
                 }
             }

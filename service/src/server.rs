@@ -7,6 +7,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
+use iceoryx2::node::{DeadNodeView, NodeView};
+use iceoryx2::prelude::ipc;
 use samtm_sampler::{Sampler, Scratch};
 use samtm_shm_schemas::client_to_service::{FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS};
 use samtm_shm_schemas::payload::{write_f32s, ResponseLayout};
@@ -69,6 +72,9 @@ pub struct Server<E: Engine> {
     staging: Vec<u8>,
     action: Vec<f32>,
     alive: Vec<u128>,
+    dead_nodes: Vec<DeadNodeView<ipc::Service>>,
+    dead_node_ids: Vec<UniqueNodeId>,
+    dead_clients: Vec<UniqueClientId>,
     last_housekeeping: Instant,
     stop: Arc<AtomicBool>,
 }
@@ -113,6 +119,9 @@ impl<E: Engine> Server<E> {
             staging: vec![0; MAX_RESPONSE_BYTES],
             action,
             alive: Vec::with_capacity(64),
+            dead_nodes: Vec::with_capacity(16),
+            dead_node_ids: Vec::with_capacity(16),
+            dead_clients: Vec::with_capacity(16),
             last_housekeeping: Instant::now(),
             stop: Arc::new(AtomicBool::new(false)),
             transport,
@@ -219,6 +228,7 @@ impl<E: Engine> Server<E> {
         if self.config.wait_mode == WaitMode::Poll {
             self.transport.drain_notifications();
         }
+        self.reap_dead_processes();
         if !self.sessions.is_empty() {
             let mut alive = std::mem::take(&mut self.alive);
             let transport = &self.transport;
@@ -236,6 +246,52 @@ impl<E: Engine> Server<E> {
             self.metrics.add(Metric::SessionsReleasedIdle, idle as u64);
         }
         Signal::None
+    }
+
+    /// Removes what killed processes left in shared memory, after letting go of everything of
+    /// theirs that the server still holds.
+    ///
+    /// Why in this order: iceoryx2 0.10's server keeps the connection of a removed client in a
+    /// side list while one of its requests is unread or borrowed, and that list can lose
+    /// entries (its indices and reused slot keys go stale), leaking a `.connection` file and a
+    /// mapped segment each time (D3 in docs/reliability.md). Dropping the dead clients' queued
+    /// requests and draining their unread ones before the cleanup means their connections are
+    /// removed at once. samtm clients never clean up dead nodes themselves
+    /// (`domain::client_config`), so this is the only place it happens while serving.
+    fn reap_dead_processes(&mut self) {
+        self.dead_nodes.clear();
+        self.transport.dead_nodes(&mut self.dead_nodes);
+        if self.dead_nodes.is_empty() {
+            return;
+        }
+        let _span = trace_span!("reap", nodes = self.dead_nodes.len()).entered();
+        self.dead_node_ids.clear();
+        self.dead_node_ids
+            .extend(self.dead_nodes.iter().map(|n| *n.id()));
+        self.dead_clients.clear();
+        self.transport
+            .clients_of(&self.dead_node_ids, &mut self.dead_clients);
+        let dead = &self.dead_clients;
+        self.pending.retain(|p| !dead.contains(&p.request.origin()));
+        if self.pending.is_empty() {
+            self.batch_started = None;
+        }
+        while let Ok(Some(request)) = self.transport.receive() {
+            if self.dead_clients.contains(&request.origin()) {
+                continue;
+            }
+            self.handle(request, Instant::now());
+            if self.pending.len() >= self.config.batching.max_batch {
+                self.run_batch();
+            }
+        }
+        // Exactly the processes prepared for above: one that died since is handled next time.
+        self.transport.remove_dead_nodes(&mut self.dead_nodes);
+        debug!(
+            nodes = self.dead_node_ids.len(),
+            clients = self.dead_clients.len(),
+            "dead processes cleaned up"
+        );
     }
 
     fn handle(&mut self, request: Request, received: Instant) {

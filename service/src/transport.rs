@@ -5,7 +5,9 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use iceoryx2::active_request::ActiveRequest;
-use iceoryx2::node::{Node, NodeBuilder, NodeWaitFailure};
+use iceoryx2::config::Config;
+use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
+use iceoryx2::node::{DeadNodeView, Node, NodeBuilder, NodeState, NodeWaitFailure};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::{ListenerKey, Notifier};
 use iceoryx2::port::server::Server;
@@ -52,6 +54,7 @@ pub enum Signal {
 /// The service's ports.
 #[derive(Debug)]
 pub struct Transport {
+    config: Config,
     node: Node<ipc::Service>,
     step: StepService,
     server: Server<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>,
@@ -66,7 +69,7 @@ impl Transport {
     /// Creates the node and every port of instance `name` in `domain`.
     pub fn open(domain_name: &str, name: &str) -> Result<Self, TransportError> {
         let config = domain::config(domain_name)?;
-        let node_name = NodeName::new(&format!("samtm-service-{name}"))
+        let node_name = NodeName::new(&samtm_shm_schemas::names::service_node(name))
             .map_err(|e| TransportError::Port("node name", format!("{e:?}")))?;
         let node = NodeBuilder::new()
             .config(&config)
@@ -97,6 +100,7 @@ impl Transport {
             .create()
             .map_err(|e| TransportError::Port("response-ready notifier", format!("{e:?}")))?;
         Ok(Self {
+            config,
             node,
             step,
             server,
@@ -134,9 +138,41 @@ impl Transport {
         }
     }
 
-    /// Removes the resources of dead processes and lists the client ports still connected.
+    /// The nodes of processes in this domain that died without cleaning up (their resources
+    /// are still there).
+    pub fn dead_nodes(&self, out: &mut Vec<DeadNodeView<ipc::Service>>) {
+        let listed = Node::<ipc::Service>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = state {
+                out.push(view);
+            }
+            CallbackProgression::Continue
+        });
+        if let Err(e) = listed {
+            tracing::debug!(?e, "listing nodes failed");
+        }
+    }
+
+    /// The client ports, still registered with the step service, that belong to `nodes`.
+    pub fn clients_of(&self, nodes: &[UniqueNodeId], out: &mut Vec<UniqueClientId>) {
+        self.step.dynamic_config().list_clients(|details| {
+            if nodes.contains(&details.node_id) {
+                out.push(details.client_id);
+            }
+            CallbackProgression::Continue
+        });
+    }
+
+    /// Removes the resources (ports, connections, data segments) of these dead processes.
+    pub fn remove_dead_nodes(&self, nodes: &mut Vec<DeadNodeView<ipc::Service>>) {
+        for node in nodes.drain(..) {
+            if let Err(e) = node.try_remove_stale_resources() {
+                tracing::debug!(?e, "removing a dead process's resources failed");
+            }
+        }
+    }
+
+    /// The client ports still connected.
     pub fn alive_clients(&self, out: &mut Vec<u128>) {
-        self.node.try_cleanup_dead_nodes();
         self.step.dynamic_config().list_clients(|details| {
             out.push(details.client_id.value());
             CallbackProgression::Continue

@@ -48,3 +48,19 @@ pub fn config(domain: &str) -> Result<Config, DomainError> {
         .map_err(|_| DomainError::Invalid(domain.to_owned()))?;
     Ok(config)
 }
+
+/// The iceoryx2 config for samtm clients: `config` with every automatic dead-node cleanup
+/// turned off (node creation and destruction, service open).
+///
+/// Why: the service must let go of a killed client's requests before that client's
+/// resources are removed, or iceoryx2 0.10 leaks the connection (D3 in docs/reliability.md).
+/// So in a samtm domain only the service cleans up dead processes, and it does so in its
+/// housekeeping, after dropping what it holds of them (and at start-up, for a killed
+/// predecessor).
+pub fn client_config(domain: &str) -> Result<Config, DomainError> {
+    let mut config = config(domain)?;
+    config.global.node.cleanup_dead_nodes_on_creation = false;
+    config.global.node.cleanup_dead_nodes_on_destruction = false;
+    config.global.service.cleanup_dead_nodes_on_open = false;
+    Ok(config)
+}

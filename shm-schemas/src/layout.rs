@@ -125,6 +125,7 @@ pub fn layout_value() -> Value {
             "event_settings": {"max_nodes": ports::MAX_NODES, "max_listeners": ports::MAX_CLIENTS + 4,
                                "max_notifiers": ports::MAX_CLIENTS + 4, "event_id_max_value": 8},
             "default_name": crate::names::DEFAULT_NAME,
+            "service_node_name": crate::names::service_node("{name}"),
         },
         "domain": {"env": crate::domain::DOMAIN_ENV, "default": crate::domain::DEFAULT_DOMAIN,
                    "iceoryx2_global_prefix": crate::domain::prefix("{domain}")},

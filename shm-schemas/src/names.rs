@@ -17,3 +17,9 @@ pub fn request_ready_event(name: &str) -> String {
 pub fn response_ready_event(name: &str) -> String {
     format!("samtm/{name}/response-ready")
 }
+
+/// Node name of the service process of instance `name`. Clients look for a live node of this
+/// name to tell whether the service process still runs (they never clean up dead nodes).
+pub fn service_node(name: &str) -> String {
+    format!("samtm-service-{name}")
+}

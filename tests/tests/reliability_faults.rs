@@ -27,7 +27,6 @@ fn count(var: &str, default: usize) -> usize {
 }
 
 #[test]
-#[ignore = "open defect D3 (docs/reliability.md): killed clients leave .connection segments in /dev/shm; run with --ignored"]
 fn killed_clients_disturb_no_other_and_leak_nothing() {
     let kills = count("SAMTM_RELIABILITY_KILLS", 100);
     let domain = unique_domain("kill9");
@@ -37,6 +36,8 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
     let errors = Mutex::new(Vec::<String>::new());
     let steps: Vec<AtomicU64> = (0..4).map(|_| AtomicU64::new(0)).collect();
     std::thread::scope(|scope| {
+        // A failed assertion below must stop the client threads, or the scope never ends.
+        let _stop_on_exit = StopOnDrop(&stop);
         for (i, counter) in steps.iter().enumerate() {
             let (domain, stop, errors) = (&domain, &stop, &errors);
             scope.spawn(move || {
@@ -161,6 +162,8 @@ fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
     let kinds: Vec<Mutex<Vec<&'static str>>> = (0..4).map(|_| Mutex::new(Vec::new())).collect();
     let ready_times = Arc::new(Mutex::new(Vec::<Instant>::new()));
     std::thread::scope(|scope| {
+        // A failed assertion below must stop the client threads, or the scope never ends.
+        let _stop_on_exit = StopOnDrop(&stop);
         for i in 0..4usize {
             let (domain, stop, recoveries, unexpected, served, kinds) =
                 (&domain, &stop, &recoveries, &unexpected, &served, &kinds);

@@ -42,6 +42,8 @@ fn eight_clients_at_full_rate_with_zero_errors() {
     let (mut rss_start, mut rss_first_half, mut rss_peak, mut rss_end) = (0, 0, 0, 0);
     let mut measured = Duration::ZERO;
     let (before, after) = std::thread::scope(|scope| {
+        // A failed assertion below must stop the client threads, or the scope never ends.
+        let _stop_on_exit = StopOnDrop(&stop);
         for i in 0..CLIENTS {
             let (domain, stop, measuring, latencies, errors) =
                 (&domain, &stop, &measuring, &latencies, &errors);

@@ -308,9 +308,7 @@ class Client:
 
     def _loan(self, ports: Ports, length: int) -> Any:
         if not ports.server_connected():
-            ports.cleanup_dead()
-            if not ports.server_connected():
-                raise errors.ServiceGone(f"samtm service {self.name!r} has no server attached (stopped or restarting)")
+            raise errors.ServiceGone(f"samtm service {self.name!r} has no server attached (stopped or restarting)")
         try:
             return ports.client.loan_slice_uninit(max(length, 1))
         except Exception as e:  # iox2.LoanError: out of shared memory or too many loans
@@ -319,6 +317,7 @@ class Client:
     def _round_trip(self, ports: Ports, request: Any) -> Any:
         """Sends `request`, wakes the service, waits for the one response."""
         ports.drain()
+        serving = ports.service_nodes()
         try:
             pending = request.assume_init().send()
         except Exception as e:  # iox2.RequestSendError: the server went away meanwhile
@@ -336,10 +335,9 @@ class Client:
                 return response
             now = time.monotonic()
             if now >= next_liveness:
-                # A killed service never answers: look for it by the dead-node check.
+                # A killed service never answers: is the process we sent to still alive?
                 next_liveness = now + 0.25
-                ports.cleanup_dead()
-                if not pending.is_connected or not ports.server_connected():
+                if not pending.is_connected or not (serving & ports.service_nodes()):
                     # Answered requests read as disconnected too: look once more.
                     response = pending.receive()
                     if response is not None:

@@ -23,6 +23,11 @@ def _domain_config(layout: dict[str, Any], domain: str) -> Any:
     prefix = layout["domain"]["iceoryx2_global_prefix"].replace("{domain}", domain)
     config = iox2.config.default()
     config.global_cfg.prefix = iox2.FileName.new(prefix)
+    # Only the service cleans up dead processes: it must first let go of a killed client's
+    # requests, or iceoryx2 0.10 leaks that client's connection (D3 in docs/reliability.md).
+    config.global_cfg.node.cleanup_dead_nodes_on_creation = False
+    config.global_cfg.node.cleanup_dead_nodes_on_destruction = False
+    config.global_cfg.service.cleanup_dead_nodes_on_open = False
     return config
 
 
@@ -38,10 +43,12 @@ class Ports:
         self.name = name
         self.domain = domain
         node_name = iox2.NodeName.new(f"samtm-py-{os.getpid()}")
+        self.config = _domain_config(layout, domain)
+        self.service_node_name = layout["services"]["service_node_name"].replace("{name}", name)
         # Signal handling off: Ctrl+C must raise KeyboardInterrupt in the simulator script.
         self.node = (
             iox2.NodeBuilder.new()
-            .config(_domain_config(layout, domain))
+            .config(self.config)
             .name(node_name)
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
             .create(iox2.ServiceType.Ipc)
@@ -87,8 +94,8 @@ class Ports:
                         f"no samtm service {self.name!r} in domain {self.domain!r} ({reason}); "
                         "is `samtm-service serve` running with the same --name and SAMTM_DOMAIN?"
                     ) from e
-                # A dead service's leftovers block the open: clean them, then retry.
-                self.node.try_cleanup_dead_nodes()
+                # Not there yet, or a killed service's leftovers: the restarted service
+                # removes those at start-up (clients never clean up dead processes).
                 time.sleep(0.05)
 
     def _open_step(self) -> Any:
@@ -120,16 +127,26 @@ class Ports:
             .open()
         )
 
-    def server_connected(self) -> bool:
-        """Whether a service's server port is attached now."""
-        return int(self.step_service.dynamic_config.number_of_servers) > 0
-
-    def cleanup_dead(self) -> None:
-        """Removes the ports of dead processes (a killed service) so a restarted one is seen."""
+    def service_nodes(self) -> set[str]:
+        """Ids of the live service processes of this instance (a killed service's server stays
+        registered until its successor cleans up, so the server count alone cannot tell)."""
+        if int(self.step_service.dynamic_config.number_of_servers) == 0:
+            return set()
         try:
-            self.node.try_cleanup_dead_nodes()
-        except Exception:  # noqa: BLE001 - cleanup is best effort; the caller re-checks.
-            pass
+            states = iox2.Node.list(iox2.ServiceType.Ipc, self.config)
+        except Exception:  # noqa: BLE001 - cannot tell: count the service as there
+            return {"unknown"}
+        alive = set()
+        for state in states:
+            if isinstance(state, iox2.NodeState.Alive):
+                details = state[0].details
+                if details is not None and details.name.as_str() == self.service_node_name:
+                    alive.add(repr(state[0].id))
+        return alive
+
+    def server_connected(self) -> bool:
+        """Whether a live service process serves this instance."""
+        return bool(self.service_nodes())
 
     def drain(self) -> None:
         """Forgets stale `response-ready` wake-ups (a previous, timed-out request's)."""

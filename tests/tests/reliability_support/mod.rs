@@ -393,3 +393,13 @@ pub fn deleted_shm_mappings(pid: u32) -> (usize, u64) {
     }
     (count, kib)
 }
+
+/// Sets the flag when dropped: the body of a `thread::scope` holds one so that a panicking
+/// assertion stops the worker threads instead of leaving the scope waiting for them forever.
+pub struct StopOnDrop<'a>(pub &'a std::sync::atomic::AtomicBool);
+
+impl Drop for StopOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
