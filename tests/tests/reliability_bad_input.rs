@@ -12,14 +12,13 @@
 #[path = "../../fuzz/src/lib.rs"]
 #[allow(dead_code)]
 mod decoder;
+mod reliability_support;
 
 use std::cell::{Cell, RefCell};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use decoder::{header_from_bytes, Accepted, Decoder, Refusal, HEADER_LEN};
-use iceoryx2::node::NodeBuilder;
-use iceoryx2::prelude::{ipc, AllocationStrategy, PortFactory};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
 use samtm_sampler::SamplingConfig;
@@ -29,9 +28,7 @@ use samtm_shm_schemas::client_to_service::{
 };
 use samtm_shm_schemas::payload::{RequestLayout, TaskSpec, ViewSpec};
 use samtm_shm_schemas::validate::ValidationError;
-use samtm_shm_schemas::{
-    domain, ports, RequestHeader, RequestKind, Status, ViewRole, PROTOCOL_VERSION,
-};
+use samtm_shm_schemas::{RequestHeader, RequestKind, Status, ViewRole, PROTOCOL_VERSION};
 
 fn cases(n: u32) -> u32 {
     let scale: f64 = std::env::var("SAMTM_PROPTEST_SCALE")
@@ -629,50 +626,15 @@ fn the_real_service_answers_every_generated_request_with_the_expected_status() {
     let domain = samtm_tests::unique_domain("fuzzsvc");
     let name = "fuzzsvc";
     let _service = InProcessService::start(&domain, name);
-    let config = domain::config(&domain).unwrap();
-    let node = NodeBuilder::new()
-        .config(&config)
-        .create::<ipc::Service>()
-        .unwrap();
-    let step = ports::open_step_service(&node, name).unwrap();
-    let port = step
-        .client_builder()
-        .initial_max_slice_len(1 << 14)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .create()
-        .unwrap();
-    let notifier = ports::open_request_ready(&node, name)
-        .unwrap()
-        .notifier_builder()
-        .default_event_id(ports::request_ready_id())
-        .create()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while step.dynamic_config().number_of_servers() == 0 {
-        assert!(Instant::now() < deadline, "service did not appear");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let raw = reliability_support::RawClient::connect(&domain, name);
     let d = RefCell::new(Decoder::pull_cube_tool());
     let statuses = RefCell::new([0u32; 7]);
     let next_session = Cell::new(1u64);
     let roundtrip = |header: RequestHeader, slice: &[u8]| -> (u32, String) {
-        let loan = port.loan_slice_uninit(slice.len()).expect("loan");
-        let mut loan = loan;
-        *loan.user_header_mut() = header;
-        let pending = loan.write_from_slice(slice).send().expect("send");
-        notifier.notify().expect("notify");
-        let deadline = Instant::now() + Duration::from_secs(5);
-        loop {
-            if let Some(resp) = pending.receive().expect("receive") {
-                let h = resp.user_header();
-                return (h.status, h.message());
-            }
-            assert!(
-                Instant::now() < deadline,
-                "no answer within 5 s: the service died or hung on {header:?}"
-            );
-            std::thread::yield_now();
-        }
+        raw.request(header, slice, Duration::from_secs(5))
+            .unwrap_or_else(|| {
+                panic!("no answer within 5 s: the service died or hung on {header:?}")
+            })
     };
     let started = Instant::now();
     runner(20_000)

@@ -395,26 +395,12 @@ pub fn train_planner(
     args.config.validate()?;
     let device = Device::Cpu;
     let mut task = PlannerTask::new(args.clone(), device)?;
-    let trainable = crate::model_init::trainable_vars(&task.varmap)?;
-    let mut varmap = task.varmap.clone();
-    let run = train_loop::run(
-        &mut task,
-        &mut varmap,
-        trainable,
-        &args.train,
-        &args,
-        out,
-        opts,
-    )?;
-    let part = |name: &str| {
-        run.final_val
-            .as_ref()
-            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
-    };
+    let varmap = task.varmap.clone();
+    let run = train_loop::run_task(&mut task, &varmap, &args.train, &args, out, opts)?;
     Ok(PlannerReport {
-        val_track_mse: part("track_mse"),
-        val_still_mse: part("still_track_mse"),
-        val_recon_mse: part("recon_mse"),
+        val_track_mse: run.final_val_part("track_mse"),
+        val_still_mse: run.final_val_part("still_track_mse"),
+        val_recon_mse: run.final_val_part("recon_mse"),
         run,
     })
 }

@@ -583,25 +583,11 @@ pub fn train_policy(
         args
     };
     let mut task = PolicyTask::new(args.clone(), Device::Cpu)?;
-    let trainable = crate::model_init::trainable_vars(&task.varmap)?;
-    let mut varmap = task.varmap.clone();
-    let run = train_loop::run(
-        &mut task,
-        &mut varmap,
-        trainable,
-        &args.train,
-        &args,
-        out,
-        opts,
-    )?;
-    let part = |name: &str| {
-        run.final_val
-            .as_ref()
-            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
-    };
+    let varmap = task.varmap.clone();
+    let run = train_loop::run_task(&mut task, &varmap, &args.train, &args, out, opts)?;
     Ok(PolicyReport {
-        val_action_mse: part("action_mse"),
-        val_mean_action_mse: part("mean_action_mse"),
+        val_action_mse: run.final_val_part("action_mse"),
+        val_mean_action_mse: run.final_val_part("mean_action_mse"),
         config: task.config.clone(),
         run,
     })

@@ -83,6 +83,29 @@ pub struct RunSummary {
     pub final_val: Option<ValLoss>,
 }
 
+impl RunSummary {
+    /// A named part of the final validation loss (`track_mse`, `action_mse`, ...).
+    pub fn final_val_part(&self, name: &str) -> Option<f64> {
+        self.final_val
+            .as_ref()
+            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
+    }
+}
+
+/// Runs (or resumes) the loop on every trainable variable of `varmap` (the task's own).
+pub fn run_task<T: Task, A: Serialize + DeserializeOwned + Clone>(
+    task: &mut T,
+    varmap: &VarMap,
+    cfg: &LoopConfig,
+    args: &A,
+    out: &Path,
+    opts: RunOptions,
+) -> Result<RunSummary, TrainError> {
+    let trainable = crate::model_init::trainable_vars(varmap)?;
+    let mut varmap = varmap.clone();
+    run(task, &mut varmap, trainable, cfg, args, out, opts)
+}
+
 /// Runs (or resumes) the loop. `trainable` are the variables the optimiser updates.
 pub fn run<T: Task, A: Serialize + DeserializeOwned + Clone>(
     task: &mut T,

@@ -137,6 +137,9 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
         }
         anyhow::Ok(samples)
     });
+    // The client's connection task lives on its runtime: drop that first, or the server's
+    // graceful shutdown waits for the connection forever.
+    drop(rt);
     let _ = stop_tx.send(());
     server
         .join()

@@ -50,6 +50,17 @@ impl ObsBuffers {
         }
     }
 
+    /// A step observation of `views` (from `views()`) with these buffers' proprio, no task,
+    /// no tracks.
+    pub fn observation<'a>(&'a self, views: &'a [View<'a>]) -> Observation<'a> {
+        Observation {
+            views,
+            proprio: &self.proprio,
+            task: Default::default(),
+            want_tracks: false,
+        }
+    }
+
     /// The views.
     pub fn views(&self) -> Vec<View<'_>> {
         self.rgb
@@ -144,12 +155,7 @@ pub fn latency(
         });
         let buffers = ObsBuffers::new(payload);
         let views = buffers.views();
-        let obs = Observation {
-            views: &views,
-            proprio: &buffers.proprio,
-            task: Default::default(),
-            want_tracks: false,
-        };
+        let obs = buffers.observation(&views);
         let mut out = StepResult::default();
         let mut samples = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {

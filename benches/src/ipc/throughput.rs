@@ -8,7 +8,7 @@ use std::sync::{mpsc, Arc, Barrier};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use samtm_client::{Client, ClientConfig, EpisodeOptions, Observation, StepResult};
+use samtm_client::{Client, ClientConfig, EpisodeOptions, StepResult};
 use samtm_service::candle_engine::CandleEngine;
 use samtm_service::{Server, ServiceConfig, WaitMode};
 
@@ -61,12 +61,7 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
                 let mut buffers = ObsBuffers::new(Payload::TwoSmallViews);
                 buffers.proprio = vec![0.1 * c as f32; proprio_dim];
                 let views = buffers.views();
-                let obs = Observation {
-                    views: &views,
-                    proprio: &buffers.proprio,
-                    task: Default::default(),
-                    want_tracks: false,
-                };
+                let obs = buffers.observation(&views);
                 let mut out = StepResult::default();
                 client.step_into(&obs, &mut out)?; // first step outside the timing
                 barrier.wait();

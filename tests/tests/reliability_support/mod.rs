@@ -282,7 +282,7 @@ impl RawClient {
     pub fn connect(domain: &str, name: &str) -> Self {
         use iceoryx2::prelude::{AllocationStrategy, PortFactory};
         use samtm_shm_schemas::ports;
-        let config = samtm_shm_schemas::domain::config(domain).unwrap();
+        let config = samtm_shm_schemas::domain::client_config(domain).unwrap();
         let node = iceoryx2::node::NodeBuilder::new()
             .config(&config)
             .create::<iceoryx2::prelude::ipc::Service>()

@@ -22,6 +22,46 @@ use samtm_sampler::{ClassQuota, EmptyMaskRule, SamplingConfig, SamplingMode};
 
 pub const SIZE: usize = 32;
 pub const STEPS: usize = 24;
+
+/// The layout of the generated episodes.
+#[derive(Debug, Clone)]
+pub struct Spec {
+    pub size: usize,
+    pub steps: usize,
+    pub views: [&'static str; 2],
+    pub classes: [&'static str; 3],
+    /// Proprio values (the first three carry the signal, the rest are 0).
+    pub proprio_dim: usize,
+    /// Action values (the first two carry the signal, the rest are 0).
+    pub action_dim: usize,
+}
+
+impl Spec {
+    /// 32 x 32, proprio 3, action 2: the learning test.
+    pub fn tiny() -> Self {
+        Self {
+            size: SIZE,
+            steps: STEPS,
+            views: ["cam", "wrist"],
+            classes: ["red", "green", "blue"],
+            proprio_dim: 3,
+            action_dim: 2,
+        }
+    }
+
+    /// The PullCubeTool layout (128 x 128 base_camera + hand_camera, classes 1..3 as the
+    /// default sampling config, proprio 9, action 7), for serving with samtm-small.
+    pub fn pull_cube_tool_like(steps: usize) -> Self {
+        Self {
+            size: 128,
+            steps,
+            views: ["base_camera", "hand_camera"],
+            classes: ["gripper", "L-shaped tool", "cube"],
+            proprio_dim: 9,
+            action_dim: 7,
+        }
+    }
+}
 pub const OMEGA: f32 = 0.09;
 pub const HORIZON: usize = 8;
 const SIDES: [f32; 3] = [7.0, 5.0, 5.0];
@@ -40,18 +80,25 @@ struct Square {
     phase: f32,
 }
 
-fn centre(s: &Square, t: f32) -> (f32, f32) {
-    let c = SIZE as f32 / 2.0;
+fn centre(s: &Square, t: f32, size: usize) -> (f32, f32) {
+    let scale = size as f32 / SIZE as f32;
+    let c = size as f32 / 2.0;
     let a = s.phase + OMEGA * t;
-    (c + s.radius * a.cos(), c + s.radius * a.sin())
+    (
+        c + scale * s.radius * a.cos(),
+        c + scale * s.radius * a.sin(),
+    )
 }
 
-fn render(squares: &[Square], t: usize, mirror: bool) -> (Vec<u8>, Vec<u8>, Vec<f32>, Vec<u8>) {
-    let mut rgb = vec![0u8; SIZE * SIZE * 3];
-    let mut seg = vec![0u8; SIZE * SIZE];
-    for y in 0..SIZE {
-        for x in 0..SIZE {
-            let i = y * SIZE + x;
+type Rendered = (Vec<u8>, Vec<u8>, Vec<f32>, Vec<u8>);
+
+fn render(squares: &[Square], t: usize, mirror: bool, size: usize) -> Rendered {
+    let scale = size as f32 / SIZE as f32;
+    let mut rgb = vec![0u8; size * size * 3];
+    let mut seg = vec![0u8; size * size];
+    for y in 0..size {
+        for x in 0..size {
+            let i = y * size + x;
             let g = 50 + ((x * 7 + y * 13) % 11) as u8;
             rgb[i * 3..i * 3 + 3].copy_from_slice(&[g, g, g]);
         }
@@ -59,16 +106,17 @@ fn render(squares: &[Square], t: usize, mirror: bool) -> (Vec<u8>, Vec<u8>, Vec<
     let mut points = Vec::new();
     let mut visible = Vec::new();
     for (k, s) in squares.iter().enumerate() {
-        let (mut cx, cy) = centre(s, t as f32);
+        let (mut cx, cy) = centre(s, t as f32, size);
         if mirror {
-            cx = SIZE as f32 - cx;
+            cx = size as f32 - cx;
         }
-        let half = SIDES[k] / 2.0;
-        for y in 0..SIZE {
-            for x in 0..SIZE {
+        let side = SIDES[k] * scale;
+        let half = side / 2.0;
+        for y in 0..size {
+            for x in 0..size {
                 let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
                 if (px - cx).abs() < half && (py - cy).abs() < half {
-                    let i = y * SIZE + x;
+                    let i = y * size + x;
                     rgb[i * 3..i * 3 + 3].copy_from_slice(&COLOURS[k]);
                     seg[i] = k as u8 + 1;
                 }
@@ -76,9 +124,9 @@ fn render(squares: &[Square], t: usize, mirror: bool) -> (Vec<u8>, Vec<u8>, Vec<
         }
         for gy in 0..4 {
             for gx in 0..4 {
-                let ox = ((gx as f32 + 0.5) / 4.0 - 0.5) * SIDES[k];
-                let oy = ((gy as f32 + 0.5) / 4.0 - 0.5) * SIDES[k];
-                let (x, y) = ((cx + ox) / SIZE as f32, (cy + oy) / SIZE as f32);
+                let ox = ((gx as f32 + 0.5) / 4.0 - 0.5) * side;
+                let oy = ((gy as f32 + 0.5) / 4.0 - 0.5) * side;
+                let (x, y) = ((cx + ox) / size as f32, (cy + oy) / size as f32);
                 points.extend_from_slice(&[x, y]);
                 visible.push(u8::from((0.0..1.0).contains(&x) && (0.0..1.0).contains(&y)));
             }
@@ -87,7 +135,7 @@ fn render(squares: &[Square], t: usize, mirror: bool) -> (Vec<u8>, Vec<u8>, Vec<
     (rgb, seg, points, visible)
 }
 
-fn meta(seed: u64, actions: bool) -> EpisodeMeta {
+fn meta(seed: u64, spec: &Spec) -> EpisodeMeta {
     EpisodeMeta {
         task: "CirclingSquares-v0".into(),
         instruction: "follow the red square".into(),
@@ -95,19 +143,20 @@ fn meta(seed: u64, actions: bool) -> EpisodeMeta {
         control_hz: 10.0,
         views: vec![
             ViewMeta {
-                name: "cam".into(),
+                name: spec.views[0].into(),
                 role: ViewRole::External,
-                width: SIZE,
-                height: SIZE,
+                width: spec.size,
+                height: spec.size,
             },
             ViewMeta {
-                name: "wrist".into(),
+                name: spec.views[1].into(),
                 role: ViewRole::Wrist,
-                width: SIZE,
-                height: SIZE,
+                width: spec.size,
+                height: spec.size,
             },
         ],
-        classes: ["red", "green", "blue"]
+        classes: spec
+            .classes
             .iter()
             .enumerate()
             .map(|(i, n)| ClassMeta {
@@ -116,12 +165,12 @@ fn meta(seed: u64, actions: bool) -> EpisodeMeta {
                 prompt: format!("{n} square"),
             })
             .collect(),
-        proprio_names: vec!["red_x".into(), "red_y".into(), "phase".into()],
-        action_space: actions.then(|| ActionSpace {
+        proprio_names: (0..spec.proprio_dim).map(|i| format!("p{i}")).collect(),
+        action_space: Some(ActionSpace {
             control_mode: "delta_xy".into(),
-            names: vec!["dx".into(), "dy".into()],
-            low: vec![-1.0, -1.0],
-            high: vec![1.0, 1.0],
+            names: (0..spec.action_dim).map(|i| format!("a{i}")).collect(),
+            low: vec![-1.0; spec.action_dim],
+            high: vec![1.0; spec.action_dim],
         }),
         success: true,
         num_steps: 0,
@@ -130,10 +179,16 @@ fn meta(seed: u64, actions: bool) -> EpisodeMeta {
     }
 }
 
-/// Writes `n` episodes into `dir` (`ep_000.safetensors`, ...); all carry actions.
+/// Writes `n` episodes of the tiny layout into `dir` (`ep_000.safetensors`, ...).
 pub fn write_dataset(dir: &Path, n: usize, seed: u64) {
+    write_dataset_with(dir, n, seed, &Spec::tiny());
+}
+
+/// Writes `n` episodes of layout `spec` into `dir`; all carry actions.
+pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
     std::fs::create_dir_all(dir).unwrap();
     let classes: Vec<u8> = (1..=3u8).flat_map(|c| std::iter::repeat_n(c, 16)).collect();
+    let size = spec.size;
     for e in 0..n {
         let mut state = seed ^ (e as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let squares: Vec<Square> = (0..3)
@@ -143,11 +198,11 @@ pub fn write_dataset(dir: &Path, n: usize, seed: u64) {
             })
             .collect();
         let mut w =
-            EpisodeWriter::new(meta(e as u64, true), vec![classes.clone(), classes.clone()])
+            EpisodeWriter::new(meta(e as u64, spec), vec![classes.clone(), classes.clone()])
                 .unwrap();
-        for t in 0..STEPS {
-            let a = render(&squares, t, false);
-            let b = render(&squares, t, true);
+        for t in 0..spec.steps {
+            let a = render(&squares, t, false, size);
+            let b = render(&squares, t, true, size);
             let frames = [
                 Frame {
                     rgb: &a.0,
@@ -162,10 +217,20 @@ pub fn write_dataset(dir: &Path, n: usize, seed: u64) {
                     visible: &b.3,
                 },
             ];
-            let (x0, y0) = centre(&squares[0], t as f32);
-            let (x1, y1) = centre(&squares[0], t as f32 + 1.0);
-            let proprio = [x0 / SIZE as f32, y0 / SIZE as f32, t as f32 / STEPS as f32];
-            let action = [(x1 - x0) * ACTION_SCALE, (y1 - y0) * ACTION_SCALE];
+            let (x0, y0) = centre(&squares[0], t as f32, size);
+            let (x1, y1) = centre(&squares[0], t as f32 + 1.0, size);
+            let mut proprio = vec![0f32; spec.proprio_dim];
+            proprio[..3].copy_from_slice(&[
+                x0 / size as f32,
+                y0 / size as f32,
+                t as f32 / spec.steps as f32,
+            ]);
+            let scale = SIZE as f32 / size as f32;
+            let mut action = vec![0f32; spec.action_dim];
+            action[..2].copy_from_slice(&[
+                (x1 - x0) * scale * ACTION_SCALE,
+                (y1 - y0) * scale * ACTION_SCALE,
+            ]);
             w.push_step(&frames, &proprio, Some(&action)).unwrap();
         }
         w.finish(dir.join(format!("ep_{e:03}.safetensors")))
