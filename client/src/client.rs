@@ -205,18 +205,7 @@ impl Client {
     /// server stays registered until the restarted service removes it: this client never
     /// cleans up dead processes itself (`domain::client_config`, D3 in docs/reliability.md).
     fn live_servers(&self) -> ServerSet {
-        let mut servers: [Option<(UniqueServerId, UniqueNodeId)>; TRACKED_SERVERS] =
-            [None; TRACKED_SERVERS];
-        let mut slots = servers.iter_mut();
-        self.step_service
-            .dynamic_config()
-            .list_servers(|details| match slots.next() {
-                Some(slot) => {
-                    *slot = Some((details.server_id, details.node_id));
-                    CallbackProgression::Continue
-                }
-                None => CallbackProgression::Stop,
-            });
+        let mut servers = self.attached_servers();
         let mut live: ServerSet = [None; TRACKED_SERVERS];
         if servers[0].is_none() {
             return live;
@@ -237,6 +226,23 @@ impl Client {
             *out = Some(server.0);
         }
         live
+    }
+
+    /// The servers registered with the step service and their nodes, alive or not (cheap: a
+    /// read of the service's dynamic config, no file system access).
+    fn attached_servers(&self) -> [Option<(UniqueServerId, UniqueNodeId)>; TRACKED_SERVERS] {
+        let mut servers = [None; TRACKED_SERVERS];
+        let mut slots = servers.iter_mut();
+        self.step_service
+            .dynamic_config()
+            .list_servers(|details| match slots.next() {
+                Some(slot) => {
+                    *slot = Some((details.server_id, details.node_id));
+                    CallbackProgression::Continue
+                }
+                None => CallbackProgression::Stop,
+            });
+        servers
     }
 
     /// Whether one of the servers that received a request is still alive. False when the
@@ -436,7 +442,13 @@ impl Client {
     fn wait(&self, pending: &Pending) -> Result<Resp, StepError> {
         let deadline = Instant::now() + self.config.request_timeout;
         let mut next_check = Instant::now() + LIVENESS_CHECK;
-        let received = self.live_servers();
+        // Per request only the cheap registry read: the node states (a directory scan) are
+        // looked at in the liveness checks, after `LIVENESS_CHECK` without an answer.
+        let attached = self.attached_servers();
+        let mut received: ServerSet = [None; TRACKED_SERVERS];
+        for (out, server) in received.iter_mut().zip(attached.iter().flatten()) {
+            *out = Some(server.0);
+        }
         loop {
             match pending.receive() {
                 Ok(Some(response)) => return Ok(response),

@@ -54,6 +54,9 @@ fn us(d: Duration) -> u32 {
     d.as_micros().min(u32::MAX as u128) as u32
 }
 
+/// How often the service looks for killed processes to clean up after (and sessions to release).
+const REAP_INTERVAL: Duration = Duration::from_millis(250);
+
 /// A running service around an engine.
 pub struct Server<E: Engine> {
     config: ServiceConfig,
@@ -76,6 +79,7 @@ pub struct Server<E: Engine> {
     dead_node_ids: Vec<UniqueNodeId>,
     dead_clients: Vec<UniqueClientId>,
     last_housekeeping: Instant,
+    last_reap: Instant,
     stop: Arc<AtomicBool>,
 }
 
@@ -123,6 +127,7 @@ impl<E: Engine> Server<E> {
             dead_node_ids: Vec::with_capacity(16),
             dead_clients: Vec::with_capacity(16),
             last_housekeeping: Instant::now(),
+            last_reap: Instant::now(),
             stop: Arc::new(AtomicBool::new(false)),
             transport,
             engine,
@@ -228,7 +233,11 @@ impl<E: Engine> Server<E> {
         if self.config.wait_mode == WaitMode::Poll {
             self.transport.drain_notifications();
         }
-        self.reap_dead_processes();
+        // Listing the nodes reads a directory and one file per node: not every tick.
+        if now.duration_since(self.last_reap) >= REAP_INTERVAL {
+            self.last_reap = now;
+            self.reap_dead_processes();
+        }
         if !self.sessions.is_empty() {
             let mut alive = std::mem::take(&mut self.alive);
             let transport = &self.transport;

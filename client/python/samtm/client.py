@@ -317,7 +317,7 @@ class Client:
     def _round_trip(self, ports: Ports, request: Any) -> Any:
         """Sends `request`, wakes the service, waits for the one response."""
         ports.drain()
-        serving = ports.service_nodes()
+        serving = ports.serving()
         try:
             pending = request.assume_init().send()
         except Exception as e:  # iox2.RequestSendError: the server went away meanwhile
@@ -337,7 +337,7 @@ class Client:
             if now >= next_liveness:
                 # A killed service never answers: is the process we sent to still alive?
                 next_liveness = now + 0.25
-                if not pending.is_connected or not (serving & ports.service_nodes()):
+                if not pending.is_connected or not (serving & ports.refresh_serving()):
                     # Answered requests read as disconnected too: look once more.
                     response = pending.receive()
                     if response is not None:

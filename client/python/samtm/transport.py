@@ -44,6 +44,7 @@ class Ports:
         self.domain = domain
         node_name = iox2.NodeName.new(f"samtm-py-{os.getpid()}")
         self.config = _domain_config(layout, domain)
+        self._serving: set[str] = set()
         self.service_node_name = layout["services"]["service_node_name"].replace("{name}", name)
         # Signal handling off: Ctrl+C must raise KeyboardInterrupt in the simulator script.
         self.node = (
@@ -144,9 +145,21 @@ class Ports:
                     alive.add(repr(state[0].id))
         return alive
 
+    def serving(self) -> set[str]:
+        """The live service processes as last looked up (`service_nodes` scans a directory,
+        too slow for every request: it runs once, then in each liveness check)."""
+        if not self._serving:
+            self._serving = self.service_nodes()
+        return self._serving
+
+    def refresh_serving(self) -> set[str]:
+        """Looks the live service processes up again (a liveness check)."""
+        self._serving = self.service_nodes()
+        return self._serving
+
     def server_connected(self) -> bool:
-        """Whether a live service process serves this instance."""
-        return bool(self.service_nodes())
+        """Whether a service process serves this instance (as last looked up)."""
+        return int(self.step_service.dynamic_config.number_of_servers) > 0 and bool(self.serving())
 
     def drain(self) -> None:
         """Forgets stale `response-ready` wake-ups (a previous, timed-out request's)."""
