@@ -3,6 +3,7 @@
 #![allow(unsafe_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use samtm_sampler::{LabelMap, Sampler, SamplingConfig, Scratch, ViewRole};
@@ -11,10 +12,18 @@ struct Counting;
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only the test's own thread counts: libtest's main thread allocates at any time (it failed
+    // this test once in CI with 4 allocations that were not the sampler's).
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
 // SAFETY: forwards to the system allocator unchanged; only counts calls.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        if COUNTING.try_with(Cell::get).unwrap_or(false) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
@@ -51,6 +60,7 @@ fn warm_calls_do_not_allocate() {
         .sample_view(ViewRole::External, &map, 0, &mut scratch, &mut xy, &mut cls)
         .unwrap();
     let before = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
     for seed in 1..50 {
         sampler
             .sample_view(
@@ -66,5 +76,6 @@ fn warm_calls_do_not_allocate() {
             .sample_view(ViewRole::Wrist, &map, seed, &mut scratch, &mut xy, &mut cls)
             .unwrap();
     }
+    COUNTING.with(|c| c.set(false));
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed) - before, 0);
 }
