@@ -337,7 +337,9 @@ class Client:
             if now >= next_liveness:
                 # A killed service never answers: is the process we sent to still alive?
                 next_liveness = now + 0.25
-                if not pending.is_connected or not (serving & ports.refresh_serving()):
+                now_serving = ports.refresh_serving()
+                gone = now_serving is not None and bool(serving) and not (serving & now_serving)
+                if not pending.is_connected or gone:
                     # Answered requests read as disconnected too: look once more.
                     response = pending.receive()
                     if response is not None:

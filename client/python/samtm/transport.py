@@ -128,38 +128,48 @@ class Ports:
             .open()
         )
 
-    def service_nodes(self) -> set[str]:
+    def service_nodes(self) -> set[str] | None:
         """Ids of the live service processes of this instance (a killed service's server stays
-        registered until its successor cleans up, so the server count alone cannot tell)."""
+        registered until its successor cleans up, so the server count alone cannot tell).
+        None when it cannot be told (a node file unreadable or half-written right now)."""
         if int(self.step_service.dynamic_config.number_of_servers) == 0:
             return set()
         try:
             states = iox2.Node.list(iox2.ServiceType.Ipc, self.config)
-        except Exception:  # noqa: BLE001 - cannot tell: count the service as there
-            return {"unknown"}
+        except Exception:  # noqa: BLE001 - cannot tell
+            return None
         alive = set()
         for state in states:
             if isinstance(state, iox2.NodeState.Alive):
                 details = state[0].details
-                if details is not None and details.name.as_str() == self.service_node_name:
-                    alive.add(repr(state[0].id))
+                if details is None:
+                    return None
+                if details.name.as_str() == self.service_node_name:
+                    alive.add(str(state[0].id))  # repr is the object address
+            elif not isinstance(state, iox2.NodeState.Dead):
+                return None  # Inaccessible or Undefined (being created): cannot tell
         return alive
 
     def serving(self) -> set[str]:
         """The live service processes as last looked up (`service_nodes` scans a directory,
-        too slow for every request: it runs once, then in each liveness check)."""
+        too slow for every request: it runs once, then in each liveness check). Empty when
+        unknown."""
         if not self._serving:
-            self._serving = self.service_nodes()
+            self._serving = self.service_nodes() or set()
         return self._serving
 
-    def refresh_serving(self) -> set[str]:
-        """Looks the live service processes up again (a liveness check)."""
-        self._serving = self.service_nodes()
-        return self._serving
+    def refresh_serving(self) -> set[str] | None:
+        """Looks the live service processes up again (a liveness check); None: cannot tell."""
+        now = self.service_nodes()
+        if now is not None:
+            self._serving = now
+        return now
 
     def server_connected(self) -> bool:
         """Whether a service process serves this instance (as last looked up)."""
-        return int(self.step_service.dynamic_config.number_of_servers) > 0 and bool(self.serving())
+        if int(self.step_service.dynamic_config.number_of_servers) == 0:
+            return False
+        return bool(self.serving()) or self.service_nodes() is None
 
     def drain(self) -> None:
         """Forgets stale `response-ready` wake-ups (a previous, timed-out request's)."""
