@@ -43,8 +43,10 @@ print(f"episode ok: {ep['steps']} steps, {ep['sim_steps_per_s']} sim steps/s, "
       f"client latency p50 {ep['client_latency_us']['p50']} us")
 PY
 echo "-- rerun resumes"
-integrations/maniskill/evaluate --episodes 1 --max-steps 12 --service eval-smoke --out "$work/out" 2>&1 \
-  | grep -q "1 of 1 episodes already"
+# To a file, then grep: `evaluate | grep -q` can kill evaluate with SIGPIPE (pipefail fails it).
+integrations/maniskill/evaluate --episodes 1 --max-steps 12 --service eval-smoke --out "$work/out" \
+  > "$work/rerun.log" 2>&1 || { cat "$work/rerun.log"; echo "rerun failed"; exit 1; }
+grep -q "1 of 1 episodes already" "$work/rerun.log" || { cat "$work/rerun.log"; echo "rerun did not resume"; exit 1; }
 echo "-- a service restart fails that episode and the evaluation goes on"
 log="$work/restart.log"
 integrations/maniskill/evaluate --episodes 2 --seed-start 200000 --max-steps 12 --log-every 1 \
