@@ -33,7 +33,7 @@ pub struct Session<S> {
 impl<S> Session<S> {
     /// Whether the model must run for `step` (every s steps from the episode's first step).
     pub fn is_query_step(&self, step: u64) -> bool {
-        (step - self.first_step) % self.ensembler.params().period as u64 == 0
+        (step - self.first_step).is_multiple_of(self.ensembler.params().period as u64)
     }
 }
 
@@ -88,6 +88,7 @@ impl<S: Default> SessionTable<S> {
     }
 
     /// (Re)starts session `id` at `step` with these parameters.
+    #[allow(clippy::too_many_arguments)] // the session's start parameters, each named at the one call site
     pub fn start(
         &mut self,
         id: u64,

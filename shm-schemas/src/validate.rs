@@ -236,7 +236,7 @@ pub fn step<'a>(
     }
     let task = match header.task_kind {
         TASK_NONE => TaskRef::None,
-        TASK_EMBEDDING if header.task_len % 4 == 0 => {
+        TASK_EMBEDDING if header.task_len.is_multiple_of(4) => {
             let bytes = range(slice, "task", header.task_offset, header.task_len as usize)?;
             if !all_finite(bytes) {
                 return Err(ValidationError::NonFinite("task embedding"));
