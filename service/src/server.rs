@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
-use iceoryx2::node::{DeadNodeView, NodeView};
+use iceoryx2::identifiers::UniqueClientId;
+use iceoryx2::node::DeadNodeView;
 use iceoryx2::prelude::ipc;
 use samtm_sampler::{Sampler, Scratch};
 use samtm_shm_schemas::client_to_service::{FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS};
@@ -76,7 +76,6 @@ pub struct Server<E: Engine> {
     action: Vec<f32>,
     alive: Vec<u128>,
     dead_nodes: Vec<DeadNodeView<ipc::Service>>,
-    dead_node_ids: Vec<UniqueNodeId>,
     dead_clients: Vec<UniqueClientId>,
     last_housekeeping: Instant,
     last_reap: Instant,
@@ -124,7 +123,6 @@ impl<E: Engine> Server<E> {
             action,
             alive: Vec::with_capacity(64),
             dead_nodes: Vec::with_capacity(16),
-            dead_node_ids: Vec::with_capacity(16),
             dead_clients: Vec::with_capacity(16),
             last_housekeeping: Instant::now(),
             last_reap: Instant::now(),
@@ -170,10 +168,7 @@ impl<E: Engine> Server<E> {
                     }
                 };
                 received = true;
-                self.handle(request, Instant::now());
-                if self.pending.len() >= self.config.batching.max_batch {
-                    self.run_batch();
-                }
+                self.accept(request);
             }
             if let Some(started) = self.batch_started {
                 if !self.config.batching.enabled
@@ -274,12 +269,9 @@ impl<E: Engine> Server<E> {
             return;
         }
         let _span = trace_span!("reap", nodes = self.dead_nodes.len()).entered();
-        self.dead_node_ids.clear();
-        self.dead_node_ids
-            .extend(self.dead_nodes.iter().map(|n| *n.id()));
         self.dead_clients.clear();
         self.transport
-            .clients_of(&self.dead_node_ids, &mut self.dead_clients);
+            .clients_of(&self.dead_nodes, &mut self.dead_clients);
         let dead = &self.dead_clients;
         self.pending.retain(|p| !dead.contains(&p.request.origin()));
         if self.pending.is_empty() {
@@ -289,18 +281,24 @@ impl<E: Engine> Server<E> {
             if self.dead_clients.contains(&request.origin()) {
                 continue;
             }
-            self.handle(request, Instant::now());
-            if self.pending.len() >= self.config.batching.max_batch {
-                self.run_batch();
-            }
+            self.accept(request);
         }
+        let nodes = self.dead_nodes.len();
         // Exactly the processes prepared for above: one that died since is handled next time.
         self.transport.remove_dead_nodes(&mut self.dead_nodes);
         debug!(
-            nodes = self.dead_node_ids.len(),
+            nodes,
             clients = self.dead_clients.len(),
             "dead processes cleaned up"
         );
+    }
+
+    /// Handles a just-received request; runs the batch once it is full.
+    fn accept(&mut self, request: Request) {
+        self.handle(request, Instant::now());
+        if self.pending.len() >= self.config.batching.max_batch {
+            self.run_batch();
+        }
     }
 
     fn handle(&mut self, request: Request, received: Instant) {

@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::config::Config;
-use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
-use iceoryx2::node::{DeadNodeView, Node, NodeBuilder, NodeState, NodeWaitFailure};
+use iceoryx2::identifiers::UniqueClientId;
+use iceoryx2::node::{DeadNodeView, Node, NodeBuilder, NodeState, NodeView, NodeWaitFailure};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::{ListenerKey, Notifier};
 use iceoryx2::port::server::Server;
@@ -153,9 +153,9 @@ impl Transport {
     }
 
     /// The client ports, still registered with the step service, that belong to `nodes`.
-    pub fn clients_of(&self, nodes: &[UniqueNodeId], out: &mut Vec<UniqueClientId>) {
+    pub fn clients_of(&self, nodes: &[DeadNodeView<ipc::Service>], out: &mut Vec<UniqueClientId>) {
         self.step.dynamic_config().list_clients(|details| {
-            if nodes.contains(&details.node_id) {
+            if nodes.iter().any(|n| *n.id() == details.node_id) {
                 out.push(details.client_id);
             }
             CallbackProgression::Continue
