@@ -12,7 +12,7 @@ mod throughput;
 
 use std::path::PathBuf;
 
-pub use stats::Figures;
+pub use stats::{Figures, Throughput};
 
 /// Arguments of `samtm-bench ipc`.
 #[derive(Debug, clap::Args)]
@@ -32,7 +32,18 @@ pub struct IpcArgs {
     /// Checkpoint for the throughput part [default: a freshly initialised samtm-small one].
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Only these transports of the latency part (samtm-shm, samtm-shm-inplace, uds, tcp,
+    /// grpc), e.g. for a profiler [default: all].
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+    /// Blocking rows: how long service and client spin before sleeping (microseconds; their
+    /// default is 50, 0 measures pure sleeping).
+    #[arg(long, default_value_t = 50)]
+    pub spin_us: u64,
 }
+
+/// Transport names of the latency part.
+pub const TRANSPORTS: [&str; 5] = ["samtm-shm", "samtm-shm-inplace", "uds", "tcp", "grpc"];
 
 /// The two payloads of the issue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,6 +93,13 @@ pub const RESPONSE_BYTES: usize = 240 + (7 + 8 * 7) * 4;
 /// Runs the IPC benchmark.
 pub fn run(args: &IpcArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.iterations >= 1, "--iterations must be at least 1");
+    if let Some(bad) = args.only.iter().find(|t| !TRANSPORTS.contains(&t.as_str())) {
+        anyhow::bail!(
+            "--only: unknown transport {bad:?} (known: {})",
+            TRANSPORTS.join(", ")
+        );
+    }
+    let wanted = |t: &str| args.only.is_empty() || args.only.iter().any(|o| o == t);
     let mut all = Vec::new();
     let report = |f: &Figures| {
         if args.json {
@@ -98,18 +116,35 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<()> {
         println!("{}", Figures::header());
     }
     for payload in Payload::ALL {
-        for mode in [samtm::Mode::Poll, samtm::Mode::Blocking] {
-            let f = samtm::latency(payload, mode, args.warmup, args.iterations)?;
-            report(&f);
-            all.push(f);
+        for fill in [samtm::Fill::Copy, samtm::Fill::InPlace] {
+            if !wanted(fill.transport()) {
+                continue;
+            }
+            for mode in [samtm::Mode::Poll, samtm::Mode::Blocking] {
+                let f = samtm::latency(
+                    payload,
+                    mode,
+                    fill,
+                    args.spin_us,
+                    args.warmup,
+                    args.iterations,
+                )?;
+                report(&f);
+                all.push(f);
+            }
         }
-        for f in [
-            sockets::uds_latency(payload, args.warmup, args.iterations)?,
-            sockets::tcp_latency(payload, args.warmup, args.iterations)?,
-            grpc::latency(payload, args.warmup, args.iterations)?,
-        ] {
-            report(&f);
-            all.push(f);
+        type Baseline = fn(Payload, usize, usize) -> anyhow::Result<Figures>;
+        let baselines: [(&str, Baseline); 3] = [
+            ("uds", sockets::uds_latency),
+            ("tcp", sockets::tcp_latency),
+            ("grpc", grpc::latency),
+        ];
+        for (transport, bench) in baselines {
+            if wanted(transport) {
+                let f = bench(payload, args.warmup, args.iterations)?;
+                report(&f);
+                all.push(f);
+            }
         }
     }
     if !args.json {

@@ -12,6 +12,8 @@ use iceoryx2::port::client::Client as IpcClient;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, PortFactory};
+use iceoryx2::request_mut::RequestMut;
+use iceoryx2::request_mut_uninit::RequestMutUninit;
 use iceoryx2::response::Response;
 use samtm_shm_schemas::client_to_service::{
     FLAG_EPISODE_START, FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS,
@@ -25,6 +27,7 @@ use samtm_shm_schemas::{
 };
 
 use crate::error::{ConnectError, StepError};
+use crate::in_place::{StepLoan, StepShape};
 use crate::observation::{EpisodeOptions, Observation};
 use crate::result::{Health, StepResult};
 
@@ -55,6 +58,9 @@ pub struct ClientConfig {
     pub notify_service: bool,
     /// Initial request slice size in bytes; grows (power of two) if an observation needs more.
     pub initial_request_bytes: usize,
+    /// Blocking mode: spin this long for the response before sleeping. A response that comes
+    /// that fast saves a wake-up (tens of microseconds on a VM); zero sleeps at once.
+    pub spin_before_sleep: Duration,
 }
 
 impl Default for ClientConfig {
@@ -67,6 +73,7 @@ impl Default for ClientConfig {
             wait: ClientWait::Blocking,
             notify_service: true,
             initial_request_bytes: 2 * 128 * 128 * 4 + 1024,
+            spin_before_sleep: Duration::from_micros(50),
         }
     }
 }
@@ -74,6 +81,10 @@ impl Default for ClientConfig {
 type Port = IpcClient<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
 type Pending = PendingResponse<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
 type Resp = Response<ipc::Service, [u8], ResponseHeader>;
+type UninitRequest =
+    RequestMutUninit<ipc::Service, [MaybeUninit<u8>], RequestHeader, [u8], ResponseHeader>;
+/// A loaned, initialised step request.
+pub(crate) type LoanedRequest = RequestMut<ipc::Service, [u8], RequestHeader, [u8], ResponseHeader>;
 
 /// How often a waiting client checks whether the service still exists.
 const LIVENESS_CHECK: Duration = Duration::from_millis(100);
@@ -331,7 +342,45 @@ impl Client {
             obs.task.spec(),
         )
         .map_err(|e| StepError::InvalidInput(e.to_string()))?;
+        let header = self.step_header(&layout, obs.want_tracks);
+        let pending = self.send(header, layout.total_len, |buf| {
+            write_observation(buf, obs, &layout)
+        })?;
+        self.finish_step(&pending, out, started)
+    }
 
+    /// Loans a step request shaped like `shape` in shared memory, for the caller to write the
+    /// views into in place (a renderer or camera driver writing its frame there): no copy of
+    /// the images at all. See [`StepLoan`].
+    pub fn loan_step(&mut self, shape: &StepShape<'_>) -> Result<StepLoan<'_>, StepError> {
+        let layout = RequestLayout::plan(shape.views, shape.proprio_len, shape.task)
+            .map_err(|e| StepError::InvalidInput(e.to_string()))?;
+        let header = self.step_header(&layout, shape.want_tracks);
+        let mut request = self.loan(header, layout.total_len)?;
+        zero_outside_views(request.payload_mut(), &layout);
+        // SAFETY: the bytes outside the views were just zeroed; the view regions lie in the
+        // request's shared-memory data segment, whose pages the kernel zero-fills when the
+        // segment is created and which afterwards only ever hold bytes this client wrote into
+        // earlier requests: every byte is an initialised u8 (possibly a stale frame, which the
+        // caller overwrites).
+        #[allow(unsafe_code)]
+        let request = unsafe { request.assume_init() };
+        Ok(StepLoan::new(self, request, layout))
+    }
+
+    /// Sends a filled loan and waits for the served action.
+    pub(crate) fn send_loan(
+        &mut self,
+        request: LoanedRequest,
+        out: &mut StepResult,
+        started: Instant,
+    ) -> Result<(), StepError> {
+        let pending = self.send_initialised(request)?;
+        self.finish_step(&pending, out, started)
+    }
+
+    /// The header of this session's next step.
+    fn step_header(&self, layout: &RequestLayout, want_tracks: bool) -> RequestHeader {
         let mut header = RequestHeader {
             kind: RequestKind::Step as u32,
             session_id: self.session_id,
@@ -340,7 +389,7 @@ impl Client {
             ..RequestHeader::default()
         };
         layout.fill_header(&mut header);
-        if obs.want_tracks {
+        if want_tracks {
             header.flags |= FLAG_WANT_TRACKS;
         }
         if self.start_pending {
@@ -353,13 +402,19 @@ impl Client {
                 header.override_decay = m;
             }
         }
-        let pending = self.send(header, layout.total_len, |buf| {
-            write_observation(buf, obs, &layout)
-        })?;
-        let response = self.wait(&pending)?;
+        header
+    }
+
+    /// Waits for a step's response, decodes it into `out` and advances the step counter.
+    fn finish_step(
+        &mut self,
+        pending: &Pending,
+        out: &mut StepResult,
+        started: Instant,
+    ) -> Result<(), StepError> {
+        let response = self.wait(pending)?;
         let result = decode_step(&response, out);
         drop(response);
-        drop(pending);
         result?;
         self.start_pending = false;
         self.next_step += 1;
@@ -407,10 +462,21 @@ impl Client {
 
     fn send(
         &mut self,
-        mut header: RequestHeader,
+        header: RequestHeader,
         len: usize,
         fill: impl FnOnce(&mut [MaybeUninit<u8>]),
     ) -> Result<Pending, StepError> {
+        let mut request = self.loan(header, len)?;
+        fill(request.payload_mut());
+        // SAFETY: `fill` wrote every byte of the slice (write_observation covers the whole
+        // layout, padding included; header-only requests have an empty slice).
+        #[allow(unsafe_code)]
+        let request = unsafe { request.assume_init() };
+        self.send_initialised(request)
+    }
+
+    /// Loans a request of `len` bytes carrying `header` (with this client's wake-up flags).
+    fn loan(&mut self, mut header: RequestHeader, len: usize) -> Result<UninitRequest, StepError> {
         if self.step_service.dynamic_config().number_of_servers() == 0 {
             return Err(StepError::ServiceGone);
         }
@@ -418,18 +484,20 @@ impl Client {
             header.flags |= FLAG_NOTIFY;
             header.set_listener_id(self.listener_id);
         }
-        // Forget wake-ups of earlier responses before waiting for this one.
-        let _ = self.listener.try_wait(|_| {});
         let mut request = self
             .port
             .loan_slice_uninit(len)
             .map_err(|e| StepError::Ipc(format!("loan of {len} bytes: {e:?}")))?;
         *request.user_header_mut() = header;
-        fill(request.payload_mut());
-        // SAFETY: `fill` wrote every byte of the slice (write_observation covers the whole
-        // layout, padding included; header-only requests have an empty slice).
-        #[allow(unsafe_code)]
-        let request = unsafe { request.assume_init() };
+        Ok(request)
+    }
+
+    fn send_initialised(&mut self, request: LoanedRequest) -> Result<Pending, StepError> {
+        // Forget wake-ups of earlier responses before waiting for this one (a syscall: only
+        // blocking clients are woken, so only they drain).
+        if self.config.wait == ClientWait::Blocking {
+            let _ = self.listener.try_wait(|_| {});
+        }
         let pending = request
             .send()
             .map_err(|e| StepError::Ipc(format!("send: {e:?}")))?;
@@ -440,7 +508,9 @@ impl Client {
     }
 
     fn wait(&self, pending: &Pending) -> Result<Resp, StepError> {
-        let deadline = Instant::now() + self.config.request_timeout;
+        let sent = Instant::now();
+        let spin_until = sent + self.config.spin_before_sleep;
+        let deadline = sent + self.config.request_timeout;
         let mut next_check = Instant::now() + LIVENESS_CHECK;
         // Per request only the cheap registry read: the node states (a directory scan) are
         // looked at in the liveness checks, after `LIVENESS_CHECK` without an answer.
@@ -472,6 +542,7 @@ impl Client {
             }
             match self.config.wait {
                 ClientWait::Poll => std::hint::spin_loop(),
+                ClientWait::Blocking if now < spin_until => std::hint::spin_loop(),
                 ClientWait::Blocking => {
                     let timeout = next_check.min(deadline).saturating_duration_since(now);
                     self.listener
@@ -481,6 +552,26 @@ impl Client {
             }
         }
     }
+}
+
+/// Zeroes every byte of the slice outside the views' image and segmentation regions (padding,
+/// proprio, task), which `StepLoan` fills or leaves zero.
+fn zero_outside_views(buf: &mut [MaybeUninit<u8>], layout: &RequestLayout) {
+    let mut cursor = 0usize;
+    let mut skip = |buf: &mut [MaybeUninit<u8>], at: usize, len: usize| {
+        for gap in &mut buf[cursor..at] {
+            gap.write(0);
+        }
+        cursor = at + len;
+    };
+    for desc in &layout.views[..layout.num_views] {
+        let pixels = desc.width as usize * desc.height as usize;
+        skip(buf, desc.image_offset as usize, pixels * 3);
+        if desc.seg_offset != samtm_shm_schemas::client_to_service::NO_SEGMENTATION {
+            skip(buf, desc.seg_offset as usize, pixels);
+        }
+    }
+    skip(buf, layout.total_len, 0);
 }
 
 /// Copies the observation into the loaned slice at the layout's offsets, zeroing padding.

@@ -12,17 +12,21 @@
 //! # Ok(()) }
 //! ```
 //!
-//! Images are copied once, from the caller's buffers straight into the loaned shared-memory
-//! request; the service reads them there. Depends on neither candle nor tokio (checked by a
-//! test).
+//! `step` copies the images once, from the caller's buffers straight into the loaned
+//! shared-memory request; the service reads them there. `loan_step` removes that copy too: the
+//! caller (a renderer, a camera driver) writes its frame into the loan itself. Depends on
+//! neither candle nor tokio (checked by a test).
 
 mod client;
 mod error;
+mod in_place;
 mod observation;
 mod result;
 
 pub use client::{Client, ClientConfig, ClientWait};
 pub use error::{ConnectError, StepError};
+pub use in_place::{StepLoan, StepShape};
 pub use observation::{EpisodeOptions, Observation, Task, View};
 pub use result::{Health, StepResult, Tracks};
+pub use samtm_shm_schemas::payload::{TaskSpec, ViewSpec};
 pub use samtm_shm_schemas::{Metric, Stage, ViewRole};

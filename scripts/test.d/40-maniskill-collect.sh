@@ -9,8 +9,8 @@ cd "$(dirname "$0")/../.."
 py="$(integrations/maniskill/setup | tail -n 1)"
 export SAMTM_PYTHON="$py"
 target="${CARGO_TARGET_DIR:-target}"
-cargo build -q -p samtm-dataset --bin samtm-dataset-check
-check="$target/debug/samtm-dataset-check"
+check="${SAMTM_DATASET_CHECK:-$target/debug/samtm-dataset-check}"
+[ -n "${SAMTM_DATASET_CHECK:-}" ] || cargo build -q -p samtm-dataset --bin samtm-dataset-check
 
 echo "-- python episode writer"
 SAMTM_DATASET_CHECK="$check" "$py" -m pytest -q integrations/maniskill/tests

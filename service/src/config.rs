@@ -58,6 +58,10 @@ pub struct ServiceConfig {
     pub housekeeping_ms: u64,
     /// Forward passes at start-up before serving.
     pub warmup_runs: usize,
+    /// Blocking mode: keep spinning this long after the last request before sleeping
+    /// (microseconds; 0 = sleep at once). A request that follows that fast is taken without a
+    /// wake-up, which costs tens of microseconds on a VM; the spin costs nothing when idle.
+    pub spin_before_sleep_us: u64,
 }
 
 impl Default for ServiceConfig {
@@ -71,6 +75,7 @@ impl Default for ServiceConfig {
             idle_timeout_s: 300.0,
             housekeeping_ms: 50,
             warmup_runs: 2,
+            spin_before_sleep_us: 50,
         }
     }
 }
@@ -128,6 +133,11 @@ impl ServiceConfig {
         }
         if self.housekeeping_ms == 0 {
             return Err(ConfigError::Invalid("housekeeping_ms must be at least 1"));
+        }
+        if self.spin_before_sleep_us > 10_000 {
+            return Err(ConfigError::Invalid(
+                "spin_before_sleep_us must be at most 10000 (10 ms)",
+            ));
         }
         Ok(())
     }

@@ -57,6 +57,10 @@ fn us(d: Duration) -> u32 {
 /// How often the service looks for killed processes to clean up after (and sessions to release).
 const REAP_INTERVAL: Duration = Duration::from_millis(250);
 
+/// Initial capacity of the queue of model steps: every client's active requests at once, so
+/// the queue does not grow while serving.
+const QUEUE_CAPACITY: usize = 64;
+
 /// A running service around an engine.
 pub struct Server<E: Engine> {
     config: ServiceConfig,
@@ -66,7 +70,10 @@ pub struct Server<E: Engine> {
     metrics: Metrics,
     sampler: Option<Sampler>,
     scratch: Scratch,
+    /// Model steps received and not yet run, in the order received.
     pending: Vec<Pending>,
+    /// The batch being run (taken from the front of `pending`; kept for its capacity).
+    batch: Vec<Pending>,
     batch_started: Option<Instant>,
     out: BatchOutput,
     query_points: Vec<f32>,
@@ -113,7 +120,8 @@ impl<E: Engine> Server<E> {
             metrics: Metrics::new(),
             sampler,
             scratch: Scratch::new(),
-            pending: Vec::with_capacity(max_batch),
+            pending: Vec::with_capacity(QUEUE_CAPACITY.max(max_batch)),
+            batch: Vec::with_capacity(max_batch),
             batch_started: None,
             out,
             query_points: vec![0.0; max_batch * per_view_points * 2],
@@ -148,6 +156,8 @@ impl<E: Engine> Server<E> {
         info!(name = %self.config.name, "serving");
         let housekeeping = Duration::from_millis(self.config.housekeeping_ms);
         let max_wait = Duration::from_micros(self.config.batching.max_wait_us);
+        let spin = Duration::from_micros(self.config.spin_before_sleep_us);
+        let mut last_activity = Instant::now();
         loop {
             let now = Instant::now();
             if now.duration_since(self.last_housekeeping) >= housekeeping {
@@ -168,22 +178,29 @@ impl<E: Engine> Server<E> {
                     }
                 };
                 received = true;
-                self.accept(request);
+                self.handle(request, Instant::now());
             }
+            // Everything received so far is queued before any of it runs: a client that sends
+            // again at once must not overtake the others (iceoryx2 hands out requests by
+            // connection order, so running mid-drain starved the later clients).
             if let Some(started) = self.batch_started {
                 if !self.config.batching.enabled
+                    || self.pending.len() >= self.config.batching.max_batch
                     || started.elapsed() >= max_wait
                     || self.nobody_else_due()
                 {
-                    self.run_batch();
+                    self.run_pending();
+                    last_activity = Instant::now();
                     continue;
                 }
             }
             if received {
+                last_activity = Instant::now();
                 continue;
             }
             match self.config.wait_mode {
                 WaitMode::Poll => std::hint::spin_loop(),
+                WaitMode::Blocking if last_activity.elapsed() < spin => std::hint::spin_loop(),
                 WaitMode::Blocking => {
                     let mut timeout = housekeeping.saturating_sub(self.last_housekeeping.elapsed());
                     if let Some(started) = self.batch_started {
@@ -200,9 +217,7 @@ impl<E: Engine> Server<E> {
                 }
             }
         }
-        if !self.pending.is_empty() {
-            self.run_batch();
-        }
+        self.run_pending();
         info!(name = %self.config.name, requests = self.metrics.get(Metric::Requests),
               "service stopped");
         Ok(())
@@ -281,7 +296,7 @@ impl<E: Engine> Server<E> {
             if self.dead_clients.contains(&request.origin()) {
                 continue;
             }
-            self.accept(request);
+            self.handle(request, Instant::now());
         }
         let nodes = self.dead_nodes.len();
         // Exactly the processes prepared for above: one that died since is handled next time.
@@ -293,11 +308,16 @@ impl<E: Engine> Server<E> {
         );
     }
 
-    /// Handles a just-received request; runs the batch once it is full.
-    fn accept(&mut self, request: Request) {
-        self.handle(request, Instant::now());
-        if self.pending.len() >= self.config.batching.max_batch {
-            self.run_batch();
+    /// Runs every queued model step, in the order received: in batches of up to `max_batch`,
+    /// or one at a time with batching off.
+    fn run_pending(&mut self) {
+        let size = if self.config.batching.enabled {
+            self.config.batching.max_batch
+        } else {
+            1
+        };
+        while !self.pending.is_empty() {
+            self.run_batch(size);
         }
     }
 
@@ -549,10 +569,19 @@ impl<E: Engine> Server<E> {
         self.send(request, &mut resp, layout.total_len, received);
     }
 
-    fn run_batch(&mut self) {
-        self.batch_started = None;
-        let mut pending = std::mem::take(&mut self.pending);
-        let n = pending.len();
+    /// Runs the first `size` queued model steps in one forward pass and answers them.
+    fn run_batch(&mut self, size: usize) {
+        let mut pending = std::mem::take(&mut self.batch);
+        pending.clear();
+        let n = size.min(self.pending.len());
+        pending.extend(self.pending.drain(..n));
+        if self.pending.is_empty() {
+            self.batch_started = None;
+        }
+        if pending.is_empty() {
+            self.batch = pending;
+            return;
+        }
         let span = info_span!("batch", size = n);
         let _guard = span.enter();
         let batch_start = Instant::now();
@@ -723,7 +752,7 @@ impl<E: Engine> Server<E> {
             self.send(p.request, &mut resp, layout.total_len, p.received);
         }
         debug!(size = n, us = us(ran - batch_start), "batch done");
-        self.pending = pending;
+        self.batch = pending;
         self.states = states;
     }
 

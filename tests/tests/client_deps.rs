@@ -1,5 +1,6 @@
 //! The Rust client stays light: `cargo tree` must show neither candle nor tokio (nor
 //! serde_json or samtm-models) among samtm-client's transitive dependencies.
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::collections::HashSet;
 use std::process::Command;

@@ -1,5 +1,6 @@
 //! End-to-end tests: a real `samtm-service serve` process with a real (freshly initialised)
 //! checkpoint, real clients, real shared memory. Each test uses its own iceoryx2 domain.
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::time::{Duration, Instant};
 
@@ -95,17 +96,16 @@ fn ensembling_matches_a_plain_reference() {
         let mut den = 0.0f64;
         for (i, (t0, chunk)) in covering.iter().enumerate() {
             let w = (-(m as f64) * i as f64).exp();
-            for j in 0..a {
-                num[j] += w * chunk[(t - t0) * a + j] as f64;
+            for (n, &c) in num.iter_mut().zip(&chunk[(t - t0) * a..(t - t0 + 1) * a]) {
+                *n += w * c as f64;
             }
             den += w;
         }
-        for j in 0..a {
-            let want = num[j] / den;
+        for (j, (&got, n)) in r.action.iter().zip(&num).enumerate() {
+            let want = n / den;
             assert!(
-                (r.action[j] as f64 - want).abs() < 1e-5,
-                "step {t} dim {j}: {} vs {want}",
-                r.action[j]
+                (got as f64 - want).abs() < 1e-5,
+                "step {t} dim {j}: {got} vs {want}"
             );
         }
         assert!(
@@ -322,4 +322,79 @@ fn bad_input_gets_typed_errors() {
             .unwrap()
             .model_ran
     );
+}
+
+/// Fills a loan with the episode's current step.
+fn fill_in_place(loan: &mut samtm_client::StepLoan<'_>, ep: &SyntheticEpisode) {
+    let views = ep.views();
+    for (i, view) in views.iter().enumerate() {
+        loan.rgb_mut(i).unwrap().copy_from_slice(view.rgb);
+        let seg = loan.segmentation_mut(i).unwrap().expect("shape has masks");
+        seg.copy_from_slice(view.segmentation.unwrap());
+    }
+    loan.set_proprio(ep.observation(&views, false).proprio)
+        .unwrap();
+}
+
+#[test]
+fn a_step_filled_in_place_serves_what_the_copied_step_serves() {
+    let domain = unique_domain("inplace");
+    let _service = ServiceProcess::spawn(SERVICE, &domain, "inplace", &[]);
+    let mut copied = connect(&domain, "inplace").unwrap();
+    let mut in_place = connect(&domain, "inplace").unwrap();
+    for c in [&mut copied, &mut in_place] {
+        c.start_episode(EpisodeOptions {
+            seed: 5,
+            ..EpisodeOptions::default()
+        });
+    }
+    let mut ep = SyntheticEpisode::new(3, proprio_dim());
+    let specs = ep.views().map(|v| v.spec());
+    let shape = samtm_client::StepShape {
+        views: &specs,
+        proprio_len: proprio_dim(),
+        task: samtm_client::TaskSpec::None,
+        want_tracks: true,
+    };
+    let mut served = StepResult::default();
+    // Sequential steps (never batched together); later loans reuse chunks holding earlier
+    // frames, which the fill overwrites.
+    for t in 0..6 {
+        ep.render(t);
+        let views = ep.views();
+        let want = copied.step(&ep.observation(&views, true)).unwrap();
+        let mut loan = in_place.loan_step(&shape).unwrap();
+        fill_in_place(&mut loan, &ep);
+        loan.send(&mut served).unwrap();
+        assert_eq!(served.step_index, t);
+        assert_eq!(served.action, want.action, "step {t}");
+        assert_eq!(served.chunk, want.chunk, "step {t}");
+        assert_eq!(served.tracks, want.tracks, "step {t}");
+    }
+    // A dropped loan is not a step; shape mismatches are typed errors.
+    drop(in_place.loan_step(&shape).unwrap());
+    assert_eq!(in_place.next_step(), 6);
+    let mut loan = in_place.loan_step(&shape).unwrap();
+    assert!(matches!(loan.rgb_mut(2), Err(StepError::InvalidInput(_))));
+    assert!(matches!(
+        loan.set_proprio(&[0.0; 2]),
+        Err(StepError::InvalidInput(_))
+    ));
+    assert!(matches!(
+        loan.set_task(samtm_client::Task::Text("pull")),
+        Err(StepError::InvalidInput(_))
+    ));
+    let bad_views = [samtm_client::ViewSpec {
+        width: 0,
+        ..specs[0]
+    }];
+    let bad = samtm_client::StepShape {
+        views: &bad_views,
+        ..shape
+    };
+    drop(loan);
+    assert!(matches!(
+        in_place.loan_step(&bad),
+        Err(StepError::InvalidInput(_))
+    ));
 }

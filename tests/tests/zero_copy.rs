@@ -1,6 +1,7 @@
 //! Zero-copy proof: a counting global allocator fails the test if the service path (or the
 //! client) allocates a payload-sized buffer per request. The service (`Server<NoopEngine>`)
 //! runs in a thread of this process, the client in another; they talk over shared memory.
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

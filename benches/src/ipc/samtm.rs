@@ -5,7 +5,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use samtm_client::{
-    Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, View,
+    Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, StepShape, TaskSpec,
+    View,
 };
 use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
 use samtm_shm_schemas::ViewRole;
@@ -89,6 +90,7 @@ pub fn start_noop_server(
     domain: &str,
     payload: Payload,
     wait_mode: WaitMode,
+    spin_us: u64,
 ) -> anyhow::Result<(
     std::sync::Arc<std::sync::atomic::AtomicBool>,
     std::thread::JoinHandle<anyhow::Result<()>>,
@@ -108,6 +110,7 @@ pub fn start_noop_server(
         name: name.to_owned(),
         domain: Some(domain.to_owned()),
         wait_mode,
+        spin_before_sleep_us: spin_us,
         ..ServiceConfig::default()
     };
     let (tx, rx) = mpsc::channel();
@@ -121,21 +124,43 @@ pub fn start_noop_server(
     Ok((stop, handle))
 }
 
+/// How the bench hands its observation to the client.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fill {
+    /// `Client::step_into`: one copy from the bench's buffers into shared memory.
+    Copy,
+    /// `Client::loan_step`: the views are produced in place (as a renderer writing into the
+    /// loan would); the bench writes proprio and a frame counter per view, no image copy.
+    InPlace,
+}
+
+impl Fill {
+    /// Transport name in the output.
+    pub fn transport(self) -> &'static str {
+        match self {
+            Fill::Copy => "samtm-shm",
+            Fill::InPlace => "samtm-shm-inplace",
+        }
+    }
+}
+
 /// Round-trip latency of the service path with a no-op network.
 pub fn latency(
     payload: Payload,
     mode: Mode,
+    fill: Fill,
+    spin_us: u64,
     warmup: usize,
     iterations: usize,
 ) -> anyhow::Result<Figures> {
     let domain = format!("bench{}", std::process::id());
-    let name = format!("ipc-{}-{:?}", payload as u8, mode).to_lowercase();
+    let name = format!("ipc-{}-{:?}-{:?}", payload as u8, mode, fill).to_lowercase();
     let wait_mode = if mode == Mode::Poll {
         WaitMode::Poll
     } else {
         WaitMode::Blocking
     };
-    let (stop, handle) = start_noop_server(&name, &domain, payload, wait_mode)?;
+    let (stop, handle) = start_noop_server(&name, &domain, payload, wait_mode, spin_us)?;
     let result = (|| -> anyhow::Result<Vec<Duration>> {
         let mut client = Client::connect(ClientConfig {
             name: name.clone(),
@@ -147,6 +172,7 @@ pub fn latency(
             },
             notify_service: mode == Mode::Blocking,
             initial_request_bytes: payload.bytes(),
+            spin_before_sleep: Duration::from_micros(spin_us),
             ..ClientConfig::default()
         })?;
         client.start_episode(EpisodeOptions {
@@ -156,11 +182,28 @@ pub fn latency(
         let buffers = ObsBuffers::new(payload);
         let views = buffers.views();
         let obs = buffers.observation(&views);
+        let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
+        let shape = StepShape {
+            views: &specs,
+            proprio_len: PROPRIO,
+            task: TaskSpec::None,
+            want_tracks: false,
+        };
         let mut out = StepResult::default();
         let mut samples = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
             let t = Instant::now();
-            client.step_into(&obs, &mut out)?;
+            match fill {
+                Fill::Copy => client.step_into(&obs, &mut out)?,
+                Fill::InPlace => {
+                    let mut loan = client.loan_step(&shape)?;
+                    for v in 0..specs.len() {
+                        loan.rgb_mut(v)?[0] = i as u8;
+                    }
+                    loan.set_proprio(&buffers.proprio)?;
+                    loan.send(&mut out)?;
+                }
+            }
             if i >= warmup {
                 samples.push(t.elapsed());
             }
@@ -178,7 +221,7 @@ pub fn latency(
         "blocking"
     };
     Ok(Figures::from_samples(
-        "samtm-shm",
+        fill.transport(),
         mode_name,
         payload.name(),
         &mut samples,

@@ -19,8 +19,21 @@ pub struct Figures {
     pub p999_us: f64,
     /// Maximum.
     pub max_us: f64,
-    /// Throughput part only: clients, batching, steps per second.
-    pub throughput: Option<(usize, bool, f64)>,
+    /// Throughput part only.
+    pub throughput: Option<Throughput>,
+}
+
+/// A throughput configuration's result.
+#[derive(Debug, Clone, Copy)]
+pub struct Throughput {
+    /// Clients stepping at once.
+    pub clients: usize,
+    /// Dynamic batching on.
+    pub batching: bool,
+    /// Served steps per second, all clients together.
+    pub steps_per_s: f64,
+    /// Model steps per forward pass (the service's ModelSteps / ModelRuns).
+    pub mean_batch: f64,
 }
 
 impl Figures {
@@ -58,10 +71,11 @@ impl Figures {
             "p50_us": round(self.p50_us), "p99_us": round(self.p99_us),
             "p999_us": round(self.p999_us), "max_us": round(self.max_us),
         });
-        if let Some((clients, batching, rate)) = self.throughput {
-            v["clients"] = clients.into();
-            v["batching"] = batching.into();
-            v["steps_per_s"] = round(rate).into();
+        if let Some(t) = self.throughput {
+            v["clients"] = t.clients.into();
+            v["batching"] = t.batching.into();
+            v["steps_per_s"] = round(t.steps_per_s).into();
+            v["mean_batch"] = round(t.mean_batch).into();
         }
         v.to_string()
     }
@@ -69,21 +83,24 @@ impl Figures {
     /// Table header.
     pub fn header() -> String {
         format!(
-            "{:<12} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}",
+            "{:<17} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}",
             "transport", "mode", "payload", "p50 us", "p99 us", "p99.9 us", "max us", "throughput"
         )
     }
 
     /// Table row.
     pub fn row(&self) -> String {
-        let tp = self.throughput.map_or(String::new(), |(c, b, r)| {
+        let tp = self.throughput.map_or(String::new(), |t| {
             format!(
-                "{c} clients, batching {}: {r:.0} steps/s",
-                if b { "on" } else { "off" }
+                "{} clients, batching {}: {:.0} steps/s, mean batch {:.1}",
+                t.clients,
+                if t.batching { "on" } else { "off" },
+                t.steps_per_s,
+                t.mean_batch
             )
         });
         format!(
-            "{:<12} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}",
+            "{:<17} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}",
             self.transport,
             self.mode,
             self.payload,
@@ -107,16 +124,25 @@ pub fn print_goals(all: &[Figures]) {
     };
     println!();
     for payload in super::Payload::ALL.map(|p| p.name()) {
-        let (Some(poll), Some(block), Some(uds), Some(grpc)) = (
-            find("samtm-shm", "poll", payload),
-            find("samtm-shm", "blocking", payload),
-            find("uds", "blocking", payload),
-            find("grpc", "blocking", payload),
-        ) else {
-            continue;
-        };
-        println!("{payload}: polling p50 {:.1} us / p99 {:.1} us (goal for (a): <= 5 / <= 20); blocking p50 {:.1} us vs UDS {:.1} us; gRPC p50 / samtm polling p50 = {:.0}x (goal >= 20x)",
-            poll.p50_us, poll.p99_us, block.p50_us, uds.p50_us, grpc.p50_us / poll.p50_us.max(1e-9));
+        for transport in ["samtm-shm", "samtm-shm-inplace"] {
+            let (Some(poll), Some(block), Some(uds), Some(grpc)) = (
+                find(transport, "poll", payload),
+                find(transport, "blocking", payload),
+                find("uds", "blocking", payload),
+                find("grpc", "blocking", payload),
+            ) else {
+                continue;
+            };
+            println!(
+                "{payload} {transport}: polling p50 {:.1} us / p99 {:.1} us (goal for (a): <= 5 / <= 20); \
+                 blocking p50 {:.1} us vs UDS {:.1} us; gRPC p50 / samtm polling p50 = {:.0}x (goal >= 20x)",
+                poll.p50_us,
+                poll.p99_us,
+                block.p50_us,
+                uds.p50_us,
+                grpc.p50_us / poll.p50_us.max(1e-9)
+            );
+        }
     }
     println!();
 }

@@ -8,14 +8,14 @@ use std::sync::{mpsc, Arc, Barrier};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use samtm_client::{Client, ClientConfig, EpisodeOptions, StepResult};
+use samtm_client::{Client, ClientConfig, EpisodeOptions, Metric, StepResult};
 use samtm_service::candle_engine::CandleEngine;
 use samtm_service::{Server, ServiceConfig, WaitMode};
 
 use super::samtm::ObsBuffers;
-use super::{Figures, Payload};
+use super::{Figures, Payload, Throughput};
 
-fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::Result<Figures> {
+fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::Result<Run> {
     let domain = format!("bench{}", std::process::id());
     let name = format!("tp-{clients}-{batching}");
     let mut config = ServiceConfig {
@@ -77,11 +77,26 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
         .collect();
     let mut all = Vec::new();
     let mut err = None;
+    let mut health = None;
     for w in workers {
         match w.join() {
             Ok(Ok(r)) => all.extend(r),
             Ok(Err(e)) => err = Some(e),
             Err(_) => err = Some(anyhow::anyhow!("client thread panicked")),
+        }
+    }
+    if err.is_none() {
+        let probe = Client::connect(ClientConfig {
+            name: name.clone(),
+            domain: Some(domain.clone()),
+            ..ClientConfig::default()
+        });
+        match probe
+            .map_err(anyhow::Error::from)
+            .and_then(|mut c| Ok(c.health()?))
+        {
+            Ok(h) => health = Some(h),
+            Err(e) => err = Some(e),
         }
     }
     stop.store(true, Ordering::Relaxed);
@@ -91,10 +106,49 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
     if let Some(e) = err {
         return Err(e);
     }
-    let steps = all.len();
-    let mut f = Figures::from_samples("samtm-shm", "blocking", "a+model:throughput", &mut all);
-    f.throughput = Some((clients, batching, steps as f64 / secs));
-    Ok(f)
+    let (model_steps, model_runs) = health.map_or((0, 0), |h| {
+        (h.get(Metric::ModelSteps), h.get(Metric::ModelRuns))
+    });
+    Ok(Run {
+        rtts: all,
+        secs,
+        model_steps,
+        model_runs,
+    })
+}
+
+/// One timed run of a configuration.
+struct Run {
+    rtts: Vec<Duration>,
+    secs: f64,
+    model_steps: u64,
+    model_runs: u64,
+}
+
+impl Run {
+    fn merge(&mut self, other: Run) {
+        self.rtts.extend(other.rtts);
+        self.secs += other.secs;
+        self.model_steps += other.model_steps;
+        self.model_runs += other.model_runs;
+    }
+
+    fn figures(mut self, clients: usize, batching: bool) -> Figures {
+        let steps = self.rtts.len();
+        let mut f = Figures::from_samples(
+            "samtm-shm",
+            "blocking",
+            "a+model:throughput",
+            &mut self.rtts,
+        );
+        f.throughput = Some(Throughput {
+            clients,
+            batching,
+            steps_per_s: steps as f64 / self.secs,
+            mean_batch: self.model_steps as f64 / self.model_runs.max(1) as f64,
+        });
+        f
+    }
 }
 
 /// All throughput configurations.
@@ -113,11 +167,21 @@ pub fn run(checkpoint: Option<&Path>, secs: f64) -> anyhow::Result<Vec<Figures>>
             dir
         }
     };
+    // Each configuration runs twice, in the order on, off, off, on: this machine's speed
+    // drifts, and a single run per configuration mostly measured which one went first.
     let mut out = Vec::new();
     for clients in [1, 4, 8] {
-        for batching in [true, false] {
-            out.push(one(&dir, clients, batching, secs)?);
+        let (mut on, mut off): (Option<Run>, Option<Run>) = (None, None);
+        for batching in [true, false, false, true] {
+            let run = one(&dir, clients, batching, secs / 2.0)?;
+            let slot = if batching { &mut on } else { &mut off };
+            match slot {
+                Some(first) => first.merge(run),
+                None => *slot = Some(run),
+            }
         }
+        out.extend(on.map(|r| r.figures(clients, true)));
+        out.extend(off.map(|r| r.figures(clients, false)));
     }
     Ok(out)
 }

@@ -1,0 +1,41 @@
+//! The `samtm-service` binary itself (not the library): the layout it prints is the one the
+//! Python client mirrors, and a bad checkpoint is a clear error and exit code, never a panic.
+//! (Building this test also makes `cargo test --workspace` build the binary, which the
+//! scripts/test.d steps then reuse.)
+
+use std::process::Command;
+
+const BIN: &str = env!("CARGO_BIN_EXE_samtm-service");
+
+#[test]
+fn layout_prints_the_wire_layout_json() {
+    let out = Command::new(BIN).arg("layout").output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.trim(), samtm_shm_schemas::layout::layout_json().trim());
+    assert!(text.contains("samtm-shm-layout"));
+}
+
+#[test]
+fn a_missing_checkpoint_is_a_clear_error_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-checkpoint");
+    let out = Command::new(BIN)
+        .args(["serve", "--checkpoint"])
+        .arg(&missing)
+        .env("SAMTM_DOMAIN", format!("cli{}", std::process::id()))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert_ne!(
+        out.status.code(),
+        Some(101),
+        "exit code 101 is a panic: {out:?}"
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(
+        stderr.contains("no-such-checkpoint"),
+        "the error names the path: {stderr}"
+    );
+}
