@@ -54,6 +54,11 @@ pub struct ServeArgs {
     /// Idle timeout in seconds (overrides the config file).
     #[arg(long)]
     pub idle_timeout_s: Option<f64>,
+    /// Compute threads of the networks [default: RAYON_NUM_THREADS, else all cores]. One
+    /// thread is faster for a single client on samtm-small and leaves the other cores to a
+    /// co-located simulator; more threads pay off for batches and the atm preset.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 /// Commands.
@@ -113,6 +118,16 @@ pub fn service_config(args: &ServeArgs) -> anyhow::Result<ServiceConfig> {
 /// `serve`.
 pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let config = service_config(args)?;
+    if let Some(n) = args.threads {
+        anyhow::ensure!(n >= 1, "--threads must be at least 1");
+        // candle reads RAYON_NUM_THREADS when it builds its thread pool and at every matmul;
+        // set here, before any candle operation and before this process starts threads.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    tracing::info!(
+        threads = candle_core::utils::get_num_threads(),
+        "compute threads"
+    );
     let mut engine = CandleEngine::load(&args.checkpoint)
         .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
     {

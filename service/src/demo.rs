@@ -28,6 +28,10 @@ pub struct DemoArgs {
     /// Client and service wait mode.
     #[arg(long, value_enum, default_value = "blocking")]
     pub wait_mode: crate::cli::WaitArg,
+    /// Compute threads of the service (`serve --threads`); one client: one thread is fastest
+    /// on the small preset.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 struct ServiceChild(Child);
@@ -140,14 +144,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         .args(["serve", "--checkpoint"])
         .arg(&checkpoint)
         .args(["--name", "demo", "--domain", &domain, "--wait-mode", wait])
+        .args(["--threads", &args.threads.to_string()])
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()
         .context("starting samtm-service serve")?;
     let _service = ServiceChild(child);
     println!(
-        "  service:    samtm-service serve (pid {}), domain {domain}, {wait} mode",
-        _service.0.id()
+        "  service:    samtm-service serve (pid {}), domain {domain}, {wait} mode, {} compute thread(s)",
+        _service.0.id(),
+        args.threads
     );
 
     let mut client = Client::connect(ClientConfig {

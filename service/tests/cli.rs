@@ -39,3 +39,18 @@ fn a_missing_checkpoint_is_a_clear_error_not_a_panic() {
         "the error names the path: {stderr}"
     );
 }
+
+#[test]
+fn zero_compute_threads_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(BIN)
+        .args(["serve", "--threads", "0", "--checkpoint"])
+        .arg(dir.path())
+        .env("SAMTM_DOMAIN", format!("clith{}", std::process::id()))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert_ne!(out.status.code(), Some(101), "a panic: {out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("--threads must be at least 1"), "{stderr}");
+}
