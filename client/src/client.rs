@@ -359,10 +359,10 @@ impl Client {
         let mut request = self.loan(header, layout.total_len)?;
         zero_outside_views(request.payload_mut(), &layout);
         // SAFETY: the bytes outside the views were just zeroed; the view regions lie in the
-        // request's shared-memory data segment, whose pages the kernel zero-fills when the
-        // segment is created and which afterwards only ever hold bytes this client wrote into
-        // earlier requests: every byte is an initialised u8 (possibly a stale frame, which the
-        // caller overwrites).
+        // request's shared-memory data segment, which iceoryx2 zeroes when it creates it
+        // (`zero_memory`, on by default; new shm pages are zero-filled by the kernel anyway)
+        // and which afterwards only ever holds bytes this client wrote into earlier requests:
+        // every byte is an initialised u8 (possibly a stale frame, which the caller overwrites).
         #[allow(unsafe_code)]
         let request = unsafe { request.assume_init() };
         Ok(StepLoan::new(self, request, layout))

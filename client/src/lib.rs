@@ -12,6 +12,22 @@
 //! # Ok(()) }
 //! ```
 //!
+//! Zero-copy: write the frame straight into the loaned request.
+//!
+//! ```no_run
+//! # use samtm_client::{Client, ClientConfig, StepResult, StepShape, TaskSpec, ViewSpec, ViewRole};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let mut client = Client::connect(ClientConfig::default())?;
+//! let views = [ViewSpec { role: ViewRole::External, width: 128, height: 128, has_segmentation: false }];
+//! let shape = StepShape { views: &views, proprio_len: 9, task: TaskSpec::None, want_tracks: false };
+//! let mut served = StepResult::default();
+//! let mut loan = client.loan_step(&shape)?;
+//! loan.rgb_mut(0)?.fill(128); // a renderer or camera driver writes here
+//! loan.set_proprio(&[0.0; 9])?;
+//! loan.send(&mut served)?;
+//! # Ok(()) }
+//! ```
+//!
 //! `step` copies the images once, from the caller's buffers straight into the loaned
 //! shared-memory request; the service reads them there. `loan_step` removes that copy too: the
 //! caller (a renderer, a camera driver) writes its frame into the loan itself. Depends on
