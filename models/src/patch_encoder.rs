@@ -118,24 +118,35 @@ fn im2col_k7s2p3(x: &Tensor, scale: f32) -> Result<Tensor> {
     let data = x.flatten_all()?.to_vec1::<f32>()?;
     let (oh, ow) = ((h + 6 - K0) / 2 + 1, (w + 6 - K0) / 2 + 1);
     let k = c * K0 * K0;
-    let mut out = vec![0f32; b * oh * ow * k];
-    for (row, dst) in out.chunks_exact_mut(k).enumerate() {
-        let bi = row / (oh * ow);
-        let oy = (row / ow) % oh;
-        let ox = row % ow;
-        for ci in 0..c {
-            let plane = &data[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
-            for ky in 0..K0 {
-                let iy = 2 * oy + ky;
-                if iy < 3 || iy - 3 >= h {
-                    continue;
-                }
-                let src = &plane[(iy - 3) * w..(iy - 2) * w];
-                let d = &mut dst[(ci * K0 + ky) * K0..(ci * K0 + ky + 1) * K0];
-                for (kx, v) in d.iter_mut().enumerate() {
-                    let ix = 2 * ox + kx;
-                    if ix >= 3 && ix - 3 < w {
-                        *v = src[ix - 3] * scale;
+    // Written in order, never zero-filled first: these buffers are megabytes per view, and a
+    // zeroed fresh allocation cost as much as the copy itself (memset and page faults).
+    let mut out = Vec::with_capacity(b * oh * ow * k);
+    for bi in 0..b {
+        for oy in 0..oh {
+            for ox in 0..ow {
+                // Padded coordinates: input pixel (iy - 3, ix - 3).
+                let x0 = 2 * ox;
+                let interior = x0 >= 3 && x0 + K0 - 3 <= w;
+                for ci in 0..c {
+                    let plane = &data[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
+                    for ky in 0..K0 {
+                        let iy = 2 * oy + ky;
+                        if iy < 3 || iy - 3 >= h {
+                            out.extend_from_slice(&[0.0; K0]);
+                            continue;
+                        }
+                        let src = &plane[(iy - 3) * w..(iy - 2) * w];
+                        if interior {
+                            out.extend(src[x0 - 3..x0 - 3 + K0].iter().map(|v| v * scale));
+                        } else {
+                            out.extend((x0..x0 + K0).map(|ix| {
+                                if ix >= 3 && ix - 3 < w {
+                                    src[ix - 3] * scale
+                                } else {
+                                    0.0
+                                }
+                            }));
+                        }
                     }
                 }
             }
