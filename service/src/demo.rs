@@ -56,6 +56,40 @@ impl Drop for ServiceChild {
     }
 }
 
+/// Mean absolute difference between served and recorded actions, beside two trivial
+/// predictors (the zero action, and this episode's own mean action), so a reader sees at once
+/// whether the policy follows the demonstration better than doing nothing.
+fn agreement(pairs: &[(Vec<f32>, Vec<f32>)]) -> Option<String> {
+    let dim = pairs.first()?.1.len();
+    if dim == 0 || pairs.iter().any(|(s, r)| s.len() != dim || r.len() != dim) {
+        return None;
+    }
+    let n = pairs.len() as f64;
+    let mut mean = vec![0.0f64; dim];
+    for (_, r) in pairs {
+        for (m, &v) in mean.iter_mut().zip(r) {
+            *m += v as f64 / n;
+        }
+    }
+    let mae = |pred: &dyn Fn(usize, usize) -> f64| {
+        let mut sum = 0.0;
+        for (t, (_, r)) in pairs.iter().enumerate() {
+            for (j, &v) in r.iter().enumerate() {
+                sum += (pred(t, j) - v as f64).abs();
+            }
+        }
+        sum / (n * dim as f64)
+    };
+    let served = mae(&|t, j| pairs[t].0[j] as f64);
+    let zero = mae(&|_, _| 0.0);
+    let episode_mean = mae(&|_, j| mean[j]);
+    Some(format!(
+        "served vs recorded actions ({} steps): mean |difference| {served:.4} \
+         (zero action: {zero:.4}; this episode's mean action: {episode_mean:.4})",
+        pairs.len()
+    ))
+}
+
 fn cache_dir() -> PathBuf {
     std::env::var_os("XDG_CACHE_HOME")
         .map(PathBuf::from)
@@ -184,6 +218,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let mut model_rtts = Vec::new();
     let mut stage_sum = [0u64; samtm_shm_schemas::NUM_STAGES];
     let mut model_steps = 0u64;
+    let mut pairs: Vec<(Vec<f32>, Vec<f32>)> = Vec::new();
     for t in 0..episode.steps {
         let views: Vec<View<'_>> = episode.views(t);
         let obs = Observation {
@@ -202,6 +237,9 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
                 *s += v as u64;
             }
         }
+        if let Some(a) = episode.action(t) {
+            pairs.push((served.action.clone(), a.to_vec()));
+        }
         let recorded = episode
             .action(t)
             .map_or_else(|| "n/a".to_owned(), |a| fmt_vec(a, 6));
@@ -216,9 +254,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     client.end_session()?;
     rtts.sort_by(f64::total_cmp);
     model_rtts.sort_by(f64::total_cmp);
-    let non_model: Vec<f64> = Vec::new();
-    let _ = non_model;
     println!();
+    if let Some(line) = agreement(&pairs) {
+        println!("{line}");
+    }
     println!(
         "latency (client round trip, {} steps): p50 {:.0} us, p99 {:.0} us, max {:.0} us",
         rtts.len(),
@@ -242,4 +281,26 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         bail!("the service reported errors");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::agreement;
+
+    #[test]
+    fn agreement_compares_with_the_trivial_predictors() {
+        let pairs = vec![
+            (vec![1.0, 0.0], vec![1.0, -1.0]),
+            (vec![3.0, 0.0], vec![3.0, -1.0]),
+        ];
+        let line = agreement(&pairs).unwrap();
+        // served misses dim 1 by 1 on both steps: (0 + 1 + 0 + 1) / 4
+        assert!(line.contains("mean |difference| 0.5000"), "{line}");
+        // zero action: (1 + 1 + 3 + 1) / 4
+        assert!(line.contains("zero action: 1.5000"), "{line}");
+        // episode mean (2, -1): (1 + 0 + 1 + 0) / 4
+        assert!(line.contains("mean action: 0.5000"), "{line}");
+        assert!(agreement(&[]).is_none());
+        assert!(agreement(&[(vec![1.0], vec![1.0, 2.0])]).is_none());
+    }
 }
