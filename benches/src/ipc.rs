@@ -116,7 +116,7 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<()> {
         println!("{}", Figures::header());
     }
     for payload in Payload::ALL {
-        for fill in [samtm::Fill::Copy, samtm::Fill::InPlace] {
+        for fill in samtm::Fill::ALL {
             if !wanted(fill.transport()) {
                 continue;
             }

@@ -336,17 +336,24 @@ impl Client {
             }
             *spec = view.spec();
         }
-        let layout = RequestLayout::plan(
-            &specs[..obs.views.len()],
-            obs.proprio.len(),
-            obs.task.spec(),
-        )
-        .map_err(|e| StepError::InvalidInput(e.to_string()))?;
-        let header = self.step_header(&layout, obs.want_tracks);
-        let pending = self.send(header, layout.total_len, |buf| {
-            write_observation(buf, obs, &layout)
+        // The copy path is the in-place path with the caller's buffers as the frame source:
+        // one writer of the request layout.
+        let mut loan = self.loan_step(&StepShape {
+            views: &specs[..obs.views.len()],
+            proprio_len: obs.proprio.len(),
+            task: obs.task.spec(),
+            want_tracks: obs.want_tracks,
         })?;
-        self.finish_step(&pending, out, started)
+        loan.started = started;
+        for (i, view) in obs.views.iter().enumerate() {
+            loan.rgb_mut(i)?.copy_from_slice(view.rgb);
+            if let (Some(seg), Some(dst)) = (view.segmentation, loan.segmentation_mut(i)?) {
+                dst.copy_from_slice(seg);
+            }
+        }
+        loan.set_proprio(obs.proprio)?;
+        loan.set_task(obs.task)?;
+        loan.send(out)
     }
 
     /// Loans a step request shaped like `shape` in shared memory, for the caller to write the
@@ -357,7 +364,7 @@ impl Client {
             .map_err(|e| StepError::InvalidInput(e.to_string()))?;
         let header = self.step_header(&layout, shape.want_tracks);
         let mut request = self.loan(header, layout.total_len)?;
-        zero_outside_views(request.payload_mut(), &layout);
+        crate::in_place::zero_outside_views(request.payload_mut(), &layout);
         // SAFETY: the bytes outside the views were just zeroed; the view regions lie in the
         // request's shared-memory data segment, which iceoryx2 zeroes when it creates it
         // (`zero_memory`, on by default; new shm pages are zero-filled by the kernel anyway)
@@ -428,7 +435,7 @@ impl Client {
             kind: RequestKind::Health as u32,
             ..RequestHeader::default()
         };
-        let pending = self.send(header, 0, |_| {})?;
+        let pending = self.send_header_only(header)?;
         let response = self.wait(&pending)?;
         check_status(response.user_header())?;
         let mut health = Health::default();
@@ -452,7 +459,7 @@ impl Client {
             session_id: self.session_id,
             ..RequestHeader::default()
         };
-        let pending = self.send(header, 0, |_| {})?;
+        let pending = self.send_header_only(header)?;
         let response = self.wait(&pending)?;
         check_status(response.user_header())?;
         self.start_pending = true;
@@ -460,16 +467,10 @@ impl Client {
         Ok(())
     }
 
-    fn send(
-        &mut self,
-        header: RequestHeader,
-        len: usize,
-        fill: impl FnOnce(&mut [MaybeUninit<u8>]),
-    ) -> Result<Pending, StepError> {
-        let mut request = self.loan(header, len)?;
-        fill(request.payload_mut());
-        // SAFETY: `fill` wrote every byte of the slice (write_observation covers the whole
-        // layout, padding included; header-only requests have an empty slice).
+    /// Sends a request that is all header (health, end session).
+    fn send_header_only(&mut self, header: RequestHeader) -> Result<Pending, StepError> {
+        let request = self.loan(header, 0)?;
+        // SAFETY: the payload slice is empty, so there is no byte to initialise.
         #[allow(unsafe_code)]
         let request = unsafe { request.assume_init() };
         self.send_initialised(request)
@@ -552,61 +553,6 @@ impl Client {
             }
         }
     }
-}
-
-/// Zeroes every byte of the slice outside the views' image and segmentation regions (padding,
-/// proprio, task), which `StepLoan` fills or leaves zero.
-fn zero_outside_views(buf: &mut [MaybeUninit<u8>], layout: &RequestLayout) {
-    let mut cursor = 0usize;
-    let mut skip = |buf: &mut [MaybeUninit<u8>], at: usize, len: usize| {
-        for gap in &mut buf[cursor..at] {
-            gap.write(0);
-        }
-        cursor = at + len;
-    };
-    for desc in &layout.views[..layout.num_views] {
-        let pixels = desc.width as usize * desc.height as usize;
-        skip(buf, desc.image_offset as usize, pixels * 3);
-        if desc.seg_offset != samtm_shm_schemas::client_to_service::NO_SEGMENTATION {
-            skip(buf, desc.seg_offset as usize, pixels);
-        }
-    }
-    skip(buf, layout.total_len, 0);
-}
-
-/// Copies the observation into the loaned slice at the layout's offsets, zeroing padding.
-fn write_observation(buf: &mut [MaybeUninit<u8>], obs: &Observation<'_>, layout: &RequestLayout) {
-    let mut cursor = 0usize;
-    let mut put = |buf: &mut [MaybeUninit<u8>], at: usize, bytes: &[u8]| {
-        for gap in &mut buf[cursor..at] {
-            gap.write(0);
-        }
-        buf[at..at + bytes.len()].write_copy_of_slice(bytes);
-        cursor = at + bytes.len();
-    };
-    for (view, desc) in obs.views.iter().zip(&layout.views) {
-        put(buf, desc.image_offset as usize, view.rgb);
-        if let Some(seg) = view.segmentation {
-            put(buf, desc.seg_offset as usize, seg);
-        }
-    }
-    let mut at = layout.proprio_offset;
-    for v in obs.proprio {
-        put(buf, at, &v.to_le_bytes());
-        at += 4;
-    }
-    match obs.task {
-        crate::observation::Task::None => put(buf, layout.task_offset, &[]),
-        crate::observation::Task::Text(t) => put(buf, layout.task_offset, t.as_bytes()),
-        crate::observation::Task::Embedding(e) => {
-            let mut at = layout.task_offset;
-            for v in e {
-                put(buf, at, &v.to_le_bytes());
-                at += 4;
-            }
-        }
-    }
-    put(buf, layout.total_len, &[]);
 }
 
 fn check_status(h: &ResponseHeader) -> Result<(), StepError> {

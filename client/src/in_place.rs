@@ -1,10 +1,13 @@
 //! Zero-copy steps: the caller writes its views straight into the loaned shared-memory request
 //! (`Client::loan_step`), so not even the one copy of `Client::step` remains.
 
+use std::mem::MaybeUninit;
 use std::time::Instant;
 
-use samtm_shm_schemas::client_to_service::NO_SEGMENTATION;
-use samtm_shm_schemas::payload::{RequestLayout, TaskSpec, ViewSpec};
+use samtm_shm_schemas::client_to_service::{
+    ViewDesc, NO_SEGMENTATION, TASK_EMBEDDING, TASK_NONE, TASK_TEXT,
+};
+use samtm_shm_schemas::payload::{write_f32s, RequestLayout, TaskSpec, ViewSpec};
 
 use crate::client::{Client, LoanedRequest};
 use crate::error::StepError;
@@ -31,7 +34,8 @@ pub struct StepLoan<'c> {
     client: &'c mut Client,
     request: LoanedRequest,
     layout: RequestLayout,
-    started: Instant,
+    /// Where the round trip is measured from (`Client::step_into` sets its own start).
+    pub(crate) started: Instant,
 }
 
 impl std::fmt::Debug for StepLoan<'_> {
@@ -88,37 +92,35 @@ impl<'c> StepLoan<'c> {
                 self.layout.proprio_len
             )));
         }
-        let at = self.layout.proprio_offset;
-        write_f32s(&mut self.request.payload_mut()[at..], proprio);
-        Ok(())
+        write_f32s(
+            self.request.payload_mut(),
+            self.layout.proprio_offset,
+            proprio,
+        )
+        .ok_or_else(outside_the_loan)
     }
 
     /// Writes the task (of the shape's kind and length).
     pub fn set_task(&mut self, task: Task<'_>) -> Result<(), StepError> {
         let fits = match (task, self.layout.task_kind) {
-            (Task::None, k) => k == samtm_shm_schemas::client_to_service::TASK_NONE,
-            (Task::Embedding(e), k) => {
-                k == samtm_shm_schemas::client_to_service::TASK_EMBEDDING
-                    && e.len() * 4 == self.layout.task_len
-            }
-            (Task::Text(t), k) => {
-                k == samtm_shm_schemas::client_to_service::TASK_TEXT
-                    && t.len() == self.layout.task_len
-            }
+            (Task::None, k) => k == TASK_NONE,
+            (Task::Embedding(e), k) => k == TASK_EMBEDDING && e.len() * 4 == self.layout.task_len,
+            (Task::Text(t), k) => k == TASK_TEXT && t.len() == self.layout.task_len,
         };
         if !fits {
             return Err(StepError::InvalidInput(
                 "the task differs from the loan's shape".to_owned(),
             ));
         }
-        let at = self.layout.task_offset;
-        let buf = &mut self.request.payload_mut()[at..];
+        let (at, buf) = (self.layout.task_offset, self.request.payload_mut());
         match task {
-            Task::None => {}
-            Task::Embedding(e) => write_f32s(buf, e),
-            Task::Text(t) => buf[..t.len()].copy_from_slice(t.as_bytes()),
+            Task::None => Some(()),
+            Task::Embedding(e) => write_f32s(buf, at, e),
+            Task::Text(t) => buf
+                .get_mut(at..at + t.len())
+                .map(|d| d.copy_from_slice(t.as_bytes())),
         }
-        Ok(())
+        .ok_or_else(outside_the_loan)
     }
 
     /// Sends the request and waits for the served action (like `Client::step_into`).
@@ -132,10 +134,7 @@ impl<'c> StepLoan<'c> {
         client.send_loan(request, out, started)
     }
 
-    fn view(
-        &self,
-        view: usize,
-    ) -> Result<samtm_shm_schemas::client_to_service::ViewDesc, StepError> {
+    fn view(&self, view: usize) -> Result<ViewDesc, StepError> {
         self.layout.views[..self.layout.num_views]
             .get(view)
             .copied()
@@ -148,12 +147,30 @@ impl<'c> StepLoan<'c> {
     }
 }
 
-fn pixels(desc: &samtm_shm_schemas::client_to_service::ViewDesc) -> usize {
+/// The layout placed something outside the loaned slice (a bug, never the caller's input).
+fn outside_the_loan() -> StepError {
+    StepError::Protocol("request layout exceeds the loaned slice".to_owned())
+}
+
+fn pixels(desc: &ViewDesc) -> usize {
     desc.width as usize * desc.height as usize
 }
 
-fn write_f32s(buf: &mut [u8], values: &[f32]) {
-    for (chunk, v) in buf.chunks_exact_mut(4).zip(values) {
-        chunk.copy_from_slice(&v.to_le_bytes());
+/// Zeroes every byte of the slice outside the views' image and segmentation regions (padding,
+/// proprio, task), which a `StepLoan` then fills or leaves zero.
+pub(crate) fn zero_outside_views(buf: &mut [MaybeUninit<u8>], layout: &RequestLayout) {
+    let mut cursor = 0usize;
+    let mut skip = |buf: &mut [MaybeUninit<u8>], at: usize, len: usize| {
+        for gap in &mut buf[cursor..at] {
+            gap.write(0);
+        }
+        cursor = at + len;
+    };
+    for desc in &layout.views[..layout.num_views] {
+        skip(buf, desc.image_offset as usize, pixels(desc) * 3);
+        if desc.seg_offset != NO_SEGMENTATION {
+            skip(buf, desc.seg_offset as usize, pixels(desc));
+        }
     }
+    skip(buf, layout.total_len, 0);
 }

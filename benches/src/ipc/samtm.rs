@@ -135,6 +135,9 @@ pub enum Fill {
 }
 
 impl Fill {
+    /// Both, in output order.
+    pub const ALL: [Fill; 2] = [Fill::Copy, Fill::InPlace];
+
     /// Transport name in the output.
     pub fn transport(self) -> &'static str {
         match self {

@@ -124,7 +124,7 @@ pub fn print_goals(all: &[Figures]) {
     };
     println!();
     for payload in super::Payload::ALL.map(|p| p.name()) {
-        for transport in ["samtm-shm", "samtm-shm-inplace"] {
+        for transport in super::samtm::Fill::ALL.map(|f| f.transport()) {
             let (Some(poll), Some(block), Some(uds), Some(grpc)) = (
                 find(transport, "poll", payload),
                 find(transport, "blocking", payload),
