@@ -1,15 +1,21 @@
 """Motion-planner demonstrations with exact point tracks, written as samtm episode files.
 
-    collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--no-actions] [--max-steps K]
+    collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--speed V] [--settle K]
+            [--no-actions] [--max-steps K]
 
 Per seed: (1) the shipped ManiSkill motion planner solves the task in a state-only env
-(pd_joint_pos); (2) its joint targets are replayed in a rendering env (external + hand camera,
-RGB + depth + segmentation, 128x128): converted closed-loop to pd_ee_delta_pose by
-mani_skill's own converter (default), or replayed as-is in pd_joint_pos with --no-actions.
-Every rendered step records RGB, class-label segmentation, proprio, the action taken, and the
-projected surface points of the tracked bodies with z-buffer visibility. One file per seed,
-`<task>_seed<NNNNNN>.safetensors`, written atomically; existing files and seeds listed in
-`failed.jsonl` are skipped (resumable).
+(pd_joint_pos), with its joint velocity and acceleration limits set to --speed (the shipped
+0.75 makes demos of 208-286 steps against the task's 100-step limit); planning stops --settle
+steps after the task first reports success. (2) mani_skill's closed-loop converter turns the
+joint targets into pd_ee_delta_pose actions, in a second state-only env, recording the
+simulator state before every step; it too stops --settle steps after the first success.
+(3) A rendering env (external + hand camera, RGB + depth + segmentation, 128x128) is set to
+each recorded state and observed: RGB, class-label segmentation, proprio (TCP pose with the
+quaternion's sign canonicalised, fingers) and the projected surface points of the tracked
+bodies with z-buffer visibility. No physics runs while rendering, so the frames are exactly
+the states the stored actions produced. With --no-actions the actions are not stored.
+One file per seed, `<task>_seed<NNNNNN>.safetensors`, written atomically; existing files and
+seeds listed in `failed.jsonl` are skipped (resumable).
 """
 from __future__ import annotations
 
@@ -37,74 +43,93 @@ def log(msg: str) -> None:
     print(f"[collect] {msg}", file=sys.stderr, flush=True)
 
 
-class ActionLog:
-    """Wraps the planning env and records every action the planner sends."""
+# Same convention as samtm_models::QuaternionSpec::panda_tcp (models/src/io_space.rs): the
+# TCP quaternion (qw, qx, qy, qz) takes the sign whose dot product with the Panda's
+# pointing-down pose (0, 1, 0, 0) is >= 0. "qw >= 0" would flip it at random: qw is about 0.
+TCP_DOWN = np.array([0.0, 1.0, 0.0, 0.0], np.float32)
 
-    def __init__(self, env):
+
+def canonical_quaternion(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, np.float32)
+    return -q if float(np.dot(q, TCP_DOWN)) < 0.0 else q
+
+
+class Solved(Exception):
+    """Raised from inside a planner or converter loop once the task has been solved long enough."""
+
+
+def _success(info) -> bool:
+    if not isinstance(info, dict) or "success" not in info:
+        return False
+    v = info["success"]
+    v = v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v)
+    return bool(np.asarray(v).reshape(-1)[0])
+
+
+class StepLog:
+    """Wraps an env: records each action (and, with `states`, the simulator state and proprio
+    before it); raises Solved `settle` steps after the first step that reports success
+    (settle < 0: never)."""
+
+    def __init__(self, env, settle: int, states: bool):
         import gymnasium as gym
 
-        class _Rec(gym.Wrapper):
+        self.actions, self.states, self.proprio = [], [], []
+        self.first_success = None
+        log = self
+
+        class _Log(gym.Wrapper):
             def reset(inner, **kw):
-                self.actions = []
+                log.actions, log.states, log.proprio, log.first_success = [], [], [], None
                 return inner.env.reset(**kw)
 
             def step(inner, action):
+                u = inner.env.unwrapped
+                if states:
+                    log.states.append(clone_state(u.get_state_dict()))
+                    log.proprio.append(proprio_of(u))
                 a = action.cpu().numpy() if hasattr(action, "cpu") else np.asarray(action)
-                self.actions.append(np.asarray(a, np.float32).reshape(-1))
-                return inner.env.step(action)
+                log.actions.append(np.asarray(a, np.float32).reshape(-1))
+                out = inner.env.step(action)
+                if log.first_success is None and _success(out[4]):
+                    log.first_success = len(log.actions)
+                if settle >= 0 and log.first_success is not None \
+                        and len(log.actions) - log.first_success >= settle:
+                    raise Solved()
+                return out
 
-        self.actions = []
-        self.env = _Rec(env)
+        self.env = _Log(env)
 
 
-class Recorder:
-    """Wraps the rendering env: each step stores (observation before the step, action)."""
+def clone_state(state):
+    if isinstance(state, dict):
+        return {k: clone_state(v) for k, v in state.items()}
+    return state.clone() if hasattr(state, "clone") else np.array(state, copy=True)
 
-    def __init__(self, env, task_cfg, tracked, max_steps):
-        import gymnasium as gym
 
-        self.inner, self.task_cfg, self.tracked, self.max_steps = env, task_cfg, tracked, max_steps
-        self.lut = scene.label_lut(env, task_cfg)
-        self.frames, self.actions, self.proprio = [], [], []
-        self.current = None
-        self.last_info = {}
-        rec = self
+def proprio_of(u) -> np.ndarray:
+    tcp = u.agent.tcp.pose.raw_pose[0].cpu().numpy().astype(np.float32)
+    tcp[3:7] = canonical_quaternion(tcp[3:7])
+    fingers = u.agent.robot.get_qpos()[0, -2:].cpu().numpy()
+    return np.concatenate([tcp, fingers]).astype(np.float32)
 
-        class _Wrapped(gym.Wrapper):
-            def step(inner, action):
-                if rec.max_steps and len(rec.frames) >= rec.max_steps:
-                    return rec.skip_step()
-                a = action.cpu().numpy() if hasattr(action, "cpu") else np.asarray(action)
-                rec.frames.append(rec.current[0])
-                rec.proprio.append(rec.current[1])
-                rec.actions.append(np.asarray(a, np.float32).reshape(-1))
-                obs, rew, term, trunc, info = inner.env.step(action)
-                rec.last_info = info
-                rec.observe(obs)
-                return obs, rew, term, trunc, info
 
-        self.env = _Wrapped(env)
-
-    def skip_step(self):
-        return None, 0.0, False, False, self.last_info
-
-    def observe(self, obs) -> None:
-        u = self.inner.unwrapped
-        world = self.tracked.world()
-        frame = {}
-        for view, _ in VIEWS:
-            sd, sp = obs["sensor_data"][view], obs["sensor_param"][view]
-            rgb = sd["rgb"][0].cpu().numpy().astype(np.uint8)
-            seg = self.lut[np.clip(sd["segmentation"][0, ..., 0].cpu().numpy().astype(np.int64), 0, len(self.lut) - 1)]
-            depth = sd["depth"][0, ..., 0].cpu().numpy()
-            depth_m = depth.astype(np.float64) / (1000.0 if np.issubdtype(depth.dtype, np.integer) else 1.0)
-            k = sp["intrinsic_cv"][0].cpu().numpy().astype(np.float64)
-            e = sp["extrinsic_cv"][0].cpu().numpy().astype(np.float64)
-            pts, vis = scene.project(world, k, e, depth_m)
-            frame[view] = {"rgb": rgb, "seg": seg, "points": pts, "visible": vis}
-        tcp = u.agent.tcp.pose.raw_pose[0].cpu().numpy()
-        fingers = u.agent.robot.get_qpos()[0, -2:].cpu().numpy()
-        self.current = (frame, np.concatenate([tcp, fingers]).astype(np.float32))
+def observe(env, lut, tracked) -> dict:
+    """Renders the env's current state: per view RGB, class labels and projected points."""
+    obs = env.unwrapped.get_obs()
+    world = tracked.world()
+    frame = {}
+    for view, _ in VIEWS:
+        sd, sp = obs["sensor_data"][view], obs["sensor_param"][view]
+        rgb = sd["rgb"][0].cpu().numpy().astype(np.uint8)
+        seg = lut[np.clip(sd["segmentation"][0, ..., 0].cpu().numpy().astype(np.int64), 0, len(lut) - 1)]
+        depth = sd["depth"][0, ..., 0].cpu().numpy()
+        depth_m = depth.astype(np.float64) / (1000.0 if np.issubdtype(depth.dtype, np.integer) else 1.0)
+        k = sp["intrinsic_cv"][0].cpu().numpy().astype(np.float64)
+        e = sp["extrinsic_cv"][0].cpu().numpy().astype(np.float64)
+        pts, vis = scene.project(world, k, e, depth_m)
+        frame[view] = {"rgb": rgb, "seg": seg, "points": pts, "visible": vis}
+    return frame, obs
 
 
 def camera_meta(obs) -> dict:
@@ -115,84 +140,124 @@ def camera_meta(obs) -> dict:
     return out
 
 
-def solve_fn(task: str):
+def solve_fn(task: str, speed: float):
+    """The shipped solution of `task`, its solver's joint velocity and acceleration limits set
+    to `speed` (0: as shipped)."""
+    import importlib
+
     from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
     if task not in MP_SOLUTIONS:
         raise SystemExit(f"no shipped motion planner for {task}; have {sorted(MP_SOLUTIONS)}")
-    return MP_SOLUTIONS[task]
+    solve = MP_SOLUTIONS[task]
+    if speed > 0:
+        module = importlib.import_module(solve.__module__)
+        shipped = module.PandaArmMotionPlanningSolver
+
+        class AtSpeed(shipped):
+            def __init__(self, *a, **kw):
+                kw["joint_vel_limits"] = speed
+                kw["joint_acc_limits"] = speed
+                super().__init__(*a, **kw)
+
+        if not getattr(shipped, "_samtm_speed", None):
+            AtSpeed._samtm_speed = speed
+            module.PandaArmMotionPlanningSolver = AtSpeed
+    return solve
 
 
-def plan(plan_env, solve, seed: int):
-    """Joint-position actions of a successful plan, or (None, reason)."""
-    rec = ActionLog(plan_env)
+def plan(plan_env, solve, seed: int, settle: int):
+    """Joint-position actions of a successful plan (cut `settle` steps after the first
+    success), or (None, reason)."""
+    rec = StepLog(plan_env, settle, states=False)
     try:
         res = solve(rec.env, seed=seed, debug=False, vis=False)
+    except Solved:
+        return rec.actions, None
     except Exception as exc:  # the planners raise on unreachable poses
         return None, f"planner raised {type(exc).__name__}: {exc}"
     if isinstance(res, int) and res == -1:
         return None, "planner found no path"
-    info = res[-1] if isinstance(res, tuple) else res
-    success = bool(np.asarray(info.get("success", False)).reshape(-1)[0]) if isinstance(info, dict) else False
-    if not success:
+    if rec.first_success is None:
         return None, "planned trajectory does not solve the task"
     return rec.actions, None
 
 
-def record(task, task_cfg, plan_env, render_env, actions, seed, args):
-    """Replays the plan in the rendering env; returns (writer, success, steps)."""
+def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
+    """pd_joint_pos plan -> pd_ee_delta_pose actions in a state-only env; returns the StepLog
+    (actions, states and proprio before each step, first success)."""
     from mani_skill.trajectory.utils.actions import conversion
 
-    obs, _ = render_env.reset(seed=seed)
+    conv_env.reset(seed=seed)
     plan_env.reset(seed=seed)
-    # Same initial state in both envs, whatever the sensors.
-    render_env.unwrapped.set_state_dict(plan_env.unwrapped.get_state_dict())
-    obs = render_env.unwrapped.get_obs()
+    conv_env.unwrapped.set_state_dict(plan_env.unwrapped.get_state_dict())
+    rec = StepLog(conv_env, settle, states=True)
+    rec.first_success = None
+    try:
+        conversion.from_pd_joint_pos("pd_ee_delta_pose", joint_actions, plan_env, rec.env)
+    except Solved:
+        pass
+    return rec
+
+
+def record(task, task_cfg, render_env, conv_env, rec, seed, args):
+    """Renders the converted trajectory's states; returns (writer, success, steps)."""
+    render_env.reset(seed=seed)
+    u = render_env.unwrapped
+    states, actions = rec.states, rec.actions
+    if args.max_steps:
+        states, actions = states[: args.max_steps], actions[: args.max_steps]
+    lut = scene.label_lut(render_env, task_cfg)
     tracked = scene.TrackedPoints(render_env, task_cfg, args.points_per_body, seed=0)
-    rec = Recorder(render_env, task_cfg, tracked, args.max_steps)
-    rec.observe(obs)
-    if args.no_actions:
-        for a in actions:
-            rec.env.step(a)
-            if args.max_steps and len(rec.frames) >= args.max_steps:
-                break
-    else:
-        conversion.from_pd_joint_pos("pd_ee_delta_pose", actions, plan_env, rec.env)
-    info = render_env.unwrapped.evaluate()
-    success = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
+    writer = None
+    first_obs = None
+    frames = []
+    for t, state in enumerate(states):
+        u.set_state_dict(state)
+        frame, obs = observe(render_env, lut, tracked)
+        if first_obs is None:
+            first_obs = obs
+        got = proprio_of(u)
+        if np.abs(got[:3] - rec.proprio[t][:3]).max() > 1e-4:
+            raise RuntimeError(f"seed {seed} step {t}: rendered state's TCP differs from the recorded one")
+        frames.append(frame)
+    success = rec.first_success is not None and (not args.max_steps or rec.first_success <= args.max_steps)
 
     views = [{"name": v, "role": r, "width": scene.CAMERA_SIZE, "height": scene.CAMERA_SIZE} for v, r in VIEWS]
     space = None
     if not args.no_actions:
-        low = render_env.action_space.low.reshape(-1).astype(float).tolist()
-        high = render_env.action_space.high.reshape(-1).astype(float).tolist()
+        low = conv_env.action_space.low.reshape(-1).astype(float).tolist()
+        high = conv_env.action_space.high.reshape(-1).astype(float).tolist()
         space = {"control_mode": "pd_ee_delta_pose", "names": EE_ACTION_NAMES[: len(low)], "low": low, "high": high}
     meta = {
         "task": task,
         "instruction": task_cfg["instruction"],
         "seed": seed,
-        "control_hz": float(render_env.unwrapped.control_freq),
+        "control_hz": float(u.control_freq),
         "views": views,
         "classes": [{"label": c["label"], "name": c["name"], "prompt": c["prompt"]} for c in task_cfg["classes"]],
         "proprio_names": PROPRIO_NAMES,
         "action_space": space,
-        "success": success,
+        "success": bool(success),
         "num_steps": 0,
         "source": "maniskill3-motionplanner",
         "extra": {
             "simulator": "mani_skill 3.0.1 physx_cpu",
             "planner_control_mode": "pd_joint_pos",
-            "planner_steps": len(actions),
+            "planner_speed": args.speed,
+            "settle_steps": args.settle,
+            "first_success_step": rec.first_success,
             "tracked_bodies": tracked.info,
-            "cameras": camera_meta(obs),
+            "cameras": camera_meta(first_obs),
             "visibility": "z-buffer: rendered depth within 0.01 m of the point's depth",
+            "quaternion_sign": "q . (0, 1, 0, 0) >= 0",
             "max_steps": args.max_steps,
         },
     }
     writer = samtm_episode.EpisodeWriter(meta, {v: tracked.classes for v, _ in VIEWS})
-    for frame, prop, act in zip(rec.frames, rec.proprio, rec.actions):
-        writer.push_step(frame, prop, None if args.no_actions else act)
-    return writer, success, len(rec.frames)
+    for t, (frame, act) in enumerate(zip(frames, actions)):
+        writer.push_step(frame, rec.proprio[t], None if args.no_actions else act)
+    return writer, success, len(frames)
 
 
 def progress(total: int, initial: int):
@@ -227,6 +292,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-actions", action="store_true", help="action-free episodes (planner data)")
     p.add_argument("--max-steps", type=int, default=0, help="cap recorded steps (smoke tests); capped episodes are kept")
     p.add_argument("--points-per-body", type=int, default=256)
+    p.add_argument("--speed", type=float, default=3.0,
+                   help="planner joint velocity/acceleration limits (shipped: 0.75; 0 = as shipped)")
+    p.add_argument("--settle", type=int, default=5,
+                   help="steps kept after the task first reports success (-1: the whole plan)")
     p.add_argument("--keep-failed", action="store_true", help="also write episodes whose replay did not succeed")
     args = p.parse_args(argv)
 
@@ -247,10 +316,11 @@ def main(argv=None) -> int:
     if have >= args.num:
         log(f"{have} episodes already in {args.out}; nothing to do")
         return 0
-    solve = solve_fn(args.task)
+    solve = solve_fn(args.task, args.speed)
     t0 = time.time()
     plan_env = scene.make_env(args.task, "pd_joint_pos", render=False)
-    render_env = scene.make_env(args.task, "pd_joint_pos" if args.no_actions else "pd_ee_delta_pose", render=True)
+    conv_env = scene.make_env(args.task, "pd_ee_delta_pose", render=False)
+    render_env = scene.make_env(args.task, "pd_ee_delta_pose", render=True)
     log(f"envs ready in {time.time() - t0:.1f} s; collecting {args.num - have} more into {args.out}")
     bar = progress(args.num, have)
     timings = []
@@ -260,21 +330,25 @@ def main(argv=None) -> int:
         if os.path.exists(path_of(seed)) or seed in failed:
             continue
         t_start = time.time()
-        actions, reason = plan(plan_env, solve, seed)
+        actions, reason = plan(plan_env, solve, seed, args.settle)
         t_plan = time.time() - t_start
-        success = False
         if actions is not None:
-            writer, success, steps = record(args.task, task_cfg, plan_env, render_env, actions, seed, args)
-            if success or args.max_steps or args.keep_failed:
+            rec = convert(plan_env, conv_env, actions, seed, args.settle)
+            t_conv = time.time() - t_start - t_plan
+            if rec.first_success is None and not (args.max_steps or args.keep_failed):
+                reason = f"converted pd_ee_delta_pose trajectory does not succeed ({len(rec.actions)} steps)"
+            else:
+                writer, success, steps = record(args.task, task_cfg, render_env, conv_env, rec, seed, args)
                 meta = writer.meta
-                meta["extra"]["seconds"] = {"plan": round(t_plan, 2), "total": round(time.time() - t_start, 2)}
+                meta["extra"]["seconds"] = {"plan": round(t_plan, 2), "convert": round(t_conv, 2),
+                                            "total": round(time.time() - t_start, 2)}
+                meta["extra"]["planner_steps"] = len(actions)
                 writer.finish(path_of(seed))
                 have += 1
                 timings.append(time.time() - t_start)
                 bar.update(1)
                 bar.set_postfix_str(f"seed {seed}, {steps} steps, {timings[-1]:.1f} s")
                 continue
-            reason = f"replay in the rendering env did not succeed ({steps} steps)"
         log(f"seed {seed} skipped: {reason}")
         with open(failed_path, "a") as f:
             f.write(json.dumps({"seed": seed, "reason": reason}) + "\n")
@@ -282,8 +356,8 @@ def main(argv=None) -> int:
     if timings:
         log(f"wrote {len(timings)} episodes, {np.mean(timings):.1f} s per episode "
             f"(min {np.min(timings):.1f}, max {np.max(timings):.1f})")
-    plan_env.close()
-    render_env.close()
+    for env in (plan_env, conv_env, render_env):
+        env.close()
     if have < args.num:
         log(f"only {have} of {args.num} episodes after {max_seeds} seeds")
         return 1

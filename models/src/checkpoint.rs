@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{validate_pair, PlannerConfig, PolicyConfig};
 use crate::error::{ModelError, Result};
+use crate::io_space::{ActionSpace, QuaternionSpec};
 use crate::nn::Buffers;
 use crate::planner::TrackPlanner;
 use crate::policy::TrackPolicy;
@@ -134,6 +135,14 @@ pub struct CheckpointConfig {
     pub planner: PlannerConfig,
     /// Policy dimensions.
     pub policy: PolicyConfig,
+    /// The proprio's orientation quaternion, whose sign is canonicalised before normalising
+    /// (absent: no quaternion, nothing done).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio_quaternion: Option<QuaternionSpec>,
+    /// The environment's action space: served actions are clamped into it after
+    /// de-normalising (absent: no clamp).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_space: Option<ActionSpace>,
 }
 
 impl CheckpointConfig {
@@ -187,6 +196,38 @@ impl CheckpointConfig {
             normalization,
             planner,
             policy,
+            proprio_quaternion: None,
+            action_space: None,
+        }
+    }
+
+    /// Raw proprio (all groups, concatenated) -> what the policy sees, in place: the
+    /// quaternion's sign canonicalised, then every group normalised. Training and serving both
+    /// call this.
+    pub fn prepare_proprio(&self, row: &mut [f32]) {
+        if let Some(q) = &self.proprio_quaternion {
+            q.canonicalize(row);
+        }
+        let mut start = 0;
+        for (&g, stats) in self
+            .policy
+            .proprio_dims
+            .iter()
+            .zip(&self.normalization.proprio)
+        {
+            if let Some(part) = row.get_mut(start..start + g) {
+                stats.normalize(part);
+            }
+            start += g;
+        }
+    }
+
+    /// One policy output row (normalised units) -> the action to execute, in place:
+    /// de-normalised, then clamped to the action space when the checkpoint has one.
+    pub fn finish_action(&self, row: &mut [f32]) {
+        self.normalization.actions.denormalize(row);
+        if let Some(space) = &self.action_space {
+            space.clamp(row);
         }
     }
 
@@ -227,8 +268,12 @@ impl CheckpointConfig {
                 self.ensembling.period, self.chunk
             ));
         }
-        if !(self.ensembling.decay.is_finite() && self.ensembling.decay >= 0.0) {
-            return bad("ensembling.decay must be finite and >= 0".into());
+        // The service's range (service/src/ensembler.rs MAX_DECAY; docs/protocol.md).
+        if self.ensembling.decay.is_nan() || self.ensembling.decay.abs() > 10.0 {
+            return bad(format!(
+                "ensembling.decay {} must be in [-10, 10]",
+                self.ensembling.decay
+            ));
         }
         if let Err(e) = self.sampling.validate() {
             return bad(format!("sampling: {e}"));
@@ -261,6 +306,12 @@ impl CheckpointConfig {
         self.normalization
             .actions
             .check("actions", self.policy.action_dim)?;
+        if let Some(q) = &self.proprio_quaternion {
+            q.check(self.policy.proprio_dims.iter().sum())?;
+        }
+        if let Some(space) = &self.action_space {
+            space.check(self.policy.action_dim)?;
+        }
         Ok(())
     }
 

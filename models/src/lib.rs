@@ -8,8 +8,9 @@
 //!   [`Normalization`] / [`Stats`]. The sampling config is `samtm_sampler::SamplingConfig`.
 //! - Networks: [`TrackPlanner::forward`]`(image (B,3,H,W) 0..255, points (B,N,2), task (B,E),
 //!   train, reconstruct)` -> [`PlannerOutput`] `{tracks (B,T,N,2), recon, patch_mask}`.
-//!   [`TrackPolicy::step`]`(&PolicyStepInput, &mut [PolicyHistory])` -> chunks (B,k,A) clamped
-//!   to [-1, 1]; [`TrackPolicy::forward_window`]`(&PolicyWindowInput, train)` -> (B,W,k,A).
+//!   [`TrackPolicy::step`]`(&PolicyStepInput, &mut [PolicyHistory])` -> chunks (B,k,A) in
+//!   normalised units, unclamped ([`CheckpointConfig::finish_action`] de-normalises and clamps
+//!   to the action space); [`TrackPolicy::forward_window`]`(&PolicyWindowInput, train)` -> (B,W,k,A).
 //!   The policy takes the planner's tracks as input; run the planner first (batch the views:
 //!   concatenate the views of all sessions along the batch dim when they share a point count).
 //! - State: [`PolicyHistory`], one per session/episode, owned by the caller.
@@ -40,6 +41,7 @@ mod checkpoint;
 mod config;
 mod error;
 mod history;
+mod io_space;
 mod nn;
 mod patch_encoder;
 mod planner;
@@ -55,6 +57,7 @@ pub use checkpoint::{
 pub use config::{validate_pair, PlannerConfig, PolicyConfig};
 pub use error::{ModelError, Result};
 pub use history::PolicyHistory;
+pub use io_space::{canonicalize_quaternion, ActionSpace, QuaternionSpec, PANDA_TCP_DOWN};
 pub use nn::Buffers;
 pub use planner::{PlannerOutput, TrackPlanner};
 pub use policy::{PolicyStepInput, PolicyWindowInput, TrackPolicy};

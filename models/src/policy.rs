@@ -365,7 +365,9 @@ impl TrackPolicy {
     /// The spatial part runs once for the whole batch; the temporal part runs once per group of
     /// sessions whose history (after appending this step, truncated to the window) has the
     /// same length. `histories` (one per session, in batch order) are updated only when the
-    /// call succeeds. Returns the action chunks (B, k, A), clamped to [-1, 1].
+    /// call succeeds. Returns the action chunks (B, k, A) in the policy's own (normalised)
+    /// units, unclamped: a clamp belongs to the action space, after de-normalisation
+    /// (`ActionSpace::clamp`), never to normalised units.
     pub fn step(&self, x: &PolicyStepInput, histories: &mut [PolicyHistory]) -> Result<Tensor> {
         let b = x.task.dim(0)?;
         if histories.len() != b {
@@ -408,7 +410,7 @@ impl TrackPolicy {
         }
         let cls_rows: Vec<Tensor> = cls_rows.into_iter().flatten().collect();
         let cls = Tensor::stack(&cls_rows, 0)?;
-        let actions = self.head(&cls, &tracks_flat)?.clamp(-1f32, 1f32)?;
+        let actions = self.head(&cls, &tracks_flat)?;
         for (h, u) in histories.iter_mut().zip(updated) {
             *h = u;
         }
@@ -416,7 +418,7 @@ impl TrackPolicy {
     }
 
     /// Training-style forward over W steps at once with the block-causal mask. Returns the
-    /// unclamped chunks of every step (B, W, k, A). W must be <= the window.
+    /// chunks of every step (B, W, k, A). W must be <= the window.
     pub fn forward_window(&self, x: &PolicyWindowInput, train: bool) -> Result<Tensor> {
         let cfg = &self.cfg;
         let (b, w) = match x.images.first() {

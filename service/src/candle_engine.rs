@@ -155,16 +155,7 @@ impl CandleEngine {
             for (i, x) in row.iter_mut().enumerate() {
                 *x = input.step.proprio_at(i);
             }
-            let mut start = 0;
-            for (g, stats) in cfg
-                .policy
-                .proprio_dims
-                .iter()
-                .zip(&cfg.normalization.proprio)
-            {
-                stats.normalize(&mut row[start..start + g]);
-                start += g;
-            }
+            cfg.prepare_proprio(row);
         }
         let e = cfg.policy.task_dim;
         self.task.resize(b * e, 0.0);
@@ -294,7 +285,7 @@ impl Engine for CandleEngine {
         }
         dst.copy_from_slice(&chunks);
         for row in dst.chunks_exact_mut(a) {
-            cfg.normalization.actions.denormalize(row);
+            cfg.finish_action(row);
         }
         if !tracks_per_view.is_empty() {
             let per = v * p * t_len * 2;

@@ -3,12 +3,23 @@
 //! `t` with weights `w_i = exp(-m * i)`, `i = 0` for the oldest of them.
 //!
 //! Storage is allocated once per session: at most `ceil(k / s)` chunks cover a step.
+//!
+//! What m means: with n chunks covering a step, the newest weighs `exp(-m (n - 1))` of the
+//! oldest. m > 0 favours the older predictions (ACT's choice, smoother, with lag), m < 0 the
+//! newer ones (more reactive), m = 0 is a plain mean. ACT's m = 0.01 was set for k = 100; for
+//! k = 8, s = 1 it gives weights 1.00 .. 0.93, a near-uniform mean over 8 steps of predictions.
+//! The accepted range is |m| <= [`MAX_DECAY`]; the weights are computed relative to the
+//! heaviest one, so every m in range gives finite actions.
+
+/// Largest |m| accepted: at m = 10 one step of age already changes a weight by e^10, so larger
+/// values select a single chunk exactly as 10 does.
+pub const MAX_DECAY: f32 = 10.0;
 
 /// Why an ensembler cannot be built or fed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EnsembleError {
     /// k, s, A or m out of range.
-    #[error("invalid ensembling parameters: k={chunk} s={period} A={action_dim} m={decay} (need 1 <= s <= k, A >= 1, m finite)")]
+    #[error("invalid ensembling parameters: k={chunk} s={period} A={action_dim} m={decay} (need 1 <= s <= k, A >= 1, |m| <= 10)")]
     Params {
         /// Chunk length.
         chunk: usize,
@@ -46,13 +57,13 @@ pub struct EnsembleParams {
 }
 
 impl EnsembleParams {
-    /// Checks 1 <= s <= k, A >= 1, m finite.
+    /// Checks 1 <= s <= k, A >= 1, |m| <= [`MAX_DECAY`] (NaN is out of range).
     pub fn validate(&self) -> Result<(), EnsembleError> {
         let ok = self.chunk >= 1
             && self.period >= 1
             && self.period <= self.chunk
             && self.action_dim >= 1
-            && self.decay.is_finite();
+            && self.decay.abs() <= MAX_DECAY;
         if ok {
             Ok(())
         } else {
@@ -151,15 +162,30 @@ impl Ensembler {
         }
         out.fill(0.0);
         let cap = self.starts.len();
+        let covers = |slot: usize| {
+            let start = self.starts[slot];
+            step >= start && step - start < k as u64
+        };
+        let n = (0..self.len)
+            .filter(|j| covers((self.head + j) % cap))
+            .count();
+        // Exponents relative to the heaviest weight (the oldest for m >= 0, the newest for
+        // m < 0): the largest weight is 1, so the sum never overflows.
+        let m = f64::from(self.params.decay);
+        let shift = if m < 0.0 {
+            n.saturating_sub(1) as f64
+        } else {
+            0.0
+        };
         let mut total = 0.0f64;
         let mut i = 0usize; // index among covering chunks, 0 = oldest
         for j in 0..self.len {
             let slot = (self.head + j) % cap;
-            let start = self.starts[slot];
-            if step < start || step - start >= k as u64 {
+            if !covers(slot) {
                 continue;
             }
-            let w = (-(self.params.decay as f64) * i as f64).exp();
+            let start = self.starts[slot];
+            let w = (-m * (i as f64 - shift)).exp();
             let row = (step - start) as usize;
             let base = slot * k * a + row * a;
             for (o, v) in out.iter_mut().zip(&self.rows[base..base + a]) {
@@ -232,5 +258,37 @@ mod tests {
     fn bad_params_are_typed_errors() {
         assert!(Ensembler::new(params(2, 3, 0.1)).is_err());
         assert!(Ensembler::new(params(2, 1, f32::NAN)).is_err());
+        assert!(Ensembler::new(params(2, 1, -MAX_DECAY - 0.01)).is_err());
+        assert!(Ensembler::new(params(2, 1, f32::INFINITY)).is_err());
+    }
+
+    #[test]
+    fn extreme_decays_in_range_give_finite_actions() {
+        // -50 made exp(-m i) overflow to inf and the action NaN (issue 15); the range is now
+        // |m| <= 10 and the weights are relative to the heaviest, so the extremes select the
+        // newest (m = -10) or the oldest (m = 10) chunk.
+        for (m, want) in [(-MAX_DECAY, 7.0f32), (MAX_DECAY, 0.0), (0.0, 3.5)] {
+            let mut e = Ensembler::new(params(8, 1, m)).unwrap();
+            for t in 0..8u64 {
+                e.push(t, &[t as f32; 16]).unwrap();
+            }
+            let mut out = [0.0; 2];
+            e.action(7, &mut out).unwrap();
+            assert!(out.iter().all(|v| v.is_finite()), "m={m}: {out:?}");
+            assert!((out[0] - want).abs() < 1e-3, "m={m}: {out:?} vs {want}");
+        }
+    }
+
+    #[test]
+    fn negative_decay_favours_the_newest_chunk() {
+        let m = -0.7f32;
+        let mut e = Ensembler::new(params(2, 1, m)).unwrap();
+        e.push(0, &[0.0, 0.0, 10.0, 20.0]).unwrap();
+        e.push(1, &[30.0, 40.0, 0.0, 0.0]).unwrap();
+        let mut out = [0.0; 2];
+        e.action(1, &mut out).unwrap();
+        let w1 = (0.7f64).exp(); // weight of the newest relative to the oldest
+        let x = (10.0 + w1 * 30.0) / (1.0 + w1);
+        assert!((out[0] as f64 - x).abs() < 1e-4, "{out:?} vs {x}");
     }
 }

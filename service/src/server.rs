@@ -555,6 +555,14 @@ impl<E: Engine> Server<E> {
         {
             return self.reply_error(request, header, Status::Internal, &e.to_string());
         }
+        if !all_finite(&self.action) {
+            return self.reply_error(
+                request,
+                header,
+                Status::Internal,
+                "non-finite ensembled action",
+            );
+        }
         let Some((chunk_start, chunk)) = session.ensembler.latest() else {
             return self.reply_error(request, header, Status::Internal, "no chunk stored");
         };
@@ -707,6 +715,17 @@ impl<E: Engine> Server<E> {
             let chunk = &self.out.chunks[b * k_model * a..b * k_model * a + params.chunk * a];
             let want_tracks = header.flags & FLAG_WANT_TRACKS != 0 && points > 0;
             let tv = if want_tracks { views } else { 0 };
+            // The service checks its own output: a non-finite chunk (bad weights, an input the
+            // network overflows on) is an error, never an Ok reply, and is not ensembled.
+            if !all_finite(chunk) {
+                self.reply_error(
+                    p.request,
+                    &header,
+                    Status::Internal,
+                    "the model produced a non-finite action chunk (checkpoint weights or inputs out of range)",
+                );
+                continue;
+            }
             let pushed = session
                 .ensembler
                 .push(header.step_index, chunk)
@@ -810,4 +829,9 @@ fn response_for(header: &RequestHeader, status: Status) -> ResponseHeader {
         step_index: header.step_index,
         ..ResponseHeader::default()
     }
+}
+
+/// Whether every value is finite (no NaN, no infinity).
+fn all_finite(values: &[f32]) -> bool {
+    values.iter().all(|v| v.is_finite())
 }

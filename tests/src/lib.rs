@@ -74,9 +74,14 @@ pub struct ServiceProcess {
 impl ServiceProcess {
     /// Starts `bin serve --checkpoint <test checkpoint> --domain D --name N <extra>`.
     pub fn spawn(bin: &str, domain: &str, name: &str, extra: &[&str]) -> Self {
+        Self::spawn_with(bin, checkpoint(), domain, name, extra)
+    }
+
+    /// Starts `bin serve --checkpoint <dir> --domain D --name N <extra>`.
+    pub fn spawn_with(bin: &str, dir: &Path, domain: &str, name: &str, extra: &[&str]) -> Self {
         let child = Command::new(bin)
             .args(["serve", "--checkpoint"])
-            .arg(checkpoint())
+            .arg(dir)
             .args(["--domain", domain, "--name", name])
             .args(extra)
             .env("RUST_LOG", "warn")
@@ -187,6 +192,11 @@ impl SyntheticEpisode {
         for (i, x) in self.proprio.iter_mut().enumerate() {
             *x = ((t as f32) * 0.1 + i as f32 + self.seed as f32).sin() * 0.5;
         }
+    }
+
+    /// The proprio the next observation sends (to set a pose by hand after `render`).
+    pub fn proprio_mut(&mut self) -> &mut [f32] {
+        &mut self.proprio
     }
 
     /// The current views (external with mask, wrist with mask).

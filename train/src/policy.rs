@@ -12,10 +12,11 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use samtm_dataset::Episode;
 use samtm_models::{
     is_ignorable_atm_key, save_parts, varmap_tensors, CheckpointConfig, Normalization,
-    PolicyConfig, PolicyWindowInput, Stats, TensorMap, TrackPlanner, TrackPolicy, Variant,
-    WeightFile, PLANNER_FILE,
+    PolicyConfig, PolicyWindowInput, QuaternionSpec, Stats, TensorMap, TrackPlanner, TrackPolicy,
+    Variant, WeightFile, PLANNER_FILE,
 };
 use samtm_sampler::{SamplingConfig, SamplingMode};
 use serde::{Deserialize, Serialize};
@@ -132,6 +133,29 @@ fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize, min_std: f32) -> Stat
     Stats { mean, std }
 }
 
+/// The proprio's TCP quaternion, found by the collector's names (`tcp_qw`, `tcp_qx`, `tcp_qy`,
+/// `tcp_qz` in a row), with the Panda's pointing-down pose as the sign reference.
+fn quaternion_of(names: &[String]) -> Option<QuaternionSpec> {
+    const WXYZ: [&str; 4] = ["tcp_qw", "tcp_qx", "tcp_qy", "tcp_qz"];
+    let offset = names
+        .windows(4)
+        .position(|w| w.iter().zip(WXYZ).all(|(n, want)| n == want))?;
+    Some(QuaternionSpec {
+        offset,
+        ..QuaternionSpec::panda_tcp()
+    })
+}
+
+/// Proprio of step `t` as the policy sees it before normalisation (quaternion sign
+/// canonicalised), or None past the end.
+fn canonical_proprio(cfg: &CheckpointConfig, ep: &Episode, t: usize) -> Option<Vec<f32>> {
+    let mut row = ep.proprio(t)?.to_vec();
+    if let Some(q) = &cfg.proprio_quaternion {
+        q.canonicalize(&mut row);
+    }
+    Some(row)
+}
+
 /// The checkpoint config of the policy run: the planner's config with the variant's policy
 /// dimensions and sampling, checked against the data (normalisation is filled in later).
 fn resolve_config(
@@ -189,6 +213,16 @@ fn resolve_config(
             .collect(),
         actions: Stats::identity(policy.action_dim),
     };
+    let meta = ep.meta();
+    cfg.proprio_quaternion = quaternion_of(&meta.proprio_names);
+    cfg.action_space = meta
+        .action_space
+        .as_ref()
+        .map(|space| samtm_models::ActionSpace {
+            control_mode: space.control_mode.clone(),
+            low: space.low.clone(),
+            high: space.high.clone(),
+        });
     cfg.policy = policy;
     cfg.validate()?;
     Ok(cfg)
@@ -230,10 +264,12 @@ impl PolicyTask {
         let mut proprio_stats = Vec::new();
         let mut offset = 0;
         for &d in &dims {
+            let cfg = &config;
             let rows = train_eps.iter().flat_map(|&e| {
                 let ep = &set.episodes[e];
-                (0..ep.num_steps())
-                    .filter_map(move |t| ep.proprio(t).map(|p| p[offset..offset + d].to_vec()))
+                (0..ep.num_steps()).filter_map(move |t| {
+                    canonical_proprio(cfg, ep, t).map(|p| p[offset..offset + d].to_vec())
+                })
             });
             proprio_stats.push(stats(rows, d, args.min_std));
             offset += d;
@@ -372,14 +408,16 @@ impl PolicyTask {
                             .extend_from_slice(&used.tracks[v][t * per_step..(t + 1) * per_step]);
                     }
                 }
-                let raw_p = ep.proprio(t).ok_or_else(|| {
-                    TrainError::Config(format!("{}: no proprio at {t}", ep.path().display()))
-                })?;
+                let mut row = ep
+                    .proprio(t)
+                    .ok_or_else(|| {
+                        TrainError::Config(format!("{}: no proprio at {t}", ep.path().display()))
+                    })?
+                    .to_vec();
+                cfg.prepare_proprio(&mut row);
                 let mut off = 0;
                 for (g, &d) in p.proprio_dims.iter().enumerate() {
-                    let mut x = raw_p[off..off + d].to_vec();
-                    cfg.normalization.proprio[g].normalize(&mut x);
-                    proprio[g].extend_from_slice(&x);
+                    proprio[g].extend_from_slice(&row[off..off + d]);
                     off += d;
                 }
                 for j in 0..k {

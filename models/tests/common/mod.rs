@@ -119,7 +119,12 @@ pub fn check_policy_io(
             proprio: &proprio,
             task,
         };
-        let actions = policy.step(&input, &mut histories).expect("step");
+        // The reference is ATM's inference, which clamps to [-1, 1]; samtm's step does not
+        // (the service clamps to the action space after de-normalising).
+        let actions = policy
+            .step(&input, &mut histories)
+            .and_then(|a| Ok(a.clamp(-1f32, 1f32)?))
+            .expect("step");
         assert_close(
             &format!("{case} step {s} actions"),
             &actions,
