@@ -16,8 +16,9 @@ pub struct InferArgs {
     /// Preset: atm | samtm-small.
     #[arg(long, default_value = "samtm-small")]
     pub preset: String,
-    /// Variant: samtm | atm | bc (bc zeroes the tracks and adds the language token).
-    #[arg(long, default_value = "atm")]
+    /// Variant: samtm | atm | bc (bc zeroes the tracks and adds the language token); samtm is
+    /// what the shipped checkpoint serves.
+    #[arg(long, default_value = "samtm")]
     pub variant: String,
     /// One JSON object per line: {preset, stage, impl, p50_ms, p99_ms}.
     #[arg(long)]

@@ -27,9 +27,9 @@
 //! `window` steps of every episode all sessions fall into one group.
 //!
 //! # Training
-//! Build the networks from `VarBuilder::from_varmap`. candle's fused layer-norm and softmax
-//! kernels have no backward pass; a network whose weights are variables uses the composed
-//! (differentiable) versions automatically. `train = true` turns on dropout, stochastic depth,
+//! Build the networks from `VarBuilder::from_varmap`. Layer norm, softmax and GELU are
+//! samtm's fused kernels with analytic backward passes ([`kernels`]; candle's own fused ones
+//! have none), the same code in training and inference. `train = true` turns on dropout, stochastic depth,
 //! the planner's mask-token replacement and batch statistics in the policy's BatchNorms.
 //!
 //! # Checkpoint directory
@@ -42,6 +42,7 @@ mod config;
 mod error;
 mod history;
 mod io_space;
+pub mod kernels;
 mod nn;
 mod patch_encoder;
 mod planner;

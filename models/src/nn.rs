@@ -1,15 +1,13 @@
 //! Building blocks shared by both networks: dense layers that flatten leading dims into one
-//! GEMM, layer norm and softmax with a fast (no-grad) and a differentiable path, and the two
-//! transformer blocks of the reference (multi-query for the planner, ViT-style for the policy).
-//!
-//! candle's fused `layer_norm` and `softmax_last_dim` ops have no backward pass, so a model whose
-//! weights are trainable variables (built from a `VarMap`) uses the composed, differentiable
-//! versions instead; inference uses the fused kernels.
+//! GEMM, layer norm, and the two transformer blocks of the reference (multi-query for the
+//! planner, ViT-style for the policy). Layer norm, softmax and GELU are samtm's own fused
+//! kernels with analytic backward passes (`crate::kernels`), the same in training and inference.
 
-use candle_core::{DType, Device, Tensor, D};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
+use crate::kernels;
 
 /// Linear layer `y = x W^T + b` over the last dim; any leading dims are flattened into one GEMM.
 #[derive(Debug, Clone)]
@@ -77,8 +75,7 @@ pub(crate) fn linear_init(fan_in: usize) -> Init {
 pub(crate) struct Norm {
     weight: Tensor,
     bias: Tensor,
-    eps: f32,
-    differentiable: bool,
+    eps: f64,
 }
 
 impl Norm {
@@ -86,19 +83,16 @@ impl Norm {
     pub(crate) fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(dim, "weight", Init::Const(1.0))?;
         let bias = vb.get_with_hints(dim, "bias", Init::Const(0.0))?;
-        let differentiable = weight.is_variable();
         Ok(Self {
             weight,
             bias,
             eps: 1e-5,
-            differentiable,
         })
     }
 
     /// The planner's variant: trainable `gamma` and a fixed zero buffer `beta`.
     pub(crate) fn gamma_beta(dim: usize, vb: VarBuilder, buffers: &mut Buffers) -> Result<Self> {
         let weight = vb.get_with_hints(dim, "gamma", Init::Const(1.0))?;
-        let differentiable = weight.is_variable();
         let bias = buffers.get_or(&vb, "beta", &[dim], |dev| {
             Ok(Tensor::zeros(dim, DType::F32, dev)?)
         })?;
@@ -106,39 +100,11 @@ impl Norm {
             weight,
             bias,
             eps: 1e-5,
-            differentiable,
         })
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if self.differentiable {
-            return Ok(candle_nn::ops::layer_norm_slow(
-                x,
-                &self.weight,
-                &self.bias,
-                self.eps,
-            )?);
-        }
-        let x = if x.is_contiguous() {
-            x.clone()
-        } else {
-            x.contiguous()?
-        };
-        Ok(candle_nn::ops::layer_norm(
-            &x,
-            &self.weight,
-            &self.bias,
-            self.eps,
-        )?)
-    }
-}
-
-/// Softmax over the last dim, fused unless gradients are needed.
-pub(crate) fn softmax_last(x: &Tensor, differentiable: bool) -> Result<Tensor> {
-    if differentiable {
-        Ok(candle_nn::ops::softmax(x, D::Minus1)?)
-    } else {
-        Ok(candle_nn::ops::softmax_last_dim(x)?)
+        kernels::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -198,7 +164,6 @@ pub(crate) struct MqaLayer {
     heads: usize,
     head_dim: usize,
     dropout: f32,
-    differentiable: bool,
 }
 
 impl MqaLayer {
@@ -220,7 +185,6 @@ impl MqaLayer {
         let ff_norm = Norm::gamma_beta(width, f.pp("norm"), buffers)?;
         let ff_in = Dense::new(width, mlp_dim, true, f.pp("net").pp("0"))?;
         let ff_out = Dense::new(mlp_dim, width, true, f.pp("net").pp("3"))?;
-        let differentiable = to_q.weight().is_variable();
         Ok(Self {
             attn_norm,
             to_q,
@@ -232,7 +196,6 @@ impl MqaLayer {
             heads,
             head_dim,
             dropout,
-            differentiable,
         })
     }
 
@@ -249,14 +212,14 @@ impl MqaLayer {
         // transpose and the output reshapes straight back to (B, L, H * dh).
         let q = q.reshape((b, l * self.heads, self.head_dim))?;
         let scores = q.matmul(&k.t()?)?;
-        let attn = softmax_last(&scores, self.differentiable)?;
+        let attn = kernels::softmax_last(&scores)?;
         let attn = dropout(&attn, self.dropout, train)?;
         let o = attn
             .matmul(&v)?
             .reshape((b, l, self.heads * self.head_dim))?;
         let o = dropout(&self.to_out.forward(&o)?, self.dropout, train)?;
         let x = (o + x)?;
-        let h = self.ff_in.forward(&self.ff_norm.forward(&x)?)?.gelu_erf()?;
+        let h = kernels::gelu_erf(&self.ff_in.forward(&self.ff_norm.forward(&x)?)?)?;
         let h = dropout(&h, self.dropout, train)?;
         let h = dropout(&self.ff_out.forward(&h)?, self.dropout, train)?;
         Ok((h + x)?)
@@ -278,7 +241,6 @@ pub(crate) struct VitLayer {
     head_dim: usize,
     dropout: f32,
     drop_path: f32,
-    differentiable: bool,
 }
 
 /// Sizes of one [`VitLayer`] stack.
@@ -302,7 +264,6 @@ impl VitLayer {
         let ff_norm = Norm::new(d.width, vb.pp("2").pp("norm"))?;
         let ff_in = Dense::new(d.width, d.mlp_dim, true, vb.pp("3").pp("net").pp("0"))?;
         let ff_out = Dense::new(d.mlp_dim, d.width, true, vb.pp("3").pp("net").pp("3"))?;
-        let differentiable = qkv.weight().is_variable();
         Ok(Self {
             attn_norm,
             qkv,
@@ -314,7 +275,6 @@ impl VitLayer {
             head_dim: d.head_dim,
             dropout: d.dropout,
             drop_path: d.drop_path,
-            differentiable,
         })
     }
 
@@ -341,7 +301,7 @@ impl VitLayer {
         if let Some(m) = mask {
             scores = scores.broadcast_add(m)?;
         }
-        let attn = softmax_last(&scores, self.differentiable)?;
+        let attn = kernels::softmax_last(&scores)?;
         let attn = dropout(&attn, self.dropout, train)?;
         let o = attn
             .matmul(&v)?
@@ -350,7 +310,7 @@ impl VitLayer {
             .reshape((b, l, inner))?;
         let o = dropout(&self.out.forward(&o)?, self.dropout, train)?;
         let x = (o + x)?;
-        let f = self.ff_in.forward(&self.ff_norm.forward(&x)?)?.gelu_erf()?;
+        let f = kernels::gelu_erf(&self.ff_in.forward(&self.ff_norm.forward(&x)?)?)?;
         let f = dropout(&f, self.dropout, train)?;
         let f = dropout(&self.ff_out.forward(&f)?, self.dropout, train)?;
         let f = drop_path(&f, self.drop_path, train)?;

@@ -42,6 +42,18 @@ assert os.path.getsize(os.path.join(out, "rollout_seed100000.png")) > 1000
 print(f"episode ok: {ep['steps']} steps, {ep['sim_steps_per_s']} sim steps/s, "
       f"client latency p50 {ep['client_latency_us']['p50']} us")
 PY
+echo "-- evaluate --checkpoint starts and stops its own service"
+own="$work/own"
+SAMTM_SERVICE_BIN="$svc" integrations/maniskill/evaluate --checkpoint "$ckpt" --episodes 1 \
+  --seed-start 300000 --max-steps 4 --out "$own" --no-strip > "$work/own.log" 2>&1 \
+  || { cat "$work/own.log"; echo "evaluate --checkpoint failed"; exit 1; }
+"$py" - "$own" <<'PY'
+import json, sys, os
+ep = json.load(open(os.path.join(sys.argv[1], "episodes", "seed300000.json")))
+assert ep["error"] is None and ep["steps"] >= 1, ep
+print(f"own service: {ep['steps']} steps, no separately started service")
+PY
+grep -q "starting .*samtm-service serve" "$work/own.log" || { cat "$work/own.log"; exit 1; }
 echo "-- rerun resumes"
 # To a file, then grep: `evaluate | grep -q` can kill evaluate with SIGPIPE (pipefail fails it).
 integrations/maniskill/evaluate --episodes 1 --max-steps 12 --service eval-smoke --out "$work/out" \

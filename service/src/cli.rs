@@ -13,6 +13,7 @@ use crate::server::Server;
 #[derive(Debug, Parser)]
 #[command(
     name = "samtm-service",
+    version,
     about = "Serves samtm checkpoints over iceoryx2 shared memory"
 )]
 pub struct Cli {
@@ -36,22 +37,24 @@ pub struct ServeArgs {
     /// Checkpoint directory (config.json + planner/policy safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// Instance name (overrides the config file).
+    /// Instance name clients connect to (overrides the config file) [default: default].
     #[arg(long)]
     pub name: Option<String>,
-    /// JSON service config.
+    /// JSON service config (format: docs/protocol.md, "Service configuration"; every field
+    /// optional, the command-line flags win).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// iceoryx2 domain (overrides the config file and SAMTM_DOMAIN).
+    /// iceoryx2 domain (overrides the config file) [default: $SAMTM_DOMAIN, else samtm].
     #[arg(long)]
     pub domain: Option<String>,
-    /// Wait mode (overrides the config file).
+    /// Wait mode (overrides the config file) [default: blocking].
     #[arg(long, value_enum)]
     pub wait_mode: Option<WaitArg>,
     /// Turn dynamic batching off (overrides the config file).
     #[arg(long)]
     pub no_batching: bool,
-    /// Idle timeout in seconds (overrides the config file).
+    /// Seconds without requests after which a session is released (overrides the config
+    /// file) [default: 300].
     #[arg(long)]
     pub idle_timeout_s: Option<f64>,
     /// Compute threads of the networks [default: RAYON_NUM_THREADS, else all cores]. One
@@ -156,6 +159,7 @@ pub fn init_checkpoint(out: &Path, preset: &str, variant: &str, seed: u64) -> an
 pub fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),

@@ -18,7 +18,7 @@ pub enum WaitMode {
 
 /// Dynamic batching.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BatchingConfig {
     /// Off: every model step runs alone, at once.
     pub enabled: bool,
@@ -40,7 +40,7 @@ impl Default for BatchingConfig {
 
 /// The whole service configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ServiceConfig {
     /// Instance name (iceoryx2 services `samtm/<name>/...`).
     pub name: String,

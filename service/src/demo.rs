@@ -14,14 +14,21 @@ use crate::episode_file::{EpisodeData, EpisodeSource};
 /// Arguments of `demo`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
-    /// Checkpoint directory [default: assets/checkpoint, else a freshly initialised samtm-small
-    /// checkpoint in ~/.cache/samtm/demo-checkpoint].
+    /// Checkpoint directory [default: the bundled assets/checkpoint, found from the working
+    /// directory, $SAMTM_ASSETS or the executable's clone; an error naming the paths tried if
+    /// none is there].
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Episode file (samtm-dataset safetensors) [default: assets/episode.safetensors, else a
-    /// synthetic episode].
+    /// Serve a freshly initialised, untrained samtm-small network instead of the bundled one.
+    #[arg(long, conflicts_with = "checkpoint")]
+    pub untrained: bool,
+    /// Episode file (samtm-dataset safetensors) [default: the bundled
+    /// assets/episode.safetensors, found as the checkpoint is].
     #[arg(long)]
     pub episode: Option<PathBuf>,
+    /// Replay a synthetic episode (moving coloured blocks) instead of a recorded one.
+    #[arg(long, conflicts_with = "episode")]
+    pub synthetic: bool,
     /// Most steps to replay.
     #[arg(long, default_value_t = 40)]
     pub steps: usize,
@@ -98,21 +105,64 @@ fn cache_dir() -> PathBuf {
         .join("samtm")
 }
 
-/// The checkpoint to serve and whether it is trained.
-fn resolve_checkpoint(arg: &Option<PathBuf>) -> anyhow::Result<(PathBuf, bool)> {
-    if let Some(dir) = arg {
+/// Where the bundled files may be, in order: `$SAMTM_ASSETS`, `./assets`, `assets/` in a
+/// folder above the executable (a `target/` inside the clone), and the clone this binary was
+/// built from.
+fn asset_dirs() -> Vec<PathBuf> {
+    let mut dirs = Vec::new();
+    if let Some(d) = std::env::var_os("SAMTM_ASSETS") {
+        dirs.push(PathBuf::from(d));
+    }
+    dirs.push(PathBuf::from("assets"));
+    if let Ok(exe) = std::env::current_exe() {
+        for up in exe.ancestors().skip(1) {
+            dirs.push(up.join("assets"));
+        }
+    }
+    dirs.push(Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets"));
+    dirs
+}
+
+/// The first existing `<assets>/<rel>` or an error that names every path tried.
+fn find_bundled(rel: &str, marker: &str, flag: &str) -> anyhow::Result<PathBuf> {
+    find_in(&asset_dirs(), rel, marker, flag)
+}
+
+/// [`find_bundled`] over the given asset folders: `<dir>/<rel>` holding `marker` (a folder),
+/// or being a file when `marker` is empty.
+fn find_in(dirs: &[PathBuf], rel: &str, marker: &str, flag: &str) -> anyhow::Result<PathBuf> {
+    let tried: Vec<PathBuf> = dirs.iter().map(|d| d.join(rel)).collect();
+    if let Some(found) = tried
+        .iter()
+        .find(|p| p.join(marker).exists() || (marker.is_empty() && p.is_file()))
+    {
+        return Ok(found.clone());
+    }
+    let list: Vec<String> = tried.iter().map(|p| format!("  {}", p.display())).collect();
+    bail!(
+        "the bundled {rel} was not found; tried:\n{}\npass {flag} PATH, or set SAMTM_ASSETS to the repository's assets/ folder",
+        list.join("\n")
+    )
+}
+
+/// The checkpoint to serve: `--checkpoint`, `--untrained` (a fresh network, said loudly), or
+/// the bundled one; never a silent fallback.
+fn resolve_checkpoint(args: &DemoArgs) -> anyhow::Result<(PathBuf, bool)> {
+    if let Some(dir) = &args.checkpoint {
         return Ok((dir.clone(), true));
     }
-    let bundled = Path::new("assets/checkpoint");
-    if bundled.join(samtm_models::CONFIG_FILE).exists() {
-        return Ok((bundled.to_path_buf(), true));
+    if args.untrained {
+        let dir = cache_dir().join("demo-checkpoint-samtm-small");
+        if !dir.join(samtm_models::CONFIG_FILE).exists() {
+            crate::cli::init_checkpoint(&dir, "samtm-small", "samtm", 0)
+                .with_context(|| format!("writing a fresh checkpoint to {}", dir.display()))?;
+        }
+        return Ok((dir, false));
     }
-    let dir = cache_dir().join("demo-checkpoint-samtm-small");
-    if !dir.join(samtm_models::CONFIG_FILE).exists() {
-        crate::cli::init_checkpoint(&dir, "samtm-small", "samtm", 0)
-            .with_context(|| format!("writing a fresh checkpoint to {}", dir.display()))?;
-    }
-    Ok((dir, false))
+    Ok((
+        find_bundled("checkpoint", samtm_models::CONFIG_FILE, "--checkpoint")?,
+        true,
+    ))
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -130,13 +180,11 @@ fn fmt_vec(v: &[f32], n: usize) -> String {
 
 /// Runs the demo.
 pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
-    let (checkpoint, trained) = resolve_checkpoint(&args.checkpoint)?;
+    let (checkpoint, trained) = resolve_checkpoint(args)?;
     let source = match &args.episode {
         Some(p) => EpisodeSource::File(p.clone()),
-        None if Path::new("assets/episode.safetensors").exists() => {
-            EpisodeSource::File(PathBuf::from("assets/episode.safetensors"))
-        }
-        None => EpisodeSource::Synthetic,
+        None if args.synthetic => EpisodeSource::Synthetic,
+        None => EpisodeSource::File(find_bundled("episode.safetensors", "", "--episode")?),
     };
     let config = samtm_models::CheckpointConfig::read(&checkpoint)?;
     let episode = EpisodeData::load(&source, &config, args.steps)?;
@@ -150,21 +198,17 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     );
     if !trained {
         println!(
-            "  NOTE: no trained checkpoint is bundled yet (assets/checkpoint); this is a FRESHLY"
+            "  NOTE: --untrained: a FRESHLY INITIALISED samtm-small network; its actions are not"
         );
-        println!(
-            "        INITIALISED, UNTRAINED samtm-small network: its actions are not meaningful."
-        );
+        println!("        meaningful.");
     }
     match &source {
         EpisodeSource::File(p) => {
             println!("  episode:    {} ({} steps)", p.display(), episode.steps)
         }
         EpisodeSource::Synthetic => {
-            println!("  episode:    SYNTHETIC ({} steps of moving coloured blocks; no recorded episode is", episode.steps);
-            println!(
-                "              bundled yet, so there are no recorded actions to compare with)"
-            );
+            println!("  episode:    SYNTHETIC ({} steps of moving coloured blocks; --synthetic, so there", episode.steps);
+            println!("              are no recorded actions to compare with)");
         }
     }
 
@@ -280,12 +324,40 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     if health.get(samtm_client::Metric::Errors) > 0 {
         bail!("the service reported errors");
     }
+    println!();
+    println!("next steps:");
+    println!("  serve a checkpoint:     samtm-service serve --checkpoint DIR --name NAME");
+    println!("  evaluate in ManiSkill:  integrations/maniskill/evaluate --checkpoint DIR --episodes 10 --out OUT");
+    println!("  train:                  samtm-train planner|policy --help   (docs/training.md)");
     Ok(())
 }
 
 #[cfg(test)]
 mod tests {
-    use super::agreement;
+    use super::{agreement, find_in};
+    use std::path::PathBuf;
+
+    #[test]
+    fn missing_bundled_files_are_an_error_naming_every_path_tried() {
+        let dirs = vec![
+            PathBuf::from("/nonexistent/a"),
+            PathBuf::from("/nonexistent/b"),
+        ];
+        let err = find_in(&dirs, "checkpoint", "config.json", "--checkpoint")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("/nonexistent/a/checkpoint"), "{err}");
+        assert!(err.contains("/nonexistent/b/checkpoint"), "{err}");
+        assert!(err.contains("--checkpoint"), "{err}");
+        let here = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+        let found = find_in(
+            &[dirs[0].clone(), here.join("assets")],
+            "checkpoint",
+            "config.json",
+            "x",
+        );
+        assert!(found.unwrap().ends_with("assets/checkpoint"));
+    }
 
     #[test]
     fn agreement_compares_with_the_trivial_predictors() {

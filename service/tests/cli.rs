@@ -54,3 +54,40 @@ fn zero_compute_threads_is_a_clear_error() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("--threads must be at least 1"), "{stderr}");
 }
+
+#[test]
+fn the_demo_finds_the_bundled_checkpoint_from_any_working_directory() {
+    let elsewhere = tempfile::tempdir().unwrap();
+    let out = Command::new(BIN)
+        .args(["demo", "--steps", "2"])
+        .current_dir(elsewhere.path())
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    // The bundled (trained) checkpoint and the recorded episode, not a fresh network.
+    let ckpt_line = stdout
+        .lines()
+        .find(|l| l.contains("checkpoint:"))
+        .unwrap_or("");
+    assert!(ckpt_line.contains("assets/checkpoint"), "{stdout}");
+    assert!(
+        !stdout.contains("UNTRAINED") && !stdout.contains("SYNTHETIC"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("episode.safetensors"), "{stdout}");
+    // The table is on stdout; no colour codes when not on a terminal.
+    assert!(
+        !stdout.contains('\u{1b}') && !stderr.contains('\u{1b}'),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn version_is_printed() {
+    let out = Command::new(BIN).arg("--version").output().unwrap();
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("samtm-service "));
+}

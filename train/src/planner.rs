@@ -253,6 +253,32 @@ impl PlannerTask {
     }
 }
 
+/// The batch's point weights (B, 1, N, 1 flattened), zeroed for points whose ground-truth track
+/// stays within `min_travel` (normalised units) of its start over the whole horizon.
+fn moving_weights(batch: &HostBatch, horizon: usize, min_travel: f32) -> Vec<f32> {
+    let n = batch.weights.len() / batch.len.max(1);
+    let mut out = batch.weights.clone();
+    for b in 0..batch.len {
+        let track = |t: usize, p: usize| {
+            let i = ((b * horizon + t) * n + p) * 2;
+            (batch.tracks[i], batch.tracks[i + 1])
+        };
+        for p in 0..n {
+            let (x0, y0) = track(0, p);
+            let travel = (1..horizon)
+                .map(|t| {
+                    let (x, y) = track(t, p);
+                    (x - x0).abs().max((y - y0).abs())
+                })
+                .fold(0f32, f32::max);
+            if travel <= min_travel {
+                out[b * n + p] = 0.0;
+            }
+        }
+    }
+    out
+}
+
 impl Task for PlannerTask {
     fn kind(&self) -> &'static str {
         "planner"
@@ -299,6 +325,9 @@ impl Task for PlannerTask {
         }
         let _span = tracing::debug_span!("planner_validate").entered();
         let (mut track, mut still, mut recon, mut n) = (0f64, 0f64, 0f64, 0usize);
+        // The same two errors on the moving points only (ground truth travels > 2 px over the
+        // horizon): most points of a scene stand still, which flatters "points stand still".
+        let (mut moving, mut moving_still, mut moving_w) = (0f64, 0f64, 0f64);
         let val = self.val.clone();
         let none = SampleAugment::none(1);
         for chunk in val.chunks(self.args.batch.max(1)) {
@@ -315,6 +344,17 @@ impl Task for PlannerTask {
             let still_pred = points.unsqueeze(1)?.repeat((1, horizon, 1, 1))?;
             still +=
                 k * f64::from(Self::track_mse(&still_pred, &tracks, &weights)?.to_scalar::<f32>()?);
+            let size = self.args.config.planner.image_size as f32;
+            let mw = moving_weights(&batch, horizon, 2.0 / size);
+            let w_sum: f64 = mw.iter().map(|w| f64::from(*w)).sum();
+            if w_sum > 0.0 {
+                let mwt = Tensor::from_slice(&mw, weights.dims(), &self.device)?;
+                moving += w_sum
+                    * f64::from(Self::track_mse(&out.tracks, &tracks, &mwt)?.to_scalar::<f32>()?);
+                moving_still += w_sum
+                    * f64::from(Self::track_mse(&still_pred, &tracks, &mwt)?.to_scalar::<f32>()?);
+                moving_w += w_sum;
+            }
             if let Some(r) = &out.recon {
                 let e = (r - self.planner.target_patches(&image)?)?
                     .sqr()?
@@ -331,6 +371,11 @@ impl Task for PlannerTask {
                 ("track_mse".into(), track),
                 ("recon_mse".into(), recon),
                 ("still_track_mse".into(), still),
+                ("moving_track_mse".into(), moving / moving_w.max(1e-12)),
+                (
+                    "moving_still_track_mse".into(),
+                    moving_still / moving_w.max(1e-12),
+                ),
             ],
         }))
     }

@@ -11,6 +11,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Debug, Parser)]
 #[command(
     name = "samtm-bench",
+    version,
     about = "samtm benchmarks, baselines measured in the same run"
 )]
 struct Cli {

@@ -1,6 +1,7 @@
-"""Closed-loop evaluation of a running samtm-service in ManiSkill3 through the Python client.
+"""Closed-loop evaluation of a samtm-service in ManiSkill3 through the Python client.
 
-    evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 --service NAME --out DIR
+    evaluate --checkpoint DIR --episodes 40 --out OUT       # starts and stops its own service
+    evaluate --service NAME --episodes 40 --out OUT         # a `samtm-service serve --name NAME`
 
 The environment is the collector's (`scene.make_env`: 128x128 external + hand camera, classes
 from `tasks/<task>.json`, pd_ee_delta_pose), observed the way the collector records episodes
@@ -9,7 +10,8 @@ from `tasks/<task>.json`, pd_ee_delta_pose), observed the way the collector reco
 finished episodes are skipped on a rerun (resumable). A service error during an episode (a
 restart, a timeout) fails that episode and the evaluation goes on with a fresh connection.
 `summary.json`: success rate with its 95% Wilson interval, simulator steps per second, client
-latency percentiles. `rollout_seed<S>.png`: frames of the first seed with the predicted tracks.
+latency percentiles. `rollout_seed<S>.png`: frames of the first seed with the predicted tracks;
+`rollout_success.png` / `rollout_failure.png`: the first success and the first failure.
 Collection uses seeds from 0 upward; evaluation seeds default to 100000 upward (disjoint).
 """
 
@@ -68,7 +70,7 @@ class Observer:
         import collect
         import scene
 
-        self.env, self.task_cfg = env, task_cfg
+        self.env, self.task_cfg, self.collect = env, task_cfg, collect
         self.views = collect.VIEWS  # [(view name, role)]
         self.proprio_names = collect.PROPRIO_NAMES
         self._label_lut = scene.label_lut
@@ -85,10 +87,8 @@ class Observer:
             images[view] = sd["rgb"][0].cpu().numpy()
             ids = sd["segmentation"][0, ..., 0].cpu().numpy().astype(np.int64)
             segmentation[view] = self.lut[np.clip(ids, 0, len(self.lut) - 1)]
-        u = self.env.unwrapped
-        tcp = u.agent.tcp.pose.raw_pose[0].cpu().numpy()
-        fingers = u.agent.robot.get_qpos()[0, -2:].cpu().numpy()
-        proprio = np.concatenate([tcp, fingers]).astype(np.float32)
+        # The collector's own function: TCP pose (quaternion sign canonicalised) + fingers.
+        proprio = self.collect.proprio_of(self.env.unwrapped)
         if proprio.size != len(self.proprio_names):
             raise SystemExit(f"proprio has {proprio.size} values; the collector defines {self.proprio_names}")
         return images, segmentation, proprio
@@ -147,7 +147,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
             if strip:
                 if r.tracks is not None:
                     last_tracks = (r.tracks.copy(), r.query_points.copy())
-                if t % args.strip_every == 0 and len(frames) < args.strip_frames:
+                if t % args.strip_every == 0:
                     frames.append((t, images, last_tracks))
             t_sim = time.perf_counter()
             obs, _rew, terminated, truncated, info = env.step(torch.from_numpy(action)[None])
@@ -186,7 +186,11 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     return record, frames
 
 
-def save_strip(path: str, frames: list, views: list) -> None:
+def save_strip(path: str, frames: list, views: list, title: str = "", max_frames: int = 10) -> None:
+    """At most `max_frames` frames, evenly spread over the episode."""
+    if len(frames) > max_frames:
+        pick = np.linspace(0, len(frames) - 1, max_frames).round().astype(int)
+        frames = [frames[i] for i in pick]
     rows = []
     for v, (view, _role) in enumerate(views):
         row = []
@@ -196,7 +200,8 @@ def save_strip(path: str, frames: list, views: list) -> None:
                 tr, qp = tracks[0][v], tracks[1][v]
             row.append(rollout_strip.draw_tracks(images[view], tr, qp))
         rows.append(row)
-    rollout_strip.write_strip(path, rows)
+    rollout_strip.write_strip(path, rows, steps=[t for t, _, _ in frames],
+                              view_names=[view for view, _ in views], title=title)
 
 
 def summarise(args, records: list[dict]) -> dict:
@@ -231,7 +236,12 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--seed-start", type=int, default=DEFAULT_SEED_START,
                    help="first seed (collection uses 0 upward; keep these disjoint)")
-    p.add_argument("--service", default="default", help="samtm-service --name")
+    p.add_argument("--service", default="default", help="name of a running samtm-service (serve --name)")
+    p.add_argument("--checkpoint", default=None,
+                   help="start (and stop) a samtm-service on this checkpoint folder for the run, "
+                        "instead of connecting to a running one (binary: $SAMTM_SERVICE_BIN, else "
+                        "target/release or target/debug of this clone)")
+    p.add_argument("--threads", type=int, default=1, help="compute threads of the service started by --checkpoint")
     p.add_argument("--domain", default=None, help="samtm domain (default $SAMTM_DOMAIN or 'samtm')")
     p.add_argument("--out", required=True)
     p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default: the task's limit)")
@@ -252,8 +262,69 @@ def parse_args(argv):
     return args
 
 
+def service_binary() -> str:
+    """samtm-service: $SAMTM_SERVICE_BIN, else this clone's release or debug build."""
+    env = os.environ.get("SAMTM_SERVICE_BIN")
+    if env:
+        return env
+    repo = os.path.dirname(os.path.dirname(MANISKILL))
+    target = os.environ.get("CARGO_TARGET_DIR", os.path.join(repo, "target"))
+    for kind in ("release", "debug"):
+        path = os.path.join(target, kind, "samtm-service")
+        if os.access(path, os.X_OK):
+            return path
+    raise SystemExit(f"--checkpoint needs the samtm-service binary: none in {target}/release or "
+                     f"{target}/debug; build it with `cargo build --release -p samtm-service` or set SAMTM_SERVICE_BIN")
+
+
+class OwnService:
+    """A samtm-service started for this evaluation (evaluate --checkpoint), stopped at exit."""
+
+    def __init__(self, checkpoint: str, args):
+        import subprocess
+
+        if not os.path.exists(os.path.join(checkpoint, "config.json")):
+            raise SystemExit(f"--checkpoint {checkpoint}: no config.json there")
+        args.service = f"eval{os.getpid()}"
+        args.domain = args.domain or f"eval{os.getpid()}"
+        self.log_path = os.path.join(args.out, "service.log")
+        self.log = open(self.log_path, "a")
+        cmd = [service_binary(), "serve", "--checkpoint", checkpoint, "--name", args.service,
+               "--domain", args.domain, "--threads", str(args.threads)]
+        log(f"starting {' '.join(cmd)} (log: {self.log_path})")
+        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def check(self) -> None:
+        if self.proc.poll() is not None:
+            raise SystemExit(f"samtm-service exited with {self.proc.returncode}; see {self.log_path}")
+
+    def stop(self) -> None:
+        import signal
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self.log.close()
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    own = None
+    if args.checkpoint:
+        os.makedirs(args.out, exist_ok=True)
+        own = OwnService(args.checkpoint, args)
+    try:
+        return evaluate(args, own)
+    finally:
+        if own is not None:
+            own.stop()
+
+
+def evaluate(args, own) -> int:
     import scene
     from mani_skill.utils.registration import REGISTERED_ENVS
 
@@ -275,13 +346,19 @@ def main(argv=None) -> int:
         log(f"env ready in {time.time() - t0:.1f} s; up to {args.max_steps} steps per episode")
         conn = Connection(args)
         done = [json.load(open(path_of(s))) for s in seeds if s not in todo]
+        outcome_strip = lambda ok: os.path.join(args.out, f"rollout_{'success' if ok else 'failure'}.png")  # noqa: E731
         for i, seed in enumerate(todo):
-            strip = seed == seeds[0] and not args.no_strip
+            # Frames of every episode are kept until it ends: the first success and the first
+            # failure each get a strip (rollout_success.png, rollout_failure.png), the first
+            # seed one as well.
+            strip = not args.no_strip
             try:
                 record, frames = run_episode(env, observer, conn, seed, args, strip)
             except Exception as e:  # connect failures: the service is not there
                 import samtm
 
+                if own is not None:
+                    own.check()
                 if isinstance(e, samtm.SamtmError):
                     log(f"cannot reach the service for seed {seed}: {e}; stopping (rerun to resume)")
                     return 2
@@ -289,7 +366,11 @@ def main(argv=None) -> int:
             write_json(path_of(seed), record)
             done.append(record)
             if strip and frames:
-                save_strip(strip_path, frames, observer.views)
+                title = f"seed {seed}: {'success' if record['success'] else 'failure'} in {record['steps']} steps"
+                if seed == seeds[0]:
+                    save_strip(strip_path, frames, observer.views, title, args.strip_frames)
+                if not os.path.exists(outcome_strip(record["success"])):
+                    save_strip(outcome_strip(record["success"]), frames, observer.views, title, args.strip_frames)
             k = sum(r["success"] for r in done)
             lat = record["client_latency_us"]
             log(f"[{len(seeds) - len(todo) + i + 1}/{len(seeds)}] seed {seed}: "

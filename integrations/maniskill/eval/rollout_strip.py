@@ -34,18 +34,46 @@ def draw_tracks(frame: np.ndarray, tracks: np.ndarray | None, query_points: np.n
     return np.asarray(img)
 
 
-def write_strip(path: str, rows: list[list[np.ndarray]], gap: int = 2) -> None:
-    """rows: per view a list of equally sized frames; one row per view. Written atomically."""
-    from PIL import Image
+def write_strip(path: str, rows: list[list[np.ndarray]], gap: int = 2, steps: list[int] | None = None,
+                view_names: list[str] | None = None, title: str = "") -> None:
+    """rows: per view a list of equally sized frames; one row per view. With `steps`, each frame
+    is labelled with its step number; with `view_names`, each row with its view; a legend below
+    says what the marks mean. Written atomically."""
+    from PIL import Image, ImageDraw
 
     if not rows or not rows[0]:
         return
     fh, fw = rows[0][0].shape[:2]
     cols = max(len(r) for r in rows)
-    canvas = np.full((len(rows) * (fh + gap) - gap, cols * (fw + gap) - gap, 3), 255, np.uint8)
+    label_w = 90 if view_names else 0
+    head = (14 if title else 0) + (14 if steps else 0)
+    legend = 30
+    width = max(label_w + cols * (fw + gap) - gap, 420)
+    height = head + len(rows) * (fh + gap) - gap + legend
+    canvas = np.full((height, width, 3), 255, np.uint8)
     for r, frames in enumerate(rows):
         for c, f in enumerate(frames):
-            canvas[r * (fh + gap): r * (fh + gap) + fh, c * (fw + gap): c * (fw + gap) + fw] = f
+            y0, x0 = head + r * (fh + gap), label_w + c * (fw + gap)
+            canvas[y0: y0 + fh, x0: x0 + fw] = f
+    img = Image.fromarray(canvas)
+    d = ImageDraw.Draw(img)
+    black = (0, 0, 0)
+    if title:
+        d.text((2, 2), title, fill=black)
+    if steps:
+        for c, t in enumerate(steps[:cols]):
+            d.text((label_w + c * (fw + gap) + 3, head - 13), f"step {t}", fill=black)
+    if view_names:
+        for r, name in enumerate(view_names[: len(rows)]):
+            d.text((3, head + r * (fh + gap) + fh // 2 - 5), name, fill=black)
+    # Legend: query point, then the track colour from now to the end of the horizon.
+    y = height - legend + 6
+    d.ellipse([4, y + 2, 10, y + 8], fill=(0, 255, 255))
+    d.text((14, y), "query point", fill=black)
+    x = 100
+    for i in range(40):
+        d.line([(x + i, y + 5), (x + i + 1, y + 5)], fill=_colour(i / 39), width=3)
+    d.text((x + 46, y), "track: now (yellow) to +16 steps (magenta)", fill=black)
     tmp = f"{path}.tmp-{os.getpid()}.png"
-    Image.fromarray(canvas).save(tmp)
+    img.save(tmp)
     os.replace(tmp, path)

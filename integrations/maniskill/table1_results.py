@@ -1,0 +1,266 @@
+"""Writes the Table 1 results (results.md, results.json, plots, strips, per-episode records)
+from an experiment folder made by table1.py. Only what exists is reported; a stage that has
+not run yet appears as "not run".
+
+    table1_results.py --data DIR --out docs/results/table1 [--horizon H]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import struct
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, "eval"))
+from wilson import wilson_interval  # noqa: E402
+
+PAPER = {"bc": 0.225, "atm": 0.550, "samtm": 0.650}
+METHODS = [("bc", "BC (tracks zeroed)"), ("atm", "ATM (grid points)"), ("samtm", "SAMTM (mask points)")]
+SANITY = [("bc50", "BC, 50 demos"), ("samtm50", "SAMTM, 50 demos")]
+
+
+def episode_meta(path: str) -> dict:
+    """The `meta` JSON of an episode file, read from the safetensors header only."""
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(n))
+    return json.loads(header["__metadata__"]["meta"])
+
+
+def load_json(path: str):
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+def demo_lengths(demos: str) -> dict | None:
+    if not os.path.isdir(demos):
+        return None
+    metas = [episode_meta(os.path.join(demos, f)) for f in sorted(os.listdir(demos)) if f.endswith(".safetensors")]
+    if not metas:
+        return None
+    steps = np.array([m["num_steps"] for m in metas])
+    first = np.array([m["extra"].get("first_success_step") or m["num_steps"] for m in metas])
+    failed = os.path.join(demos, "failed.jsonl")
+    n_failed = sum(1 for _ in open(failed)) if os.path.exists(failed) else 0
+    return {
+        "episodes": len(metas), "seeds": [int(metas[0]["seed"]), int(metas[-1]["seed"])],
+        "seeds_skipped": n_failed,
+        "speed": metas[0]["extra"].get("planner_speed"), "settle": metas[0]["extra"].get("settle_steps"),
+        "steps": {"mean": round(float(steps.mean()), 1), "min": int(steps.min()), "max": int(steps.max()),
+                  "p10": int(np.percentile(steps, 10)), "p50": int(np.percentile(steps, 50)),
+                  "p90": int(np.percentile(steps, 90))},
+        "first_success": {"mean": round(float(first.mean()), 1), "min": int(first.min()), "max": int(first.max())},
+        "within_100": int((steps <= 100).sum()),
+        "_steps": steps.tolist(),
+    }
+
+
+def eval_of(data: str, name: str) -> dict | None:
+    d = os.path.join(data, "eval", name, "episodes")
+    if not os.path.isdir(d):
+        return None
+    eps = [load_json(os.path.join(d, f)) for f in sorted(os.listdir(d)) if f.endswith(".json")]
+    eps = [e for e in eps if e]
+    if not eps:
+        return None
+    n, k = len(eps), sum(e["success"] for e in eps)
+    k100 = sum(e["success"] and e["steps"] <= 100 for e in eps)
+    lo, hi = wilson_interval(k, n)
+    lo100, hi100 = wilson_interval(k100, n)
+    over = [x for e in eps for x in [e.get("client_overhead_us", {}).get("p50")] if x is not None]
+    return {
+        "episodes": n, "successes": k, "success_rate": round(k / n, 4), "wilson95": [round(lo, 4), round(hi, 4)],
+        "successes_at_100": k100, "success_rate_at_100": round(k100 / n, 4),
+        "wilson95_at_100": [round(lo100, 4), round(hi100, 4)],
+        "errors": sum(e["error"] is not None for e in eps),
+        "seeds": [eps[0]["seed"], eps[-1]["seed"]], "max_steps": eps[0]["max_steps"],
+        "steps_mean": round(float(np.mean([e["steps"] for e in eps])), 1),
+        "client_overhead_p50_us_median": round(float(np.median(over)), 1) if over else None,
+        "_episodes": [{k2: e[k2] for k2 in ("seed", "success", "steps", "max_steps", "error", "error_kind",
+                                             "model_runs", "sim_steps_per_s", "wall_seconds")} for e in eps],
+    }
+
+
+def training_of(folder: str) -> dict | None:
+    state = load_json(os.path.join(folder, "training", "latest", "state.json"))
+    if state is None:
+        return None
+    hist = state.get("history", {})
+    val = hist.get("val", [])
+    train = hist.get("train", [])
+    last_val = val[-1] if val else None
+    sps = [p["samples_per_s"] for p in train if p.get("samples_per_s")]
+    return {
+        "step": state.get("step"), "seconds": round(state.get("elapsed_s", 0.0)),
+        "samples_per_s_median": round(float(np.median(sps)), 1) if sps else None,
+        "final_val": {"step": last_val["step"], "loss": last_val["loss"], **dict(last_val["parts"])} if last_val else None,
+        "done": os.path.exists(os.path.join(folder, "done.json")),
+    }
+
+
+def plot_success(path: str, rows: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4), dpi=110)
+    names = [r[1] for r in rows]
+    x = np.arange(len(rows))
+    for i, (key, _label, res) in enumerate(rows):
+        if res is not None:
+            rate = res["success_rate"]
+            lo, hi = res["wilson95"]
+            ax.bar(i - 0.18, rate, 0.36, color="tab:blue", label="samtm (this repo)" if i == 0 else None)
+            ax.errorbar(i - 0.18, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=4)
+        if key in PAPER:
+            ax.bar(i + 0.18, PAPER[key], 0.36, color="tab:gray", label="paper (Table 1)" if i == 0 else None)
+    ax.set_xticks(x, names, fontsize=8)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate (Wilson 95 %)")
+    ax.set_title("PullCubeTool-v1, 5 action-labelled demos + 250 videos")
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+
+
+def plot_lengths(path: str, steps: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 2.8), dpi=110)
+    ax.hist(steps, bins=30, color="tab:blue")
+    ax.axvline(100, color="r", ls="--", label="registered limit (100)")
+    ax.set_xlabel("demonstration length (env steps)")
+    ax.set_ylabel("demos")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+
+
+def fmt_rate(res: dict | None, at100: bool = False) -> str:
+    if res is None:
+        return "not run"
+    if at100:
+        lo, hi = res["wilson95_at_100"]
+        return f"{res['successes_at_100']}/{res['episodes']} = {res['success_rate_at_100']:.3f} [{lo:.2f}, {hi:.2f}]"
+    lo, hi = res["wilson95"]
+    return f"{res['successes']}/{res['episodes']} = {res['success_rate']:.3f} [{lo:.2f}, {hi:.2f}]"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--horizon", type=int, default=220)
+    args = p.parse_args(argv)
+    data, out = os.path.abspath(args.data), os.path.abspath(args.out)
+    os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
+
+    lengths = demo_lengths(os.path.join(data, "demos"))
+    replay = load_json(os.path.join(data, "replay", "done.json"))
+    evals = {name: eval_of(data, name) for name, _ in METHODS + SANITY}
+    train = {name: training_of(os.path.join(data, "policies", name)) for name, _ in METHODS + SANITY}
+    planners = {v: training_of(os.path.join(data, "planners", v)) for v in ("samtm", "atm")}
+
+    for name, res in evals.items():
+        if res is None:
+            continue
+        with open(os.path.join(out, "episodes", f"{name}.json"), "w") as f:
+            json.dump(res["_episodes"], f, indent=1)
+        for kind in ("success", "failure"):
+            src = os.path.join(data, "eval", name, f"rollout_{kind}.png")
+            if os.path.exists(src):
+                shutil.copyfile(src, os.path.join(out, f"rollout_{name}_{kind}.png"))
+    for group, names in (("policies", [n for n, _ in METHODS + SANITY]), ("planners", ["samtm", "atm"])):
+        for name in names:
+            src = os.path.join(data, group, name, "loss.png")
+            if os.path.exists(src):
+                shutil.copyfile(src, os.path.join(out, f"loss_{group[:-1]}_{name}.png"))
+    if lengths:
+        plot_lengths(os.path.join(out, "demo_lengths.png"), lengths["_steps"])
+    rows = [(k, label, evals[k]) for k, label in METHODS]
+    if any(r[2] for r in rows):
+        plot_success(os.path.join(out, "success.png"), rows)
+
+    summary = {
+        "demos": {k: v for k, v in (lengths or {}).items() if not k.startswith("_")} or None,
+        "replay": replay, "planners": planners, "policies": train,
+        "evaluation": {k: ({a: b for a, b in v.items() if not a.startswith("_")} if v else None) for k, v in evals.items()},
+        "horizon": args.horizon, "paper": PAPER,
+    }
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+
+    md = ["# Table 1 on PullCubeTool-v1: BC, ATM and SAMTM", "",
+          "Generated by `integrations/maniskill/table1_results.py` from the experiment folder of",
+          "`integrations/maniskill/table1 --data DIR`; see [protocol.md](protocol.md) for the protocol and",
+          "the commands. Success = the simulator's `success` at any step up to the horizon.", "",
+          f"| method | success @ {args.horizon} steps [Wilson 95 %] | success @ 100 steps | paper |",
+          "|---|---|---|---|"]
+    for key, label in METHODS:
+        md.append(f"| {label} | {fmt_rate(evals[key])} | {fmt_rate(evals[key], True)} | {PAPER[key]:.3f} |")
+    md += ["", "## Sanity ladder", ""]
+    if replay:
+        md.append(f"1. Stored actions replayed open-loop: {replay['replay_ok']} of {replay['demos']} demos succeed "
+                  "with the TCP path within 10 mm of the recording.")
+    else:
+        md.append("1. Replay check: not run.")
+    for key, label in SANITY:
+        md.append(f"2. {label}: {fmt_rate(evals[key])} (horizon {args.horizon}).")
+    for v in ("samtm", "atm"):
+        t = planners[v]
+        if t and t["final_val"]:
+            fv = t["final_val"]
+            md.append(f"3. Planner {v}: step {t['step']}, validation track MSE {fv.get('track_mse', float('nan')):.5f} "
+                      f"vs points-stand-still {fv.get('still_track_mse', float('nan')):.5f} "
+                      f"(moving points: {fv.get('moving_track_mse', float('nan')):.5f} vs "
+                      f"{fv.get('moving_still_track_mse', float('nan')):.5f}).")
+        else:
+            md.append(f"3. Planner {v}: not trained yet.")
+    if lengths:
+        s = lengths["steps"]
+        md += ["", "## Demonstrations", "",
+               f"{lengths['episodes']} successful demos (seeds {lengths['seeds'][0]}-{lengths['seeds'][1]}, "
+               f"{lengths['seeds_skipped']} seeds skipped by the planner), planner speed {lengths['speed']}, "
+               f"cut {lengths['settle']} steps after the first success: length mean {s['mean']}, "
+               f"min {s['min']}, p10 {s['p10']}, median {s['p50']}, p90 {s['p90']}, max {s['max']}; "
+               f"{lengths['within_100']} of {lengths['episodes']} within the registered 100 steps. "
+               f"Horizon for every method: {args.horizon} steps (<= 2 x the mean length).", "",
+               "![demo lengths](demo_lengths.png)"]
+    md += ["", "## Training", "", "| run | steps | seconds | samples/s (median) | final validation |", "|---|---|---|---|---|"]
+    for name, t in list(planners.items()) + list(train.items()):
+        if t is None:
+            continue
+        fv = t["final_val"] or {}
+        parts = ", ".join(f"{k} {v:.4g}" for k, v in fv.items() if k != "step")
+        md.append(f"| {name} | {t['step']} | {t['seconds']} | {t['samples_per_s_median']} | {parts} |")
+    if os.path.exists(os.path.join(out, "success.png")):
+        md += ["", "![success per method](success.png)"]
+    for key, _ in METHODS + SANITY:
+        for kind in ("success", "failure"):
+            f = f"rollout_{key}_{kind}.png"
+            if os.path.exists(os.path.join(out, f)):
+                md += ["", f"{key}, a {kind}:", "", f"![{key} {kind}]({f})"]
+    with open(os.path.join(out, "results.md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    print(os.path.join(out, "results.md"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
