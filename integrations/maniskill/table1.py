@@ -30,6 +30,10 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
 TASK = "PullCubeTool-v1"
+# mimalloc keeps freed memory instead of returning it to the OS: candle allocates every
+# intermediate tensor afresh, and with purging each large one was a fresh zeroed page fault
+# (docs/performance.md: 46,392 vs 1,452 page faults in a 3-iteration training bench).
+TRAIN_ENV = {"RUST_LOG": "samtm_train=info", "MIMALLOC_PURGE_DELAY": "-1"}
 
 
 def log(msg: str) -> None:
@@ -114,7 +118,7 @@ class Experiment:
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
-        run(cmd, self.path("logs", f"planner-{variant}.log"), env={"RUST_LOG": "samtm_train=info"})
+        run(cmd, self.path("logs", f"planner-{variant}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "last_run_s": round(time.time() - t0)})
 
     def policy(self, name: str, variant: str, demos: int) -> None:
@@ -128,7 +132,7 @@ class Experiment:
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
-        run(cmd, self.path("logs", f"policy-{name}.log"), env={"RUST_LOG": "samtm_train=info"})
+        run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
                         "last_run_s": round(time.time() - t0)})
 
@@ -190,6 +194,14 @@ def main(argv=None) -> int:
                    help="evaluation step cap, the same for every method (<= 2x the mean demo length)")
     args = p.parse_args(argv)
     exp = Experiment(args)
+    # One driver per data folder: two would train into the same run folders.
+    import fcntl
+
+    lock = open(os.path.join(exp.data, ".table1.lock"), "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise SystemExit(f"another table1 driver is running on {exp.data}")
     for name in (args.only,) if args.only else ():
         if name not in [s[0] for s in exp.stages()]:
             p.error(f"unknown stage {name}")

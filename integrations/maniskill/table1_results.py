@@ -90,7 +90,12 @@ def eval_of(data: str, name: str) -> dict | None:
 
 
 def training_of(folder: str) -> dict | None:
-    state = load_json(os.path.join(folder, "training", "latest", "state.json"))
+    try:  # `training/latest` names the newest snapshot folder
+        with open(os.path.join(folder, "training", "latest")) as f:
+            snap = f.read().strip()
+    except OSError:
+        return None
+    state = load_json(os.path.join(folder, "training", snap, "state.json"))
     if state is None:
         return None
     hist = state.get("history", {})

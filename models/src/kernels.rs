@@ -23,7 +23,7 @@ use crate::error::Result;
 const MIN_ELEMS_PER_TASK: usize = 16 * 1024;
 
 /// Element types the kernels run on.
-trait Elem: WithDType + Float + Send + Sync {
+trait Elem: WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync {
     fn erf(self) -> Self;
 }
 
@@ -231,10 +231,10 @@ fn layer_norm_bwd<T: Elem>(
                 for i in 0..d {
                     let xhat = (xr[i] - mean) * rstd;
                     let gw = gr[i] * w[i];
-                    sum_gw = sum_gw + gw;
-                    sum_gw_xhat = sum_gw_xhat + gw * xhat;
-                    acc[i] = acc[i] + gr[i] * xhat;
-                    acc[d + i] = acc[d + i] + gr[i];
+                    sum_gw += gw;
+                    sum_gw_xhat += gw * xhat;
+                    acc[i] += gr[i] * xhat;
+                    acc[d + i] += gr[i];
                 }
                 let (m1, m2) = (sum_gw / n, sum_gw_xhat / n);
                 for i in 0..d {
@@ -247,7 +247,7 @@ fn layer_norm_bwd<T: Elem>(
         .collect::<Vec<_>>();
     for acc in partial {
         for (o, a) in dwb.iter_mut().zip(acc) {
-            *o = *o + a;
+            *o += a;
         }
     }
     Ok(out)
@@ -302,10 +302,10 @@ fn softmax_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T
                 let mut sum = T::zero();
                 for (y, &v) in orow.iter_mut().zip(xrow) {
                     *y = (v - max).exp();
-                    sum = sum + *y;
+                    sum += *y;
                 }
                 let inv = sum.recip();
-                orow.iter_mut().for_each(|y| *y = *y * inv);
+                orow.iter_mut().for_each(|y| *y *= inv);
             }
         });
     Ok(out)
