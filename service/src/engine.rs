@@ -86,8 +86,9 @@ pub enum EngineError {
 
 /// A model that turns a batch of steps into chunks (and tracks).
 pub trait Engine {
-    /// Per-session model state (e.g. the policy's temporal history).
-    type State: Default + Send;
+    /// Per-session model state (e.g. the policy's temporal history). Cloned before each
+    /// batch so a step whose output is refused leaves the session as it was.
+    type State: Default + Send + Clone;
 
     /// The model's shape.
     fn spec(&self) -> &EngineSpec;

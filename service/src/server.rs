@@ -666,6 +666,9 @@ impl<E: Engine> Server<E> {
                     })
             })
             .collect();
+        // The states before the run: a step whose output is refused (non-finite) leaves its
+        // session's history as it was, so the same step can be sent again.
+        let before: Vec<E::State> = states.clone();
         let result = if inputs.len() == pending.len() && !inputs.is_empty() {
             self.engine.run(&inputs, &mut states, &mut self.out)
         } else {
@@ -695,8 +698,14 @@ impl<E: Engine> Server<E> {
                     // the session keeps its history: a failed batch must not reset the episode
                     if let Some(session) = self.sessions.get_mut(header.session_id) {
                         session.state = state;
+                        session.unrecord(header.step_index);
                     }
-                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    self.reply_error(
+                        p.request,
+                        &header,
+                        Status::Internal,
+                        &format!("step not recorded, send it again: {e}"),
+                    );
                     continue;
                 }
             };
@@ -709,23 +718,26 @@ impl<E: Engine> Server<E> {
                 );
                 continue;
             };
-            session.state = state;
             let ens_start = Instant::now();
             let params = *session.ensembler.params();
             let chunk = &self.out.chunks[b * k_model * a..b * k_model * a + params.chunk * a];
             let want_tracks = header.flags & FLAG_WANT_TRACKS != 0 && points > 0;
             let tv = if want_tracks { views } else { 0 };
             // The service checks its own output: a non-finite chunk (bad weights, an input the
-            // network overflows on) is an error, never an Ok reply, and is not ensembled.
+            // network overflows on) is an error, never an Ok reply, and is not ensembled; the
+            // session keeps its history from before this step.
             if !all_finite(chunk) {
+                session.state = before[b].clone();
+                session.unrecord(header.step_index);
                 self.reply_error(
                     p.request,
                     &header,
                     Status::Internal,
-                    "the model produced a non-finite action chunk (checkpoint weights or inputs out of range)",
+                    "non-finite action chunk from the model (weights or inputs out of range); step not recorded",
                 );
                 continue;
             }
+            session.state = state;
             let pushed = session
                 .ensembler
                 .push(header.step_index, chunk)

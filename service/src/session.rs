@@ -31,6 +31,18 @@ pub struct Session<S> {
 }
 
 impl<S> Session<S> {
+    /// Forgets that `step` was received (it failed before an answer): the client may send the
+    /// same step index again. Does nothing unless `step` is the last one recorded.
+    pub fn unrecord(&mut self, step: u64) {
+        if self.last_step == Some(step) {
+            self.last_step = if step > self.first_step {
+                Some(step - 1)
+            } else {
+                None
+            };
+        }
+    }
+
     /// Whether the model must run for `step` (every s steps from the episode's first step).
     pub fn is_query_step(&self, step: u64) -> bool {
         (step - self.first_step).is_multiple_of(self.ensembler.params().period as u64)
@@ -50,7 +62,9 @@ pub enum SessionError {
     #[error(transparent)]
     Params(#[from] EnsembleError),
     /// The step is not the one after the last.
-    #[error("step {got} out of order; expected {expected}")]
+    #[error(
+        "step {got} out of order: expected {expected} (continue from it, or restart the episode)"
+    )]
     OutOfOrder {
         /// Got.
         got: u64,
@@ -211,6 +225,33 @@ mod tests {
             t.get_for_step(9, 0, now),
             Err(SessionError::Unknown(9))
         ));
+    }
+
+    #[test]
+    fn a_failed_step_is_unrecorded_and_can_be_sent_again() {
+        let mut t = SessionTable::<()>::new(2);
+        let now = Instant::now();
+        t.start(1, 0, 7, 5, 0, params(), now).unwrap();
+        t.get_mut(1).unwrap().last_step = Some(5);
+        t.get_mut(1).unwrap().last_step = Some(6); // step 6 received, then its batch failed
+        t.get_mut(1).unwrap().unrecord(6);
+        assert!(
+            t.get_for_step(1, 6, now).is_ok(),
+            "step 6 may be sent again"
+        );
+        // Only the last recorded step can be unrecorded; the first one leaves nothing.
+        t.get_mut(1).unwrap().unrecord(3);
+        assert_eq!(t.get_mut(1).unwrap().last_step, Some(5));
+        t.get_mut(1).unwrap().last_step = Some(5);
+        t.get_mut(1).unwrap().unrecord(5);
+        assert_eq!(t.get_mut(1).unwrap().last_step, None);
+        assert!(t.get_for_step(1, 5, now).is_ok());
+        // An out-of-order step says what to do.
+        let e = t.get_for_step(1, 9, now).unwrap_err().to_string();
+        assert!(
+            e.contains("expected 5") && e.contains("restart the episode"),
+            "{e}"
+        );
     }
 
     #[test]
