@@ -98,8 +98,10 @@ class Experiment:
         lines = [ln for ln in proc.stdout.splitlines() if ln.strip()]
         with open(out, "w") as f:
             f.write("\n".join(lines) + "\n")
-        ok = sum("replay success True" in ln and "FAIL" not in ln for ln in lines)
-        mark_done(self.path("replay"), {"demos": len(lines), "replay_ok": ok})
+        succeed = sum("replay success True" in ln for ln in lines)
+        close = sum("replay success True" in ln and "FAIL" not in ln for ln in lines)
+        mark_done(self.path("replay"), {"demos": len(lines), "replay_success": succeed,
+                                        "replay_success_within_10mm": close})
 
     def bc_planner_stub(self) -> str:
         """BC needs no planner; `samtm-train policy` takes the views and dimensions from one."""

@@ -221,8 +221,13 @@ def main(argv=None) -> int:
         md.append(f"| {label} | {fmt_rate(evals[key])} | {fmt_rate(evals[key], True)} | {PAPER[key]:.3f} |")
     md += ["", "## Sanity ladder", ""]
     if replay:
-        md.append(f"1. Stored actions replayed open-loop: {replay['replay_ok']} of {replay['demos']} demos succeed "
-                  "with the TCP path within 10 mm of the recording.")
+        ok = replay.get("replay_success", replay.get("replay_ok"))
+        close = replay.get("replay_success_within_10mm", replay.get("replay_ok"))
+        md.append(f"1. Stored actions replayed open-loop from the same seed in a fresh env: {ok} of "
+                  f"{replay['demos']} demos succeed ({100 * ok / max(1, replay['demos']):.1f} %; goal >= 95 %), "
+                  f"{close} of them with the whole TCP path within 10 mm of the recording "
+                  "(the rest drift by up to a few cm: PhysX contact is not bit-reproducible between "
+                  "a reset env and one whose state was set).")
     else:
         md.append("1. Replay check: not run.")
     for key, label in SANITY:

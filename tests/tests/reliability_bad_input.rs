@@ -24,7 +24,7 @@ use proptest::test_runner::{Config, TestRunner};
 use samtm_sampler::SamplingConfig;
 use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
 use samtm_shm_schemas::client_to_service::{
-    FLAG_EPISODE_START, FLAG_OVERRIDE_DECAY, NO_SEGMENTATION, TASK_EMBEDDING,
+    FLAG_EPISODE_START, FLAG_OVERRIDE_DECAY, NO_SEGMENTATION, TASK_EMBEDDING, TASK_TEXT,
 };
 use samtm_shm_schemas::payload::{RequestLayout, TaskSpec, ViewSpec};
 use samtm_shm_schemas::validate::ValidationError;
@@ -554,6 +554,10 @@ fn expected_status(d: &mut Decoder, h: &RequestHeader, slice: &[u8]) -> Status {
     match d.decode(h, slice) {
         Err(e) => e.status(),
         Ok(Accepted::Control(_)) => Status::Ok,
+        // The model check comes before the session lookup: the test checkpoint has no text
+        // encoder, so a text task is refused whatever the session (found by a random case:
+        // task_kind 2 with an empty text and no episode-start flag).
+        Ok(Accepted::Step { .. }) if h.task_kind == TASK_TEXT => Status::InvalidInput,
         Ok(Accepted::Step { .. }) if h.flags & FLAG_EPISODE_START == 0 => Status::UnknownSession,
         Ok(Accepted::Step { .. }) => {
             let k = 8; // NoopEngine::default_spec()
@@ -567,7 +571,7 @@ fn expected_status(d: &mut Decoder, h: &RequestHeader, slice: &[u8]) -> Status {
             } else {
                 h.override_period
             };
-            let decay_ok = h.flags & FLAG_OVERRIDE_DECAY == 0 || h.override_decay.is_finite();
+            let decay_ok = h.flags & FLAG_OVERRIDE_DECAY == 0 || h.override_decay.abs() <= 10.0;
             if chunk <= k && period <= chunk && decay_ok {
                 Status::Ok
             } else {
@@ -601,7 +605,7 @@ fn service_request() -> impl Strategy<Value = Request> {
         any::<bool>(),
         0u32..12,
         0u32..12,
-        prop_oneof![Just(f32::NAN), -2.0f32..2.0],
+        prop_oneof![Just(f32::NAN), -2.0f32..2.0, -60.0f32..60.0],
         any::<bool>(),
     )
         .prop_map(|(mut r, start, chunk, period, decay, override_decay)| {
