@@ -312,8 +312,16 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     if model_steps > 0 {
         let mean = |i: samtm_shm_schemas::Stage| stage_sum[i as usize] as f64 / model_steps as f64;
         use samtm_shm_schemas::Stage;
-        println!("  steps that ran the model ({model_steps}): p50 {:.0} us; service-side mean: preprocess {:.0} us, planner {:.0} us, policy {:.0} us, total {:.0} us",
-            percentile(&model_rtts, 0.5), mean(Stage::Preprocess), mean(Stage::Planner), mean(Stage::Policy), mean(Stage::Total));
+        // The round trip of the model steps alone only when it differs from the line above
+        // (some steps were answered from stored chunks).
+        if (model_steps as usize) < rtts.len() {
+            println!(
+                "  steps that ran the model ({model_steps}): round trip p50 {:.0} us",
+                percentile(&model_rtts, 0.5)
+            );
+        }
+        println!("  service-side mean per model step: preprocess {:.0} us, planner {:.0} us, policy {:.0} us, total {:.0} us",
+            mean(Stage::Preprocess), mean(Stage::Planner), mean(Stage::Policy), mean(Stage::Total));
     }
     println!(
         "service metrics: {} requests, {} errors, {} model runs",
