@@ -139,7 +139,8 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
             images, seg, proprio = observer(obs)
             r = client.step(images=images, segmentation=seg, proprio=proprio,
                             episode_start=(t == 0), want_tracks=strip, seed=seed,
-                            period=args.period if t == 0 else 0)
+                            period=args.period if t == 0 else 0,
+                            decay=args.decay if t == 0 else None)
             latencies.append(r.latency_us)
             service_us.append(r.timings_us["total"])
             model_runs += int(r.model_ran)
@@ -170,6 +171,8 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "success": success,
         "steps": steps,
         "max_steps": args.max_steps,
+        "period": args.period or None,
+        "decay": args.decay,
         "error": error,
         "error_kind": error_kind,
         "model_runs": model_runs,
@@ -250,6 +253,8 @@ def parse_args(argv):
                    help="seconds to wait for the service at an episode start")
     p.add_argument("--wait", choices=["block", "poll"], default="block")
     p.add_argument("--period", type=int, default=0, help="query period s for the episodes (0: checkpoint's)")
+    p.add_argument("--decay", type=float, default=None,
+                   help="ensembling decay m for the episodes, -10..10 (default: the checkpoint's)")
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
