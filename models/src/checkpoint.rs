@@ -115,8 +115,11 @@ pub struct CheckpointConfig {
     pub format: String,
     /// Always [`CHECKPOINT_VERSION`].
     pub version: u32,
-    /// The preset the dimensions came from (informative; the dimensions below are binding).
-    pub preset: Preset,
+    /// The preset whose dimensions these are, or `None` ("custom", the key is left out) when
+    /// the planner or policy sizes differ from every preset's. Informative only: the
+    /// dimensions below are binding. [`CheckpointConfig::write`] keeps it honest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset: Option<Preset>,
     /// samtm | atm | bc.
     pub variant: Variant,
     /// Square frame side in pixels the networks expect.
@@ -177,7 +180,7 @@ impl CheckpointConfig {
         Self {
             format: CHECKPOINT_FORMAT.into(),
             version: CHECKPOINT_VERSION,
-            preset,
+            preset: Some(preset),
             variant,
             image_size: policy.image_size,
             views: vec![
@@ -328,13 +331,75 @@ impl CheckpointConfig {
         Ok(cfg)
     }
 
-    /// Writes `<dir>/config.json` atomically.
+    /// The preset name to show: the preset's, or "custom".
+    pub fn preset_name(&self) -> &'static str {
+        self.preset.map_or("custom", Preset::name)
+    }
+
+    /// Whether the network sizes are exactly `preset`'s (what varies with the variant, the
+    /// data or the task, such as the action and proprio sizes and the track inputs, is not
+    /// compared).
+    pub fn sizes_match(&self, preset: Preset) -> bool {
+        let (p, q) = (preset.planner(), preset.policy(self.variant));
+        let (a, b) = (&self.planner, &self.policy);
+        let planner = (
+            a.image_size,
+            a.patch_size,
+            a.num_points,
+            a.horizon,
+            a.track_patch,
+        ) == (
+            p.image_size,
+            p.patch_size,
+            p.num_points,
+            p.horizon,
+            p.track_patch,
+        ) && (a.width, a.depth, a.heads, a.head_dim, a.mlp_dim)
+            == (p.width, p.depth, p.heads, p.head_dim, p.mlp_dim);
+        let spatial = (
+            b.spatial_width,
+            b.spatial_depth,
+            b.spatial_heads,
+            b.spatial_head_dim,
+        ) == (
+            q.spatial_width,
+            q.spatial_depth,
+            q.spatial_heads,
+            q.spatial_head_dim,
+        ) && b.spatial_mlp_dim == q.spatial_mlp_dim;
+        let temporal = (b.temporal_width, b.temporal_depth, b.temporal_heads)
+            == (q.temporal_width, q.temporal_depth, q.temporal_heads)
+            && (
+                b.temporal_head_dim,
+                b.temporal_mlp_dim,
+                b.window,
+                b.head_hidden,
+                b.chunk,
+            ) == (
+                q.temporal_head_dim,
+                q.temporal_mlp_dim,
+                q.window,
+                q.head_hidden,
+                q.chunk,
+            );
+        planner && spatial && temporal && b.patch_mid_channels == q.patch_mid_channels
+    }
+
+    /// Writes `<dir>/config.json` atomically; a preset whose sizes the networks do not have is
+    /// written as custom (the key left out).
     pub fn write(&self, dir: &Path) -> Result<()> {
         let path = dir.join(CONFIG_FILE);
-        let text = serde_json::to_string_pretty(self).map_err(|source| ModelError::ConfigJson {
-            path: path.clone(),
-            source,
-        })?;
+        let mut honest = self.clone();
+        if let Some(p) = honest.preset {
+            if !honest.sizes_match(p) {
+                honest.preset = None;
+            }
+        }
+        let text =
+            serde_json::to_string_pretty(&honest).map_err(|source| ModelError::ConfigJson {
+                path: path.clone(),
+                source,
+            })?;
         write_atomic(&path, text.as_bytes())
     }
 }
@@ -366,7 +431,7 @@ impl Checkpoint {
         let qf = WeightFile::open(&dir.join(POLICY_FILE), device)?;
         let policy = qf.build(|vb| TrackPolicy::new(&config.policy, vb))?;
         let policy_tensors = qf.finish(|k| is_ignorable_atm_key(k) || k.starts_with("track."))?;
-        tracing::info!(preset = %config.preset, variant = ?config.variant, "checkpoint loaded");
+        tracing::info!(preset = config.preset_name(), variant = ?config.variant, "checkpoint loaded");
         let planner_tensors = with_buffers(planner_tensors, planner.buffers().clone());
         Ok(Self {
             config,

@@ -12,6 +12,7 @@ use samtm_sampler::SamplingConfig;
 fn tiny_config(variant: Variant) -> CheckpointConfig {
     let spec = common::spec(&common::fixture_dir("policy_atm"));
     let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, variant);
+    cfg.preset = None; // tiny networks: no preset's sizes
     cfg.planner = spec.planner;
     cfg.policy = spec.policy.expect("policy");
     cfg.policy.chunk = 4;
@@ -281,4 +282,25 @@ fn presets_validate_and_have_the_documented_sizes() {
     assert_eq!(atm.policy.head_input_dim(), 2112);
     assert_eq!(atm.chunk, 1);
     assert!(CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm).chunk >= 8);
+}
+
+#[test]
+fn a_preset_name_is_written_only_where_the_sizes_are_the_presets() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+    cfg.write(dir.path()).unwrap();
+    let back = CheckpointConfig::read(dir.path()).unwrap();
+    assert_eq!(back.preset, Some(Preset::SamtmSmall));
+    // The shipped checkpoint's case: a width-128, depth-4 planner under the samtm-small name.
+    cfg.planner.width = 128;
+    cfg.planner.depth = 4;
+    cfg.planner.heads = 4;
+    cfg.planner.head_dim = 32;
+    cfg.write(dir.path()).unwrap();
+    let text = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
+    assert!(!text.contains("\"preset\""), "{text}");
+    let back = CheckpointConfig::read(dir.path()).unwrap();
+    assert_eq!(back.preset, None);
+    assert_eq!(back.preset_name(), "custom");
+    assert_eq!(back.planner.width, 128, "the real dimensions are recorded");
 }

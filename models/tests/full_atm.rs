@@ -23,7 +23,7 @@ fn full_atm() {
         .find(|d| d.join("config.json").exists())
         .expect("no ckpt/ or checkpoint/ with a config.json");
     let ck = Checkpoint::load(&ckpt, &Device::Cpu).expect("load converted checkpoint");
-    assert_eq!(ck.config.preset, Preset::Atm);
+    assert_eq!(ck.config.preset, Some(Preset::Atm));
     // The dimensions are exactly the atm preset's.
     let variant = ck.config.variant;
     let policy_variant = if variant == Variant::Bc {

@@ -80,7 +80,7 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
         } else {
             Some(config.sampling.clone())
         },
-        description: format!("{} {:?}", config.preset, config.variant),
+        description: format!("{} {:?}", config.preset_name(), config.variant),
     };
     use samtm_shm_schemas::*;
     if spec.action_dim > MAX_ACTION_DIM

@@ -193,7 +193,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     println!(
         "  checkpoint: {} ({} {:?})",
         checkpoint.display(),
-        config.preset,
+        config.preset_name(),
         config.variant
     );
     if !trained {

@@ -311,6 +311,7 @@ pub fn sampling() -> SamplingConfig {
 /// The checkpoint config the planner run is given.
 pub fn tiny_config() -> CheckpointConfig {
     let mut c = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+    c.preset = None; // tiny networks: no preset's sizes
     let policy = tiny_policy();
     c.image_size = SIZE;
     c.views = vec![
