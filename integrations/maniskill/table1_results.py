@@ -191,11 +191,12 @@ def main(argv=None) -> int:
             src = os.path.join(data, "eval", name, f"rollout_{kind}.png")
             if os.path.exists(src):
                 shutil.copyfile(src, os.path.join(out, f"rollout_{name}_{kind}.png"))
-    for group, names in (("policies", [n for n, _ in METHODS + SANITY]), ("planners", ["samtm", "atm"])):
+    for group, kind, names in (("policies", "policy", [n for n, _ in METHODS + SANITY]),
+                               ("planners", "planner", ["samtm", "atm"])):
         for name in names:
             src = os.path.join(data, group, name, "loss.png")
             if os.path.exists(src):
-                shutil.copyfile(src, os.path.join(out, f"loss_{group[:-1]}_{name}.png"))
+                shutil.copyfile(src, os.path.join(out, f"loss_{kind}_{name}.png"))
     if lengths:
         plot_lengths(os.path.join(out, "demo_lengths.png"), lengths["_steps"])
     rows = [(k, label, evals[k]) for k, label in METHODS]
@@ -253,7 +254,7 @@ def main(argv=None) -> int:
                f"Horizon for every method: {args.horizon} steps (<= 2 x the mean length).", "",
                "![demo lengths](demo_lengths.png)"]
     md += ["", "## Training", "", "| run | steps | seconds | samples/s (median) | final validation |", "|---|---|---|---|---|"]
-    for name, t in list(planners.items()) + list(train.items()):
+    for name, t in [(f"planner {k}", v) for k, v in planners.items()] + [(f"policy {k}", v) for k, v in train.items()]:
         if t is None:
             continue
         fv = t["final_val"] or {}
@@ -266,6 +267,8 @@ def main(argv=None) -> int:
             f = f"rollout_{key}_{kind}.png"
             if os.path.exists(os.path.join(out, f)):
                 md += ["", f"{key}, a {kind}:", "", f"![{key} {kind}]({f})"]
+    if os.path.exists(os.path.join(out, "findings.md")):
+        md += ["", "Findings and what was tried: [findings.md](findings.md)."]
     with open(os.path.join(out, "results.md"), "w") as f:
         f.write("\n".join(md) + "\n")
     print(os.path.join(out, "results.md"))
