@@ -237,7 +237,7 @@ def main(argv=None) -> int:
         t = planners[v]
         if t and t["final_val"]:
             fv = t["final_val"]
-            md.append(f"3. Planner {v}: step {t['step']}, validation track MSE {fv.get('track_mse', float('nan')):.5f} "
+            md.append(f"3. Planner {v}: trained to step {t['step']}; validation at step {fv['step']}: track MSE {fv.get('track_mse', float('nan')):.5f} "
                       f"vs points-stand-still {fv.get('still_track_mse', float('nan')):.5f} "
                       f"(moving points: {fv.get('moving_track_mse', float('nan')):.5f} vs "
                       f"{fv.get('moving_still_track_mse', float('nan')):.5f}).")
