@@ -192,7 +192,6 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
     plan_env.reset(seed=seed)
     conv_env.unwrapped.set_state_dict(plan_env.unwrapped.get_state_dict())
     rec = StepLog(conv_env, settle, states=True)
-    rec.first_success = None
     try:
         conversion.from_pd_joint_pos("pd_ee_delta_pose", joint_actions, plan_env, rec.env)
     except Solved:
@@ -209,7 +208,6 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
         states, actions = states[: args.max_steps], actions[: args.max_steps]
     lut = scene.label_lut(render_env, task_cfg)
     tracked = scene.TrackedPoints(render_env, task_cfg, args.points_per_body, seed=0)
-    writer = None
     first_obs = None
     frames = []
     for t, state in enumerate(states):

@@ -208,9 +208,7 @@ impl CheckpointConfig {
     /// quaternion's sign canonicalised, then every group normalised. Training and serving both
     /// call this.
     pub fn prepare_proprio(&self, row: &mut [f32]) {
-        if let Some(q) = &self.proprio_quaternion {
-            q.canonicalize(row);
-        }
+        self.canonicalize_proprio(row);
         let mut start = 0;
         for (&g, stats) in self
             .policy
@@ -222,6 +220,14 @@ impl CheckpointConfig {
                 stats.normalize(part);
             }
             start += g;
+        }
+    }
+
+    /// The first half of [`CheckpointConfig::prepare_proprio`]: the quaternion's sign only
+    /// (what the normalisation statistics are computed on).
+    pub fn canonicalize_proprio(&self, row: &mut [f32]) {
+        if let Some(q) = &self.proprio_quaternion {
+            q.canonicalize(row);
         }
     }
 

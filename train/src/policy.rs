@@ -150,9 +150,7 @@ fn quaternion_of(names: &[String]) -> Option<QuaternionSpec> {
 /// canonicalised), or None past the end.
 fn canonical_proprio(cfg: &CheckpointConfig, ep: &Episode, t: usize) -> Option<Vec<f32>> {
     let mut row = ep.proprio(t)?.to_vec();
-    if let Some(q) = &cfg.proprio_quaternion {
-        q.canonicalize(&mut row);
-    }
+    cfg.canonicalize_proprio(&mut row);
     Some(row)
 }
 
