@@ -74,7 +74,13 @@ class Observer:
         self.views = collect.VIEWS  # [(view name, role)]
         self.proprio_names = collect.PROPRIO_NAMES
         self._label_lut = scene.label_lut
+        self._find_body = scene.find_body
         self.lut = None
+        # The task's actors (not robot links), whose positions the episode trace records.
+        self.actor_names = [n for c in task_cfg["classes"] for n in c.get("actors", [])]
+
+    def actor(self, name: str):
+        return self._find_body(self.env, name)
 
     def reset(self) -> None:
         # Per-scene ids can change with the scene: rebuild the label table per episode.
@@ -134,6 +140,10 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     model_runs, success, steps, error, error_kind = 0, False, 0, None, None
     frames: list = []
     last_tracks = None
+    # Per-step trace for closed-loop diagnosis (e.g. where the gripper closed relative to the
+    # tool): proprio sent, action applied, and the task's actors' positions before the step.
+    actors = {name: observer.actor(name) for name in observer.actor_names}
+    trace = {"proprio": [], "action": [], "actors": {name: [] for name in actors}}
     try:
         for t in range(args.max_steps):
             images, seg, proprio = observer(obs)
@@ -145,6 +155,11 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
             service_us.append(r.timings_us["total"])
             model_runs += int(r.model_ran)
             action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
+            trace["proprio"].append([round(float(x), 5) for x in proprio])
+            trace["action"].append([round(float(x), 4) for x in action])
+            for name, actor in actors.items():
+                p = actor.pose.p[0].cpu().numpy()
+                trace["actors"][name].append([round(float(x), 5) for x in p])
             if strip:
                 if r.tracks is not None:
                     last_tracks = (r.tracks.copy(), r.query_points.copy())
@@ -185,6 +200,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "wall_seconds": round(time.perf_counter() - t_wall, 3),
         "latencies_us": [round(x, 1) for x in latencies],
         "service_us": service_us,
+        "trace": trace,
     }
     return record, frames
 
