@@ -5,7 +5,8 @@
 
 Per seed: (1) the shipped ManiSkill motion planner solves the task in a state-only env
 (pd_joint_pos), with its joint velocity and acceleration limits set to --speed (the shipped
-0.75 makes demos of 208-286 steps against the task's 100-step limit); planning stops --settle
+0.75 makes demos of 208-286 steps against the task's 100-step limit), except the final approach
+to a grasp, which the task file's "approach" entry slows (tasks/*.json); planning stops --settle
 steps after the task first reports success. (2) mani_skill's closed-loop converter turns the
 joint targets into pd_ee_delta_pose actions, in a second state-only env, recording the
 simulator state before every step; it too stops --settle steps after the first success.
@@ -140,9 +141,13 @@ def camera_meta(obs) -> dict:
     return out
 
 
-def solve_fn(task: str, speed: float):
+def solve_fn(task: str, speed: float, approach: dict | None = None):
     """The shipped solution of `task`, its solver's joint velocity and acceleration limits set
-    to `speed` (0: as shipped)."""
+    to `speed` (0: as shipped). `approach` (the task file's "approach" entry) slows the moves
+    that end at a grasp: {"moves": [i, ...] (0-based order of the solution's
+    move_to_pose_with_screw calls), "speed": V, "refine_steps": R (steps holding the target
+    before the gripper closes)}. A fast final approach reaches the grasp in 2-3 steps at 5 cm a
+    step, so a policy that closes one step early closes centimetres above the object."""
     import importlib
 
     from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
@@ -150,19 +155,38 @@ def solve_fn(task: str, speed: float):
     if task not in MP_SOLUTIONS:
         raise SystemExit(f"no shipped motion planner for {task}; have {sorted(MP_SOLUTIONS)}")
     solve = MP_SOLUTIONS[task]
-    if speed > 0:
+    approach = approach or {}
+    slow_moves = set(approach.get("moves", []))
+    if speed > 0 or slow_moves:
         module = importlib.import_module(solve.__module__)
-        shipped = module.PandaArmMotionPlanningSolver
+        shipped = getattr(module.PandaArmMotionPlanningSolver, "_samtm_shipped",
+                          module.PandaArmMotionPlanningSolver)
 
         class AtSpeed(shipped):
-            def __init__(self, *a, **kw):
-                kw["joint_vel_limits"] = speed
-                kw["joint_acc_limits"] = speed
-                super().__init__(*a, **kw)
+            _samtm_shipped = shipped
 
-        if not getattr(shipped, "_samtm_speed", None):
-            AtSpeed._samtm_speed = speed
-            module.PandaArmMotionPlanningSolver = AtSpeed
+            def __init__(self, *a, **kw):
+                if speed > 0:
+                    kw["joint_vel_limits"] = speed
+                    kw["joint_acc_limits"] = speed
+                super().__init__(*a, **kw)
+                self._samtm_moves = 0
+
+            def move_to_pose_with_screw(self, pose, dry_run=False, refine_steps=0):
+                i, self._samtm_moves = self._samtm_moves, self._samtm_moves + 1
+                if i not in slow_moves:
+                    return super().move_to_pose_with_screw(pose, dry_run, refine_steps)
+                vel, acc = self.planner.joint_vel_limits, self.planner.joint_acc_limits
+                scale = float(approach["speed"]) / (speed if speed > 0 else 0.75)
+                self.planner.joint_vel_limits = np.asarray(vel) * scale
+                self.planner.joint_acc_limits = np.asarray(acc) * scale
+                try:
+                    return super().move_to_pose_with_screw(
+                        pose, dry_run, refine_steps + int(approach.get("refine_steps", 0)))
+                finally:
+                    self.planner.joint_vel_limits, self.planner.joint_acc_limits = vel, acc
+
+        module.PandaArmMotionPlanningSolver = AtSpeed
     return solve
 
 
@@ -243,6 +267,7 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
             "simulator": "mani_skill 3.0.1 physx_cpu",
             "planner_control_mode": "pd_joint_pos",
             "planner_speed": args.speed,
+            "planner_approach": task_cfg.get("approach"),
             "settle_steps": args.settle,
             "first_success_step": rec.first_success,
             "tracked_bodies": tracked.info,
@@ -314,7 +339,7 @@ def main(argv=None) -> int:
     if have >= args.num:
         log(f"{have} episodes already in {args.out}; nothing to do")
         return 0
-    solve = solve_fn(args.task, args.speed)
+    solve = solve_fn(args.task, args.speed, task_cfg.get("approach"))
     t0 = time.time()
     plan_env = scene.make_env(args.task, "pd_joint_pos", render=False)
     conv_env = scene.make_env(args.task, "pd_ee_delta_pose", render=False)

@@ -150,3 +150,40 @@ fn resume_continues_exactly_where_the_run_stopped() {
     assert_eq!(full.val_track_mse, resumed.val_track_mse);
     assert!(part_dir.join("training/latest").is_file());
 }
+
+/// Issue 12 item 8: with proprio = (0, 0, phase) the action (square 1's next displacement) is
+/// visible in the images only, so a vision-blind policy can do no better than the mean action
+/// (the baseline below). BC (no tracks) must beat half of it: the policy reads its images.
+#[test]
+fn bc_learns_an_action_that_only_the_images_show() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::write_dataset_with(&data, 14, 3, &common::Spec::tiny_blind_proprio());
+
+    // BC runs no planner, but `train_policy` takes the views and dimensions from a planner
+    // folder: one step of planner training writes one.
+    let planner_dir = tmp.path().join("planner");
+    let mut pa = PlannerArgs::new(data.clone(), common::tiny_config(), loop_cfg(1, 1e-3));
+    pa.batch = 2;
+    pa.val_fraction = 0.15;
+    train_planner(pa, &planner_dir, QUIET).unwrap();
+
+    let policy_dir = tmp.path().join("policy");
+    let mut qa = PolicyArgs::new(data, planner_dir, Variant::Bc, loop_cfg(200, 3e-3));
+    qa.demos = Some(12);
+    qa.batch = 8;
+    qa.window = 4;
+    qa.augment = AugmentConfig::off();
+    let started = std::time::Instant::now();
+    let report = train_policy(qa, &policy_dir, QUIET).unwrap();
+    let mse = report.val_action_mse.unwrap();
+    let base = report.val_mean_action_mse.unwrap();
+    eprintln!(
+        "bc, images only: val action MSE {mse:.6}, mean-action baseline {base:.6} ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    assert!(
+        mse < 0.5 * base,
+        "action MSE {mse} not below half of {base}: the policy does not use its images"
+    );
+}

@@ -34,6 +34,9 @@ pub struct Spec {
     pub proprio_dim: usize,
     /// Action values (the first two carry the signal, the rest are 0).
     pub action_dim: usize,
+    /// Proprio carries square 1's centre (else zeros there: only the images show where it is,
+    /// so a vision-blind policy can do no better than the mean action).
+    pub proprio_shows_square: bool,
 }
 
 impl Spec {
@@ -46,6 +49,15 @@ impl Spec {
             classes: ["red", "green", "blue"],
             proprio_dim: 3,
             action_dim: 2,
+            proprio_shows_square: true,
+        }
+    }
+
+    /// The tiny layout with proprio = (0, 0, phase): the action is visible in the images only.
+    pub fn tiny_blind_proprio() -> Self {
+        Self {
+            proprio_shows_square: false,
+            ..Self::tiny()
         }
     }
 
@@ -59,6 +71,7 @@ impl Spec {
             classes: ["gripper", "L-shaped tool", "cube"],
             proprio_dim: 9,
             action_dim: 7,
+            proprio_shows_square: true,
         }
     }
 }
@@ -225,6 +238,9 @@ pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
                 y0 / size as f32,
                 t as f32 / spec.steps as f32,
             ]);
+            if !spec.proprio_shows_square {
+                proprio[..2].fill(0.0);
+            }
             let scale = SIZE as f32 / size as f32;
             let mut action = vec![0f32; spec.action_dim];
             action[..2].copy_from_slice(&[
