@@ -184,9 +184,10 @@ def main(argv=None) -> int:
     p.add_argument("--planner-steps", type=int, default=3000)
     p.add_argument("--planner-batch", type=int, default=32)
     p.add_argument("--planner-lr", type=float, default=5e-4)
-    p.add_argument("--policy-steps", type=int, default=1500)
+    p.add_argument("--policy-steps", type=int, default=1300)
     p.add_argument("--policy-batch", type=int, default=8)
-    p.add_argument("--policy-lr", type=float, default=5e-4)
+    p.add_argument("--policy-lr", type=float, default=2e-3,
+                   help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)
     p.add_argument("--sanity-demos", type=int, default=50)
     p.add_argument("--sanity-episodes", type=int, default=20)
@@ -207,7 +208,9 @@ def main(argv=None) -> int:
     for name in (args.only,) if args.only else ():
         if name not in [s[0] for s in exp.stages()]:
             p.error(f"unknown stage {name}")
-    run(["cargo", "build", "--release", "-q", "-p", "samtm-train", "-p", "samtm-service"])
+    # The whole workspace, as the README builds it: `-p samtm-train -p samtm-service` alone
+    # unifies other dependency features and rebuilds candle and the tokenizer (minutes).
+    run(["cargo", "build", "--release", "-q", "--workspace"])
     for name, folder, fn in exp.stages():
         if args.only and name != args.only:
             continue
