@@ -1,6 +1,6 @@
 """The Table 1 experiment (PullCubeTool-v1: BC, ATM, SAMTM), end to end and resumable.
 
-    table1 --data DIR [--results docs/results/table1] [--until STAGE] [budget options]
+    table1 --data DIR [--jobs 2] [--results docs/results/table1] [--until STAGE] [budget options]
 
 Stages, in order; each is idempotent and picks up where it stopped (rerun the same command):
   collect     250 successful motion-planner demos (seeds from 0; collect.py, resumable)
@@ -16,7 +16,9 @@ Stages, in order; each is idempotent and picks up where it stopped (rerun the sa
 Bulk data (episodes, training runs, evaluation records) stays under --data; only the small
 results go into the repository. Each training run resumes from its latest snapshot; each
 evaluation skips the episodes it already recorded. A stage is done when its folder has a
-`done.json`. `--until STAGE` stops after that stage.
+`done.json`. `--until STAGE` stops after that stage. `--jobs 2` runs independent stages side
+by side (two collectors over disjoint seed ranges, bc50 beside the planners, the three
+policies, the evaluations), each on one compute thread.
 """
 from __future__ import annotations
 
@@ -40,7 +42,14 @@ def log(msg: str) -> None:
     print(f"[table1 {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+# Set by --jobs > 1: each of the side-by-side stages computes on one thread. Measured on this
+# 2-core VM (findings.md): one policy training with 2 threads ran at 45 samples/s, two
+# single-threaded ones side by side at 36-45 each (candle's parallel GEMM waits at barriers).
+JOB_ENV: dict = {}
+
+
 def run(cmd: list[str], log_path: str | None = None, env: dict | None = None) -> None:
+    env = {**JOB_ENV, **(env or {})}
     log(" ".join(cmd) + (f"  (log: {log_path})" if log_path else ""))
     out = open(log_path, "a") if log_path else None
     try:
@@ -81,9 +90,24 @@ class Experiment:
 
     # -- stages -------------------------------------------------------------------------------
     def collect(self) -> None:
-        run([os.path.join(HERE, "collect"), "--task", TASK, "--num", str(self.a.demos),
-             "--out", self.demos, "--speed", str(self.a.speed), "--settle", str(self.a.settle)],
-            self.path("logs", "collect.log"))
+        base = [os.path.join(HERE, "collect"), "--task", TASK, "--out", self.demos,
+                "--speed", str(self.a.speed), "--settle", str(self.a.settle)]
+        jobs = max(1, self.a.jobs)
+        if jobs > 1:
+            # Side by side over disjoint seed ranges (about 10 % of seeds fail), then one pass
+            # from seed 0 that fills what is missing: the files stay in seed order, so "the
+            # first 5 / 50 demos" are the same seeds as with one collector.
+            share = -(-self.a.demos // jobs)
+            span = int(share * 1.15) + 5
+            procs = []
+            for j in range(jobs):
+                cmd = base + ["--num", str(share), "--seed-start", str(j * span), "--max-seeds", str(span)]
+                log(" ".join(cmd))
+                procs.append(subprocess.Popen(cmd, stdout=open(self.path("logs", f"collect-{j}.log"), "a"),
+                                              stderr=subprocess.STDOUT, env={**os.environ, **JOB_ENV}))
+            for proc in procs:
+                proc.wait()
+        run(base + ["--num", str(self.a.demos)], self.path("logs", "collect.log"))
         files = sorted(f for f in os.listdir(self.demos) if f.endswith(".safetensors"))
         mark_done(self.path("collect"), {"episodes": len(files), "speed": self.a.speed,
                                          "settle": self.a.settle})
@@ -152,24 +176,69 @@ class Experiment:
 
     # -- order --------------------------------------------------------------------------------
     def stages(self):
+        """(name, folder with done.json or None, function, stages it needs), in run order."""
         a = self.a
+        pol = lambda name, variant, demos: lambda: self.policy(name, variant, demos)  # noqa: E731
+        ev = lambda name, episodes: lambda: self.evaluate(name, episodes)  # noqa: E731
         return [
-            ("collect", self.path("collect"), self.collect),
-            ("replay", self.path("replay"), self.replay),
-            ("bc50", self.path("policies", "bc50"), lambda: self.policy("bc50", "bc", a.sanity_demos)),
-            ("eval-bc50", self.path("eval", "bc50"), lambda: self.evaluate("bc50", a.sanity_episodes)),
-            ("planner-samtm", self.path("planners", "samtm"), lambda: self.planner("samtm")),
-            ("samtm50", self.path("policies", "samtm50"), lambda: self.policy("samtm50", "samtm", a.sanity_demos)),
-            ("eval-samtm50", self.path("eval", "samtm50"), lambda: self.evaluate("samtm50", a.sanity_episodes)),
-            ("planner-atm", self.path("planners", "atm"), lambda: self.planner("atm")),
-            ("samtm", self.path("policies", "samtm"), lambda: self.policy("samtm", "samtm", a.policy_demos)),
-            ("atm", self.path("policies", "atm"), lambda: self.policy("atm", "atm", a.policy_demos)),
-            ("bc", self.path("policies", "bc"), lambda: self.policy("bc", "bc", a.policy_demos)),
-            ("eval-samtm", self.path("eval", "samtm"), lambda: self.evaluate("samtm", a.episodes)),
-            ("eval-atm", self.path("eval", "atm"), lambda: self.evaluate("atm", a.episodes)),
-            ("eval-bc", self.path("eval", "bc"), lambda: self.evaluate("bc", a.episodes)),
-            ("results", None, self.results),
+            ("collect", self.path("collect"), self.collect, []),
+            ("replay", self.path("replay"), self.replay, ["collect"]),
+            ("bc50", self.path("policies", "bc50"), pol("bc50", "bc", a.sanity_demos), ["collect"]),
+            ("eval-bc50", self.path("eval", "bc50"), ev("bc50", a.sanity_episodes), ["bc50"]),
+            ("planner-samtm", self.path("planners", "samtm"), lambda: self.planner("samtm"), ["collect"]),
+            ("samtm50", self.path("policies", "samtm50"), pol("samtm50", "samtm", a.sanity_demos),
+             ["planner-samtm"]),
+            ("eval-samtm50", self.path("eval", "samtm50"), ev("samtm50", a.sanity_episodes), ["samtm50"]),
+            ("planner-atm", self.path("planners", "atm"), lambda: self.planner("atm"), ["collect"]),
+            ("samtm", self.path("policies", "samtm"), pol("samtm", "samtm", a.policy_demos), ["planner-samtm"]),
+            ("atm", self.path("policies", "atm"), pol("atm", "atm", a.policy_demos), ["planner-atm"]),
+            ("bc", self.path("policies", "bc"), pol("bc", "bc", a.policy_demos), ["collect"]),
+            ("eval-samtm", self.path("eval", "samtm"), ev("samtm", a.episodes), ["samtm"]),
+            ("eval-atm", self.path("eval", "atm"), ev("atm", a.episodes), ["atm"]),
+            ("eval-bc", self.path("eval", "bc"), ev("bc", a.episodes), ["bc"]),
+            ("results", None, self.results, []),
         ]
+
+
+def schedule(stages, jobs: int, until: str | None, only: str | None) -> None:
+    """Runs the stages up to `until` (or just `only`, whatever it needs), at most `jobs` at a
+    time, each once the stages it needs are done; `results` last. With one job this is the
+    list order (every stage's needs come before it in the list)."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    names = [s[0] for s in stages]
+    if only:
+        stages = [(n, f, fn, []) for n, f, fn, _ in stages if n == only]
+    elif until:
+        stages = stages[: names.index(until) + 1]
+    finished = set()
+    for name, folder, _, _ in stages:
+        if folder is not None and done(folder):
+            log(f"{name}: done")
+            finished.add(name)
+    pending = [s for s in stages if s[0] not in finished]
+    running: dict = {}
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        while pending or running:
+            for st in list(pending):
+                name, _, fn, needs = st
+                if len(running) >= max(1, jobs):
+                    break
+                if any(n not in finished for n in needs):
+                    continue
+                if name == "results" and (running or len(pending) > 1):
+                    continue
+                log(f"{name}: running")
+                running[pool.submit(fn)] = name
+                pending.remove(st)
+            if not running:
+                raise SystemExit("stages wait on stages outside the run: " + ", ".join(s[0] for s in pending))
+            complete, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            for fut in complete:
+                name = running.pop(fut)
+                fut.result()  # a failed stage stops the driver; its error says which
+                finished.add(name)
+                log(f"{name}: finished")
 
 
 def main(argv=None) -> int:
@@ -178,6 +247,9 @@ def main(argv=None) -> int:
     p.add_argument("--results", default=os.path.join(REPO, "docs", "results", "table1"))
     p.add_argument("--until", default=None, help="stop after this stage")
     p.add_argument("--only", default=None, help="run just this stage (if not done)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="stages run side by side, each on one compute thread (2 on a 2-core machine: "
+                        "about 1.7x the throughput of one stage on 2 threads)")
     p.add_argument("--demos", type=int, default=250)
     p.add_argument("--speed", type=float, default=3.0, help="planner joint velocity/acceleration limits")
     p.add_argument("--settle", type=int, default=5, help="steps kept after the first success")
@@ -205,23 +277,16 @@ def main(argv=None) -> int:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         raise SystemExit(f"another table1 driver is running on {exp.data}")
-    for name in (args.only,) if args.only else ():
-        if name not in [s[0] for s in exp.stages()]:
-            p.error(f"unknown stage {name}")
+    stage_names = [s[0] for s in exp.stages()]
+    for name in (args.only, args.until):
+        if name is not None and name not in stage_names:
+            p.error(f"unknown stage {name}; stages: {', '.join(stage_names)}")
+    if args.jobs > 1:
+        JOB_ENV["RAYON_NUM_THREADS"] = "1"
     # The whole workspace, as the README builds it: `-p samtm-train -p samtm-service` alone
     # unifies other dependency features and rebuilds candle and the tokenizer (minutes).
     run(["cargo", "build", "--release", "-q", "--workspace"])
-    for name, folder, fn in exp.stages():
-        if args.only and name != args.only:
-            continue
-        if folder is not None and done(folder):
-            log(f"{name}: done")
-        else:
-            log(f"{name}: running")
-            fn()
-        if args.until == name:
-            log(f"stopping after {name} (--until)")
-            break
+    schedule(exp.stages(), args.jobs, args.until, args.only)
     return 0
 
 

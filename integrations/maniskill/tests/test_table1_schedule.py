@@ -1,0 +1,68 @@
+"""The Table 1 driver's scheduler: stage order, --jobs side by side, --until and --only."""
+import os
+import sys
+import threading
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import table1  # noqa: E402
+
+
+def stages(events, done_folder=None):
+    lock = threading.Lock()
+
+    def stage(name, seconds=0.05):
+        def fn():
+            with lock:
+                events.append(("start", name))
+            time.sleep(seconds)
+            with lock:
+                events.append(("end", name))
+        return fn
+
+    return [
+        ("collect", done_folder, stage("collect"), []),
+        ("bc50", None, stage("bc50", 1.0), ["collect"]),  # longer than planner + policy
+        ("eval-bc50", None, stage("eval-bc50"), ["bc50"]),
+        ("planner", None, stage("planner", 0.1), ["collect"]),
+        ("policy", None, stage("policy", 0.1), ["planner"]),
+        ("results", None, stage("results"), []),
+    ]
+
+
+def test_one_job_runs_the_list_in_order():
+    events = []
+    table1.schedule(stages(events), 1, None, None)
+    starts = [n for kind, n in events if kind == "start"]
+    assert starts == ["collect", "bc50", "eval-bc50", "planner", "policy", "results"]
+    # Never two at once.
+    assert all(events[i][0] == "start" and events[i + 1] == ("end", events[i][1])
+               for i in range(0, len(events), 2))
+
+
+def test_two_jobs_overlap_independent_stages_and_respect_needs():
+    events = []
+    table1.schedule(stages(events), 2, None, None)
+    pos = {e: i for i, e in enumerate(events)}
+    # The planner and its policy run while bc50 trains.
+    assert pos[("start", "planner")] < pos[("end", "bc50")]
+    assert pos[("start", "policy")] < pos[("end", "bc50")]
+    # Needs: nothing starts before what it needs has ended; results after everything.
+    assert pos[("start", "bc50")] > pos[("end", "collect")]
+    assert pos[("start", "eval-bc50")] > pos[("end", "bc50")]
+    assert pos[("start", "policy")] > pos[("end", "planner")]
+    assert pos[("start", "results")] == max(pos[e] for e in pos if e[0] == "end" and e[1] != "results") + 1
+
+
+def test_until_and_only_and_done_stages(tmp_path):
+    events = []
+    table1.schedule(stages(events), 2, "eval-bc50", None)
+    assert [n for k, n in events if k == "start"] == ["collect", "bc50", "eval-bc50"]
+    events.clear()
+    table1.schedule(stages(events), 1, None, "policy")
+    assert events == [("start", "policy"), ("end", "policy")]
+    # A stage whose folder has done.json is skipped and counts as met.
+    table1.mark_done(str(tmp_path), {})
+    events.clear()
+    table1.schedule(stages(events, str(tmp_path)), 1, "bc50", None)
+    assert events == [("start", "bc50"), ("end", "bc50")]
