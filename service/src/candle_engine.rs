@@ -98,9 +98,8 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
 }
 
 impl CandleEngine {
-    /// Loads a checkpoint directory on the CPU.
-    pub fn load(dir: &Path) -> Result<Self, LoadError> {
-        let device = Device::Cpu;
+    /// Loads a checkpoint directory onto `device` (the service uses `Device::Cpu`).
+    pub fn load(dir: &Path, device: Device) -> Result<Self, LoadError> {
         let checkpoint = Checkpoint::load(dir, &device)?;
         Self::from_checkpoint(checkpoint, device)
     }

@@ -131,7 +131,7 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         threads = candle_core::utils::get_num_threads(),
         "compute threads"
     );
-    let mut engine = CandleEngine::load(&args.checkpoint)
+    let mut engine = CandleEngine::load(&args.checkpoint, candle_core::Device::Cpu)
         .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
     {
         let _span = tracing::info_span!("warmup", runs = config.warmup_runs).entered();

@@ -19,7 +19,7 @@ use samtm_shm_schemas::{
     domain, Metric, RequestHeader, RequestKind, ResponseHeader, Stage, Status, MAX_RESPONSE_BYTES,
     NUM_STAGES,
 };
-use tracing::{debug, info, info_span, trace_span, warn};
+use tracing::{debug, debug_span, info, trace_span, warn};
 
 use crate::config::{ServiceConfig, WaitMode};
 use crate::engine::{BatchOutput, Engine, EngineInput};
@@ -590,7 +590,8 @@ impl<E: Engine> Server<E> {
             self.batch = pending;
             return;
         }
-        let span = info_span!("batch", size = n);
+        // DEBUG, not INFO: one span per batch is per request at batch size 1.
+        let span = debug_span!("batch", size = n);
         let _guard = span.enter();
         let batch_start = Instant::now();
         let spec = self.engine.spec();

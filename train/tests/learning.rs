@@ -169,7 +169,7 @@ fn bc_learns_an_action_that_only_the_images_show() {
     train_planner(pa, &planner_dir, QUIET).unwrap();
 
     let policy_dir = tmp.path().join("policy");
-    let mut qa = PolicyArgs::new(data, planner_dir, Variant::Bc, loop_cfg(200, 3e-3));
+    let mut qa = PolicyArgs::new(data, planner_dir, Variant::Bc, loop_cfg(300, 3e-3));
     qa.demos = Some(12);
     qa.batch = 8;
     qa.window = 4;

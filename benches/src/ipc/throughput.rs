@@ -29,7 +29,7 @@ fn one(checkpoint: &Path, clients: usize, batching: bool, secs: f64) -> anyhow::
     let dir = checkpoint.to_path_buf();
     let (tx, rx) = mpsc::channel();
     let server = std::thread::spawn(move || -> anyhow::Result<()> {
-        let mut engine = CandleEngine::load(&dir)?;
+        let mut engine = CandleEngine::load(&dir, candle_core::Device::Cpu)?;
         samtm_service::warmup::warm_up(&mut engine, 2)?;
         let mut server = Server::new(config, engine)?;
         let _ = tx.send(server.stop_flag());
