@@ -32,6 +32,13 @@ def episode_meta(path: str) -> dict:
     return json.loads(header["__metadata__"]["meta"])
 
 
+def approach_text(approach) -> str:
+    if not approach:
+        return ""
+    return (f" (the final approach to the grasp at {approach['speed']}, holding its target "
+            f"{approach.get('refine_steps', 0)} more steps)")
+
+
 def load_json(path: str):
     try:
         with open(path) as f:
@@ -49,11 +56,16 @@ def demo_lengths(demos: str) -> dict | None:
     steps = np.array([m["num_steps"] for m in metas])
     first = np.array([m["extra"].get("first_success_step") or m["num_steps"] for m in metas])
     failed = os.path.join(demos, "failed.jsonl")
-    n_failed = sum(1 for _ in open(failed)) if os.path.exists(failed) else 0
+    # Seeds without a demo: collectors side by side (table1 --jobs) may both try a seed, and
+    # the planner is not deterministic (a seed one collector failed another one solved).
+    written = {int(m["seed"]) for m in metas}
+    n_failed = len({json.loads(line)["seed"] for line in open(failed) if line.strip()} - written) \
+        if os.path.exists(failed) else 0
     return {
         "episodes": len(metas), "seeds": [int(metas[0]["seed"]), int(metas[-1]["seed"])],
         "seeds_skipped": n_failed,
         "speed": metas[0]["extra"].get("planner_speed"), "settle": metas[0]["extra"].get("settle_steps"),
+        "approach": metas[0]["extra"].get("planner_approach"),
         "steps": {"mean": round(float(steps.mean()), 1), "min": int(steps.min()), "max": int(steps.max()),
                   "p10": int(np.percentile(steps, 10)), "p50": int(np.percentile(steps, 50)),
                   "p90": int(np.percentile(steps, 90))},
@@ -247,7 +259,8 @@ def main(argv=None) -> int:
         s = lengths["steps"]
         md += ["", "## Demonstrations", "",
                f"{lengths['episodes']} successful demos (seeds {lengths['seeds'][0]}-{lengths['seeds'][1]}, "
-               f"{lengths['seeds_skipped']} seeds skipped by the planner), planner speed {lengths['speed']}, "
+               f"{lengths['seeds_skipped']} seeds skipped by the planner), planner speed {lengths['speed']}"
+               f"{approach_text(lengths.get('approach'))}, "
                f"cut {lengths['settle']} steps after the first success: length mean {s['mean']}, "
                f"min {s['min']}, p10 {s['p10']}, median {s['p50']}, p90 {s['p90']}, max {s['max']}; "
                f"{lengths['within_100']} of {lengths['episodes']} within the registered 100 steps. "
