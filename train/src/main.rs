@@ -272,12 +272,14 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     }
     let report = train_policy(args, &cmd.out, cmd.opts.run_options())?;
     println!(
-        "policy ({:?}): {} steps in {:.0} s; validation action MSE {} (mean action: {}) [normalised units]",
+        "policy ({:?}): {} steps in {:.0} s; validation action MSE {} (mean action: {}; \
+         another window's images: {}) [normalised units]",
         report.config.variant,
         report.run.steps,
         report.run.elapsed_s,
         fmt(report.val_action_mse),
-        fmt(report.val_mean_action_mse)
+        fmt(report.val_mean_action_mse),
+        fmt(report.val_swapped_images_mse)
     );
     println!("wrote checkpoint {}", cmd.out.display());
     Ok(())

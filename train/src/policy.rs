@@ -108,6 +108,9 @@ pub struct PolicyReport {
     /// Validation MSE of the normalised actions, and of always predicting the training mean.
     pub val_action_mse: Option<f64>,
     pub val_mean_action_mse: Option<f64>,
+    /// Validation action MSE with each window's images taken from another window (half the
+    /// validation list away): about `val_action_mse` when the policy ignores its images.
+    pub val_swapped_images_mse: Option<f64>,
 }
 
 /// Mean and std per dimension of `rows` (each of length `dim`), std floored at `min_std`.
@@ -368,6 +371,17 @@ impl PolicyTask {
         starts: &[WindowStart],
         augs: &[SampleAugment],
     ) -> Result<(PolicyBatch, usize), TrainError> {
+        self.batch_with_images_of(starts, starts, augs)
+    }
+
+    /// As [`Self::batch`], but the images (only) of window i come from `image_starts[i]`:
+    /// everything else, targets included, from `starts[i]`.
+    fn batch_with_images_of(
+        &mut self,
+        starts: &[WindowStart],
+        image_starts: &[WindowStart],
+        augs: &[SampleAugment],
+    ) -> Result<(PolicyBatch, usize), TrainError> {
         let cfg = &self.config;
         let p = &cfg.policy;
         let (b, w) = (starts.len(), self.args.window);
@@ -381,22 +395,28 @@ impl PolicyTask {
         let mut mask = Vec::with_capacity(b * w);
         let per_step = p.horizon * p.num_points * 2;
         let mut valid_steps = 0usize;
-        for (s, aug) in starts.iter().zip(augs) {
+        for ((s, is), aug) in starts.iter().zip(image_starts).zip(augs) {
             let used = &self.episodes[s.episode as usize];
             let ep = &self.set.episodes[used.index];
             let last = used.steps - 1;
+            let image_used = &self.episodes[is.episode as usize];
+            let image_ep = &self.set.episodes[image_used.index];
             for i in 0..w {
                 let raw = s.start as usize + i;
                 let t = raw.min(last);
                 let valid = raw <= last;
                 mask.push(if valid { 1f32 } else { 0.0 });
                 valid_steps += usize::from(valid);
+                let image_t = (is.start as usize + i).min(image_used.steps - 1);
                 for (v, img) in images.iter_mut().enumerate() {
-                    let view = ep.view(v).ok_or_else(|| {
-                        TrainError::Config(format!("{}: no view {v}", ep.path().display()))
+                    let view = image_ep.view(v).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no view {v}", image_ep.path().display()))
                     })?;
-                    let rgb = view.rgb(t).ok_or_else(|| {
-                        TrainError::Config(format!("{}: no step {t}", ep.path().display()))
+                    let rgb = view.rgb(image_t).ok_or_else(|| {
+                        TrainError::Config(format!(
+                            "{}: no step {image_t}",
+                            image_ep.path().display()
+                        ))
                     })?;
                     rgb_to_f32(rgb, view.height(), view.width(), size, size, &mut self.rgb);
                     aug.apply_image(v, &mut self.rgb, size, size);
@@ -575,8 +595,14 @@ impl Task for PolicyTask {
         let _span = tracing::debug_span!("policy_validate").entered();
         let views = self.config.policy.num_views;
         let val = self.val.clone();
-        let (mut mse, mut base, mut n) = (0f64, 0f64, 0f64);
-        for chunk in val.chunks(self.args.batch.max(1)) {
+        // Whether the policy uses its images at all: the same windows with the images of the
+        // window half the validation list away (mostly another episode). A policy that ignores
+        // its images scores the same; one that reads them does worse.
+        let mut swapped_sources = val.clone();
+        swapped_sources.rotate_left(val.len() / 2);
+        let (mut mse, mut base, mut swapped, mut n) = (0f64, 0f64, 0f64, 0f64);
+        let size = self.args.batch.max(1);
+        for (chunk, sources) in val.chunks(size).zip(swapped_sources.chunks(size)) {
             let augs = vec![SampleAugment::none(views); chunk.len()];
             let (batch, _) = self.batch(chunk, &augs)?;
             let pred = self.forward(&batch, false)?;
@@ -585,6 +611,10 @@ impl Task for PolicyTask {
             // The training mean is 0 after normalisation.
             let zeros = pred.zeros_like()?;
             base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
+            let (other, _) = self.batch_with_images_of(chunk, sources, &augs)?;
+            let pred_other = self.forward(&other, false)?;
+            swapped +=
+                weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
             n += weight;
         }
         let n = n.max(1e-9);
@@ -593,6 +623,7 @@ impl Task for PolicyTask {
             parts: vec![
                 ("action_mse".into(), mse / n),
                 ("mean_action_mse".into(), base / n),
+                ("swapped_images_mse".into(), swapped / n),
             ],
         }))
     }
@@ -624,6 +655,7 @@ pub fn train_policy(
     Ok(PolicyReport {
         val_action_mse: run.final_val_part("action_mse"),
         val_mean_action_mse: run.final_val_part("mean_action_mse"),
+        val_swapped_images_mse: run.final_val_part("swapped_images_mse"),
         config: task.config.clone(),
         run,
     })

@@ -186,4 +186,12 @@ fn bc_learns_an_action_that_only_the_images_show() {
         mse < 0.5 * base,
         "action MSE {mse} not below half of {base}: the policy does not use its images"
     );
+    // The validation figure that says so without a baseline: with another window's images the
+    // same policy does much worse.
+    let swapped = report.val_swapped_images_mse.unwrap();
+    eprintln!("bc, images only: with another window's images {swapped:.6}");
+    assert!(
+        swapped > 2.0 * mse,
+        "swapped-images MSE {swapped} not above twice {mse}"
+    );
 }
