@@ -33,6 +33,37 @@ fn loop_cfg(steps: u64, lr: f64) -> LoopConfig {
     }
 }
 
+/// Trains a tiny policy on the first 12 demos of `data` (2 held out) and returns the report
+/// with its validation action MSE and the mean-action baseline.
+fn train_small_policy(
+    data: &std::path::Path,
+    planner_dir: &std::path::Path,
+    out: &std::path::Path,
+    variant: Variant,
+    steps: u64,
+    label: &str,
+) -> (samtm_train::policy::PolicyReport, f64, f64) {
+    let mut qa = PolicyArgs::new(
+        data.to_path_buf(),
+        planner_dir.to_path_buf(),
+        variant,
+        loop_cfg(steps, 3e-3),
+    );
+    qa.demos = Some(12);
+    qa.batch = 8;
+    qa.window = 4;
+    qa.augment = AugmentConfig::off();
+    let started = std::time::Instant::now();
+    let report = train_policy(qa, out, QUIET).unwrap();
+    let mse = report.val_action_mse.unwrap();
+    let base = report.val_mean_action_mse.unwrap();
+    eprintln!(
+        "{label}: val action MSE {mse:.6}, mean-action baseline {base:.6} ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    (report, mse, base)
+}
+
 #[test]
 fn planner_and_policy_learn_the_synthetic_task() {
     let tmp = tempfile::tempdir().unwrap();
@@ -63,23 +94,13 @@ fn planner_and_policy_learn_the_synthetic_task() {
 
     // Policy (samtm variant, frozen planner): the first 12 demos, 2 held out.
     let policy_dir = tmp.path().join("policy");
-    let mut qa = PolicyArgs::new(
-        data.clone(),
-        planner_dir.clone(),
+    let (_, mse, base) = train_small_policy(
+        &data,
+        &planner_dir,
+        &policy_dir,
         Variant::Samtm,
-        loop_cfg(120, 3e-3),
-    );
-    qa.demos = Some(12);
-    qa.batch = 8;
-    qa.window = 4;
-    qa.augment = AugmentConfig::off();
-    let started = std::time::Instant::now();
-    let report = train_policy(qa, &policy_dir, QUIET).unwrap();
-    let mse = report.val_action_mse.unwrap();
-    let base = report.val_mean_action_mse.unwrap();
-    eprintln!(
-        "policy: val action MSE {mse:.6}, mean-action baseline {base:.6} ({:.0} s)",
-        started.elapsed().as_secs_f64()
+        120,
+        "policy",
     );
     assert!(
         mse < 0.5 * base,
@@ -169,18 +190,13 @@ fn bc_learns_an_action_that_only_the_images_show() {
     train_planner(pa, &planner_dir, QUIET).unwrap();
 
     let policy_dir = tmp.path().join("policy");
-    let mut qa = PolicyArgs::new(data, planner_dir, Variant::Bc, loop_cfg(300, 3e-3));
-    qa.demos = Some(12);
-    qa.batch = 8;
-    qa.window = 4;
-    qa.augment = AugmentConfig::off();
-    let started = std::time::Instant::now();
-    let report = train_policy(qa, &policy_dir, QUIET).unwrap();
-    let mse = report.val_action_mse.unwrap();
-    let base = report.val_mean_action_mse.unwrap();
-    eprintln!(
-        "bc, images only: val action MSE {mse:.6}, mean-action baseline {base:.6} ({:.0} s)",
-        started.elapsed().as_secs_f64()
+    let (report, mse, base) = train_small_policy(
+        &data,
+        &planner_dir,
+        &policy_dir,
+        Variant::Bc,
+        300,
+        "bc, images only",
     );
     assert!(
         mse < 0.5 * base,
