@@ -177,7 +177,8 @@ def solve_fn(task: str, speed: float, approach: dict | None = None):
                 if i not in slow_moves:
                     return super().move_to_pose_with_screw(pose, dry_run, refine_steps)
                 vel, acc = self.planner.joint_vel_limits, self.planner.joint_acc_limits
-                scale = float(approach["speed"]) / (speed if speed > 0 else 0.75)
+                # The solver scaled mplib's limits by its own multiplier (joint_vel_limits).
+                scale = float(approach["speed"]) / float(self.joint_vel_limits)
                 self.planner.joint_vel_limits = np.asarray(vel) * scale
                 self.planner.joint_acc_limits = np.asarray(acc) * scale
                 try:
