@@ -371,17 +371,6 @@ impl PolicyTask {
         starts: &[WindowStart],
         augs: &[SampleAugment],
     ) -> Result<(PolicyBatch, usize), TrainError> {
-        self.batch_with_images_of(starts, starts, augs)
-    }
-
-    /// As [`Self::batch`], but the images (only) of window i come from `image_starts[i]`:
-    /// everything else, targets included, from `starts[i]`.
-    fn batch_with_images_of(
-        &mut self,
-        starts: &[WindowStart],
-        image_starts: &[WindowStart],
-        augs: &[SampleAugment],
-    ) -> Result<(PolicyBatch, usize), TrainError> {
         let cfg = &self.config;
         let p = &cfg.policy;
         let (b, w) = (starts.len(), self.args.window);
@@ -395,28 +384,22 @@ impl PolicyTask {
         let mut mask = Vec::with_capacity(b * w);
         let per_step = p.horizon * p.num_points * 2;
         let mut valid_steps = 0usize;
-        for ((s, is), aug) in starts.iter().zip(image_starts).zip(augs) {
+        for (s, aug) in starts.iter().zip(augs) {
             let used = &self.episodes[s.episode as usize];
             let ep = &self.set.episodes[used.index];
             let last = used.steps - 1;
-            let image_used = &self.episodes[is.episode as usize];
-            let image_ep = &self.set.episodes[image_used.index];
             for i in 0..w {
                 let raw = s.start as usize + i;
                 let t = raw.min(last);
                 let valid = raw <= last;
                 mask.push(if valid { 1f32 } else { 0.0 });
                 valid_steps += usize::from(valid);
-                let image_t = (is.start as usize + i).min(image_used.steps - 1);
                 for (v, img) in images.iter_mut().enumerate() {
-                    let view = image_ep.view(v).ok_or_else(|| {
-                        TrainError::Config(format!("{}: no view {v}", image_ep.path().display()))
+                    let view = ep.view(v).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no view {v}", ep.path().display()))
                     })?;
-                    let rgb = view.rgb(image_t).ok_or_else(|| {
-                        TrainError::Config(format!(
-                            "{}: no step {image_t}",
-                            image_ep.path().display()
-                        ))
+                    let rgb = view.rgb(t).ok_or_else(|| {
+                        TrainError::Config(format!("{}: no step {t}", ep.path().display()))
                     })?;
                     rgb_to_f32(rgb, view.height(), view.width(), size, size, &mut self.rgb);
                     aug.apply_image(v, &mut self.rgb, size, size);
@@ -611,8 +594,17 @@ impl Task for PolicyTask {
             // The training mean is 0 after normalisation.
             let zeros = pred.zeros_like()?;
             base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
-            let (other, _) = self.batch_with_images_of(chunk, sources, &augs)?;
-            let pred_other = self.forward(&other, false)?;
+            // The other windows' images with this window's tracks, proprio and targets.
+            let (other, _) = self.batch(sources, &augs)?;
+            let pred_other = self.policy.forward_window(
+                &PolicyWindowInput {
+                    images: &other.images,
+                    tracks: &batch.tracks,
+                    proprio: &batch.proprio,
+                    task: &batch.task,
+                },
+                false,
+            )?;
             swapped +=
                 weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
             n += weight;
