@@ -152,15 +152,30 @@ class Experiment:
         planner = self.bc_planner_stub() if variant == "bc" else self.path("planners", variant)
         cmd = [self.train_bin, "policy", "--data", self.demos, "--planner", planner, "--out", out,
                "--variant", variant, "--demos", str(demos), "--val-episodes", "3",
+               "--dims", self.policy_dims(planner),
                "--steps", str(self.a.policy_steps), "--batch", str(self.a.policy_batch),
-               "--window", "10", "--lr", str(self.a.policy_lr), "--warmup", "50",
-               "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "64", "--quiet"]
+               "--window", str(self.a.policy_window), "--lr", str(self.a.policy_lr), "--warmup", "50",
+               "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "256", "--quiet"]
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
         run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
                         "last_run_s": round(time.time() - t0)})
+
+    def policy_dims(self, planner: str) -> str:
+        """The planner folder's policy dimensions with the history window set to --policy-window
+        (the served history follows it: the service keeps `window` steps per session)."""
+        with open(os.path.join(planner, "config.json")) as f:
+            dims = json.load(f)["policy"]
+        dims["window"] = self.a.policy_window
+        path = os.path.join(self.data, "policies", f"dims-{os.path.basename(planner)}-w{self.a.policy_window}.json")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(dims, f, indent=1)
+        os.replace(tmp, path)
+        return path
 
     def evaluate(self, name: str, episodes: int) -> None:
         out = self.path("eval", name)
@@ -257,7 +272,10 @@ def main(argv=None) -> int:
     p.add_argument("--planner-batch", type=int, default=32)
     p.add_argument("--planner-lr", type=float, default=5e-4)
     p.add_argument("--policy-steps", type=int, default=1300)
-    p.add_argument("--policy-batch", type=int, default=8)
+    p.add_argument("--policy-batch", type=int, default=32, help="windows per policy step")
+    p.add_argument("--policy-window", type=int, default=1,
+                   help="steps of history the policy sees (1: the current step only; with 10, BC on 50 demos "
+                        "learned to continue the motion read from the proprio history and ignored its images; findings.md)")
     p.add_argument("--policy-lr", type=float, default=2e-3,
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)
