@@ -156,6 +156,8 @@ class Experiment:
                "--steps", str(self.a.policy_steps), "--batch", str(self.a.policy_batch),
                "--window", str(self.a.policy_window), "--lr", str(self.a.policy_lr), "--warmup", "50",
                "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "256", "--quiet"]
+        if self.a.hide_proprio_group:
+            cmd += ["--hide-proprio-group", self.a.hide_proprio_group]
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
@@ -276,6 +278,8 @@ def main(argv=None) -> int:
     p.add_argument("--policy-window", type=int, default=1,
                    help="steps of history the policy sees (1: the current step only; with 10, BC on 50 demos "
                         "learned to continue the motion read from the proprio history and ignored its images; findings.md)")
+    p.add_argument("--hide-proprio-group", default="",
+                   help="proprio groups the policies are not shown (comma-separated indices; 1 = the finger widths)")
     p.add_argument("--policy-lr", type=float, default=2e-3,
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)

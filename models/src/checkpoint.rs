@@ -142,6 +142,12 @@ pub struct CheckpointConfig {
     /// (absent: no quaternion, nothing done).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub proprio_quaternion: Option<QuaternionSpec>,
+    /// Proprio groups (indices into `policy.proprio_dims`) the policy is not shown: set to
+    /// their training mean (0 after normalising) in training and serving alike, so clients
+    /// still send every value. For state a demo's action copies (the finger widths follow
+    /// the gripper command one step later), which the policy would otherwise key on.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hidden_proprio_groups: Vec<usize>,
     /// The environment's action space: served actions are clamped into it after
     /// de-normalising (absent: no clamp).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -200,24 +206,30 @@ impl CheckpointConfig {
             planner,
             policy,
             proprio_quaternion: None,
+            hidden_proprio_groups: Vec::new(),
             action_space: None,
         }
     }
 
     /// Raw proprio (all groups, concatenated) -> what the policy sees, in place: the
-    /// quaternion's sign canonicalised, then every group normalised. Training and serving both
-    /// call this.
+    /// quaternion's sign canonicalised, then every group normalised, hidden groups zeroed.
+    /// Training and serving both call this.
     pub fn prepare_proprio(&self, row: &mut [f32]) {
         self.canonicalize_proprio(row);
         let mut start = 0;
-        for (&g, stats) in self
+        for (i, (&g, stats)) in self
             .policy
             .proprio_dims
             .iter()
             .zip(&self.normalization.proprio)
+            .enumerate()
         {
             if let Some(part) = row.get_mut(start..start + g) {
-                stats.normalize(part);
+                if self.hidden_proprio_groups.contains(&i) {
+                    part.fill(0.0);
+                } else {
+                    stats.normalize(part);
+                }
             }
             start += g;
         }
@@ -317,6 +329,18 @@ impl CheckpointConfig {
             .check("actions", self.policy.action_dim)?;
         if let Some(q) = &self.proprio_quaternion {
             q.check(self.policy.proprio_dims.iter().sum())?;
+        }
+        if let Some(&g) = self
+            .hidden_proprio_groups
+            .iter()
+            .find(|&&g| g >= self.policy.proprio_dims.len())
+        {
+            return Err(ModelError::InvalidConfig {
+                reason: format!(
+                    "hidden_proprio_groups holds {g}, the policy has {} proprio groups",
+                    self.policy.proprio_dims.len()
+                ),
+            });
         }
         if let Some(space) = &self.action_space {
             space.check(self.policy.action_dim)?;

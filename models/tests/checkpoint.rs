@@ -304,3 +304,29 @@ fn a_preset_name_is_written_only_where_the_sizes_are_the_presets() {
     assert_eq!(back.preset_name(), "custom");
     assert_eq!(back.planner.width, 128, "the real dimensions are recorded");
 }
+
+#[test]
+fn hidden_proprio_groups_are_zeroed_and_the_others_normalised() {
+    let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+    let dims = cfg.policy.proprio_dims.clone();
+    assert!(dims.len() >= 2, "the preset has {dims:?}");
+    let total: usize = dims.iter().sum();
+    for stats in &mut cfg.normalization.proprio {
+        stats.mean.iter_mut().for_each(|m| *m = 1.0);
+        stats.std.iter_mut().for_each(|s| *s = 2.0);
+    }
+    cfg.hidden_proprio_groups = vec![1];
+    cfg.validate().expect("valid");
+    let mut row = vec![5.0f32; total];
+    cfg.prepare_proprio(&mut row);
+    // Group 0 is normalised, group 1 reads 0 whatever was sent.
+    assert!(row[..dims[0]].iter().all(|&v| v == 2.0), "{row:?}");
+    assert!(row[dims[0]..].iter().all(|&v| v == 0.0), "{row:?}");
+    // A JSON round trip keeps the field; a group the policy lacks is refused.
+    let json = serde_json::to_string(&cfg).expect("json");
+    let back: CheckpointConfig = serde_json::from_str(&json).expect("parse");
+    assert_eq!(back.hidden_proprio_groups, vec![1]);
+    cfg.hidden_proprio_groups = vec![dims.len()];
+    let err = cfg.validate().expect_err("out of range");
+    assert!(err.to_string().contains("hidden_proprio_groups"), "{err}");
+}

@@ -14,6 +14,7 @@ pub mod ensembler;
 pub mod episode_file;
 pub mod metrics;
 pub mod query_points;
+pub mod refusal;
 pub mod server;
 pub mod session;
 pub mod tensor_io;

@@ -25,8 +25,9 @@ use crate::config::{ServiceConfig, WaitMode};
 use crate::engine::{BatchOutput, Engine, EngineInput};
 use crate::ensembler::EnsembleParams;
 use crate::metrics::Metrics;
-use crate::query_points::{self, QueryPointError};
-use crate::session::{SessionError, SessionTable};
+use crate::query_points;
+use crate::refusal::Refusal;
+use crate::session::SessionTable;
 use crate::transport::{Request, Signal, Transport, TransportError};
 
 /// Why the server stopped with an error.
@@ -329,7 +330,7 @@ impl<E: Engine> Server<E> {
             validate::kind(&header)
         };
         match kind {
-            Err(e) => self.reply_error(request, &header, e.status(), &e.to_string()),
+            Err(e) => self.reply_error(request, &header, e.into()),
             Ok(RequestKind::Health) => {
                 let values = self.metrics.snapshot(self.sessions.len());
                 for (chunk, v) in self.staging.chunks_exact_mut(8).zip(values) {
@@ -354,12 +355,12 @@ impl<E: Engine> Server<E> {
         let checked = {
             let _span = trace_span!("validate").entered();
             match validate::step(request.user_header(), request.payload()) {
-                Err(e) => Err((e.status(), e.to_string())),
+                Err(e) => Err(e.into()),
                 Ok(step) => self.check_fits_model(&step),
             }
         };
-        if let Err((status, message)) = checked {
-            return self.reply_error(request, &header, status, &message);
+        if let Err(refusal) = checked {
+            return self.reply_error(request, &header, refusal);
         }
         let after_validate = Instant::now();
         timings[Stage::Validate as usize] = us(after_validate - received);
@@ -371,9 +372,9 @@ impl<E: Engine> Server<E> {
         );
         let guard = span.enter();
         if header.flags & samtm_shm_schemas::client_to_service::FLAG_EPISODE_START != 0 {
-            if let Err((status, message)) = self.start_session(&request, &header, after_validate) {
+            if let Err(refusal) = self.start_session(&request, &header, after_validate) {
                 drop(guard);
-                return self.reply_error(request, &header, status, &message);
+                return self.reply_error(request, &header, refusal);
             }
         }
         let session =
@@ -383,13 +384,8 @@ impl<E: Engine> Server<E> {
             {
                 Ok(s) => s,
                 Err(e) => {
-                    let status = match e {
-                        SessionError::Unknown(_) => Status::UnknownSession,
-                        SessionError::Full(_) => Status::Rejected,
-                        _ => Status::InvalidInput,
-                    };
                     drop(guard);
-                    return self.reply_error(request, &header, status, &e.to_string());
+                    return self.reply_error(request, &header, e.into());
                 }
             };
         let query =
@@ -414,35 +410,29 @@ impl<E: Engine> Server<E> {
         }
     }
 
-    fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), (Status, String)> {
+    fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), Refusal> {
         let spec = self.engine.spec();
         if step.num_views != spec.views.len() {
-            return Err((
-                Status::InvalidInput,
-                format!(
-                    "{} views sent, the model takes {}",
-                    step.num_views,
-                    spec.views.len()
-                ),
-            ));
+            return Err(Refusal::InvalidInput(format!(
+                "{} views sent, the model takes {}",
+                step.num_views,
+                spec.views.len()
+            )));
         }
         for (i, (view, role)) in step.views().zip(&spec.views).enumerate() {
             if view.role != *role {
-                return Err((
-                    Status::InvalidInput,
-                    format!("view {i} is {:?}, the model expects {role:?}", view.role),
-                ));
+                return Err(Refusal::InvalidInput(format!(
+                    "view {i} is {:?}, the model expects {role:?}",
+                    view.role
+                )));
             }
         }
         if step.proprio_len() != spec.proprio_dim {
-            return Err((
-                Status::InvalidInput,
-                format!(
-                    "{} proprio values sent, the model takes {}",
-                    step.proprio_len(),
-                    spec.proprio_dim
-                ),
-            ));
+            return Err(Refusal::InvalidInput(format!(
+                "{} proprio values sent, the model takes {}",
+                step.proprio_len(),
+                spec.proprio_dim
+            )));
         }
         // Checked here, not in the engine: a bad task must fail its own step only, never the
         // batch it would have joined.
@@ -450,25 +440,21 @@ impl<E: Engine> Server<E> {
             TaskRef::None => {}
             TaskRef::Embedding(bytes) if bytes.len() == spec.task_dim * 4 => {}
             TaskRef::Embedding(bytes) => {
-                return Err((
-                    Status::InvalidInput,
-                    format!(
-                        "task embedding has {} values, the model takes {}",
-                        bytes.len() / 4,
-                        spec.task_dim
-                    ),
-                ));
+                return Err(Refusal::InvalidInput(format!(
+                    "task embedding has {} values, the model takes {}",
+                    bytes.len() / 4,
+                    spec.task_dim
+                )));
             }
             TaskRef::Text(_) => {
-                return Err((
-                    Status::InvalidInput,
+                return Err(Refusal::InvalidInput(
                     "this checkpoint has no text encoder; send a task embedding".to_owned(),
                 ));
             }
         }
         if let Some(sampler) = &self.sampler {
             query_points::check_masks(sampler, step)
-                .map_err(|e| (Status::MasksRequired, e.to_string()))?;
+                .map_err(|e| Refusal::MasksRequired(e.to_string()))?;
         }
         Ok(())
     }
@@ -478,7 +464,7 @@ impl<E: Engine> Server<E> {
         request: &Request,
         header: &RequestHeader,
         now: Instant,
-    ) -> Result<(), (Status, String)> {
+    ) -> Result<(), Refusal> {
         let spec = self.engine.spec();
         let chunk = if header.override_chunk == 0 {
             spec.chunk
@@ -486,13 +472,10 @@ impl<E: Engine> Server<E> {
             header.override_chunk as usize
         };
         if chunk > spec.chunk {
-            return Err((
-                Status::InvalidInput,
-                format!(
-                    "chunk override {chunk} exceeds the model's k = {}",
-                    spec.chunk
-                ),
-            ));
+            return Err(Refusal::InvalidInput(format!(
+                "chunk override {chunk} exceeds the model's k = {}",
+                spec.chunk
+            )));
         }
         let period = if header.override_period == 0 {
             spec.period.min(chunk)
@@ -527,8 +510,7 @@ impl<E: Engine> Server<E> {
                 );
                 Ok(())
             }
-            Err(e @ SessionError::Full(_)) => Err((Status::Rejected, e.to_string())),
-            Err(e) => Err((Status::InvalidInput, e.to_string())),
+            Err(e) => Err(e.into()),
         }
     }
 
@@ -542,29 +524,32 @@ impl<E: Engine> Server<E> {
         let start = Instant::now();
         let _span = trace_span!("ensemble", session = header.session_id).entered();
         let Some(session) = self.sessions.get_mut(header.session_id) else {
-            return self.reply_error(request, header, Status::UnknownSession, "session released");
+            return self.reply_error(
+                request,
+                header,
+                Refusal::UnknownSession("session released".into()),
+            );
         };
         let params = *session.ensembler.params();
         let layout = match ResponseLayout::plan(params.action_dim, params.chunk, 0, 0, 0) {
             Ok(l) => l,
-            Err(e) => return self.reply_error(request, header, Status::Internal, &e.to_string()),
+            Err(e) => return self.reply_error(request, header, Refusal::Internal(e.to_string())),
         };
         if let Err(e) = session
             .ensembler
             .action(header.step_index, &mut self.action)
         {
-            return self.reply_error(request, header, Status::Internal, &e.to_string());
+            return self.reply_error(request, header, Refusal::Internal(e.to_string()));
         }
         if !all_finite(&self.action) {
             return self.reply_error(
                 request,
                 header,
-                Status::Internal,
-                "non-finite ensembled action",
+                Refusal::Internal("non-finite ensembled action".into()),
             );
         }
         let Some((chunk_start, chunk)) = session.ensembler.latest() else {
-            return self.reply_error(request, header, Status::Internal, "no chunk stored");
+            return self.reply_error(request, header, Refusal::Internal("no chunk stored".into()));
         };
         write_f32s(&mut self.staging, layout.action_offset, &self.action);
         write_f32s(&mut self.staging, layout.chunk_offset, chunk);
@@ -611,7 +596,7 @@ impl<E: Engine> Server<E> {
                 .get_mut(header.session_id)
                 .map_or(0, |s| s.seed);
             let result = match validate::step(p.request.user_header(), p.request.payload()) {
-                Err(e) => Err((e.status(), e.to_string())),
+                Err(e) => Err(Refusal::from(e)),
                 Ok(step) => match &self.sampler {
                     None => Ok(()),
                     Some(sampler) => {
@@ -625,20 +610,15 @@ impl<E: Engine> Server<E> {
                             &mut self.query_points[b * qp_len..(b + 1) * qp_len],
                             &mut self.query_labels[b * views * points..(b + 1) * views * points],
                         )
-                        .map_err(|e| match e {
-                            QueryPointError::MasksRequired(_) => {
-                                (Status::MasksRequired, e.to_string())
-                            }
-                            QueryPointError::Sample(..) => (Status::InvalidInput, e.to_string()),
-                        })
+                        .map_err(Refusal::from)
                     }
                 },
             };
             match result {
                 Ok(()) => i += 1,
-                Err((status, message)) => {
+                Err(refusal) => {
                     let p = pending.remove(i);
-                    self.reply_error(p.request, &header, status, &message);
+                    self.reply_error(p.request, &header, refusal);
                 }
             }
         }
@@ -704,8 +684,7 @@ impl<E: Engine> Server<E> {
                     self.reply_error(
                         p.request,
                         &header,
-                        Status::Internal,
-                        &format!("step not recorded, send it again: {e}"),
+                        Refusal::Internal(format!("step not recorded, send it again: {e}")),
                     );
                     continue;
                 }
@@ -714,8 +693,7 @@ impl<E: Engine> Server<E> {
                 self.reply_error(
                     p.request,
                     &header,
-                    Status::UnknownSession,
-                    "session released while queued",
+                    Refusal::UnknownSession("session released while queued".into()),
                 );
                 continue;
             };
@@ -733,8 +711,9 @@ impl<E: Engine> Server<E> {
                 self.reply_error(
                     p.request,
                     &header,
-                    Status::Internal,
-                    "non-finite action chunk from the model (weights or inputs out of range); step not recorded",
+                    Refusal::Internal(
+                        "non-finite action chunk from the model (weights or inputs out of range); step not recorded".into(),
+                    ),
                 );
                 continue;
             }
@@ -751,11 +730,11 @@ impl<E: Engine> Server<E> {
             let (layout, ()) = match (layout, pushed) {
                 (Ok(l), Ok(())) => (l, ()),
                 (Err(e), _) => {
-                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
                     continue;
                 }
                 (_, Err(e)) => {
-                    self.reply_error(p.request, &header, Status::Internal, &e.to_string());
+                    self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
                     continue;
                 }
             };
@@ -788,22 +767,12 @@ impl<E: Engine> Server<E> {
         self.states = states;
     }
 
-    fn reply_error(
-        &mut self,
-        request: Request,
-        header: &RequestHeader,
-        status: Status,
-        message: &str,
-    ) {
-        debug!(
-            ?status,
-            message,
-            session = header.session_id,
-            "request refused"
-        );
+    fn reply_error(&mut self, request: Request, header: &RequestHeader, refusal: Refusal) {
+        let status = refusal.status();
+        debug!(?status, %refusal, session = header.session_id, "request refused");
         self.metrics.add(Metric::Errors, 1);
         let mut resp = response_for(header, status);
-        resp.set_message(message);
+        resp.set_message(&refusal.to_string());
         self.send(request, &mut resp, 0, Instant::now());
     }
 

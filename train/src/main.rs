@@ -184,6 +184,10 @@ struct PolicyCmd {
     window: usize,
     #[arg(long, default_value_t = 128)]
     max_val_windows: usize,
+    /// Proprio groups (indices into policy.proprio_dims, comma-separated) the policy is not
+    /// shown; e.g. 1 = the finger widths of PullCubeTool's [pose 7, fingers 2].
+    #[arg(long, value_delimiter = ',')]
+    hide_proprio_group: Vec<usize>,
     #[command(flatten)]
     opts: LoopOpts,
 }
@@ -266,6 +270,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.batch = cmd.batch;
     args.window = cmd.window;
     args.max_val_windows = cmd.max_val_windows;
+    args.hidden_proprio_groups = cmd.hide_proprio_group;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {
         args.policy = Some(read_json::<PolicyConfig>(p)?);
@@ -273,13 +278,18 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     let report = train_policy(args, &cmd.out, cmd.opts.run_options())?;
     println!(
         "policy ({:?}): {} steps in {:.0} s; validation action MSE {} (mean action: {}; \
-         another window's images: {}) [normalised units]",
+         another window's images: {}{}) [normalised units]",
         report.config.variant,
         report.run.steps,
         report.run.elapsed_s,
         fmt(report.val_action_mse),
         fmt(report.val_mean_action_mse),
-        fmt(report.val_swapped_images_mse)
+        fmt(report.val_swapped_images_mse),
+        report
+            .val_swapped_tracks_mse
+            .map_or_else(String::new, |v| format!(
+                "; another window's tracks: {v:.6}"
+            ))
     );
     println!("wrote checkpoint {}", cmd.out.display());
     Ok(())

@@ -49,6 +49,9 @@ pub struct PolicyArgs {
     pub max_val_windows: usize,
     /// Smallest standard deviation used for normalisation (constant dimensions).
     pub min_std: f32,
+    /// Proprio groups the policy is not shown (`CheckpointConfig::hidden_proprio_groups`).
+    #[serde(default)]
+    pub hidden_proprio_groups: Vec<usize>,
     pub train: LoopConfig,
 }
 
@@ -66,6 +69,7 @@ impl PolicyArgs {
             augment: AugmentConfig::default(),
             max_val_windows: 128,
             min_std: 1e-2,
+            hidden_proprio_groups: Vec::new(),
             train,
         }
     }
@@ -111,6 +115,9 @@ pub struct PolicyReport {
     /// Validation action MSE with each window's images taken from another window (half the
     /// validation list away): about `val_action_mse` when the policy ignores its images.
     pub val_swapped_images_mse: Option<f64>,
+    /// The same with each window's tracks taken from that other window (track-guided variants
+    /// only): about `val_action_mse` when the policy ignores its tracks.
+    pub val_swapped_tracks_mse: Option<f64>,
 }
 
 /// Mean and std per dimension of `rows` (each of length `dim`), std floored at `min_std`.
@@ -216,6 +223,7 @@ fn resolve_config(
     };
     let meta = ep.meta();
     cfg.proprio_quaternion = quaternion_of(&meta.proprio_names);
+    cfg.hidden_proprio_groups = args.hidden_proprio_groups.clone();
     cfg.action_space = meta
         .action_space
         .as_ref()
@@ -584,6 +592,8 @@ impl Task for PolicyTask {
         let mut swapped_sources = val.clone();
         swapped_sources.rotate_left(val.len() / 2);
         let (mut mse, mut base, mut swapped, mut n) = (0f64, 0f64, 0f64, 0f64);
+        let zero_tracks = self.config.policy.zero_tracks;
+        let mut swapped_tracks = 0f64;
         let size = self.args.batch.max(1);
         for (chunk, sources) in val.chunks(size).zip(swapped_sources.chunks(size)) {
             let augs = vec![SampleAugment::none(views); chunk.len()];
@@ -607,16 +617,34 @@ impl Task for PolicyTask {
             )?;
             swapped +=
                 weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
+            // And the other windows' tracks with this window's images (track-guided only).
+            if !zero_tracks {
+                let pred_other = self.policy.forward_window(
+                    &PolicyWindowInput {
+                        images: &batch.images,
+                        tracks: &other.tracks,
+                        proprio: &batch.proprio,
+                        task: &batch.task,
+                    },
+                    false,
+                )?;
+                swapped_tracks +=
+                    weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
+            }
             n += weight;
         }
         let n = n.max(1e-9);
+        let mut parts = vec![
+            ("action_mse".into(), mse / n),
+            ("mean_action_mse".into(), base / n),
+            ("swapped_images_mse".into(), swapped / n),
+        ];
+        if !zero_tracks {
+            parts.push(("swapped_tracks_mse".into(), swapped_tracks / n));
+        }
         Ok(Some(ValLoss {
             loss: mse / n,
-            parts: vec![
-                ("action_mse".into(), mse / n),
-                ("mean_action_mse".into(), base / n),
-                ("swapped_images_mse".into(), swapped / n),
-            ],
+            parts,
         }))
     }
 
@@ -648,6 +676,7 @@ pub fn train_policy(
         val_action_mse: run.final_val_part("action_mse"),
         val_mean_action_mse: run.final_val_part("mean_action_mse"),
         val_swapped_images_mse: run.final_val_part("swapped_images_mse"),
+        val_swapped_tracks_mse: run.final_val_part("swapped_tracks_mse"),
         config: task.config.clone(),
         run,
     })
