@@ -1,11 +1,9 @@
-//! The demo's episode: a samtm-dataset episode file (read directly with `safetensors`, by the
-//! tensor names of docs/dataset.md; the service does not depend on samtm-dataset) or a
+//! The demo's episode: a samtm-dataset episode file (read and validated by samtm-dataset) or a
 //! synthetic episode of moving coloured blocks with their class-label maps.
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
-use safetensors::{Dtype, SafeTensors};
 use samtm_client::View;
 use samtm_models::CheckpointConfig;
 use samtm_shm_schemas::ViewRole;
@@ -44,13 +42,6 @@ fn role_of(r: samtm_sampler::ViewRole) -> ViewRole {
     }
 }
 
-fn f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 impl std::fmt::Debug for EpisodeData {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("EpisodeData")
@@ -78,26 +69,10 @@ impl EpisodeData {
         config: &CheckpointConfig,
         max_steps: usize,
     ) -> anyhow::Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let st = SafeTensors::deserialize(&bytes)
-            .with_context(|| format!("parsing {}", path.display()))?;
-        let get = |name: &str, dtype: Dtype| -> anyhow::Result<(Vec<usize>, &[u8])> {
-            let t = st
-                .tensor(name)
-                .with_context(|| format!("{}: tensor {name:?}", path.display()))?;
-            if t.dtype() != dtype {
-                bail!(
-                    "{}: tensor {name:?} is {:?}, expected {dtype:?}",
-                    path.display(),
-                    t.dtype()
-                );
-            }
-            Ok((t.shape().to_vec(), t.data()))
-        };
-        let (pshape, pdata) = get("proprio", Dtype::F32)?;
-        let total = pshape[0];
-        let steps = total.min(max_steps);
-        let proprio_dim = pshape.get(1).copied().unwrap_or(0);
+        // samtm-dataset's reader: the file is validated as the trainer validates it.
+        let ep = samtm_dataset::Episode::open(path)?;
+        let steps = ep.num_steps().min(max_steps);
+        let proprio_dim = ep.proprio_dim();
         let want: usize = config.policy.proprio_dims.iter().sum();
         if proprio_dim != want {
             bail!(
@@ -107,31 +82,36 @@ impl EpisodeData {
         }
         let mut views = Vec::new();
         for spec in &config.views {
-            let (shape, rgb) = get(&format!("obs/{}/rgb", spec.name), Dtype::U8)?;
-            let (h, w) = (shape[1], shape[2]);
-            let seg = match st.tensor(&format!("obs/{}/seg", spec.name)) {
-                Ok(t) => Some(t.data()[..steps * h * w].to_vec()),
-                Err(_) => None,
-            };
+            let view = ep.view_by_name(&spec.name).with_context(|| {
+                format!(
+                    "{}: no view {:?}, which the checkpoint takes",
+                    path.display(),
+                    spec.name
+                )
+            })?;
+            let (w, h) = (view.width(), view.height());
             views.push(ViewData {
                 role: role_of(spec.role),
                 width: w as u32,
                 height: h as u32,
-                rgb: rgb[..steps * h * w * 3].to_vec(),
-                seg,
+                rgb: view.rgb_all()[..steps * h * w * 3].to_vec(),
+                seg: Some(
+                    (0..steps)
+                        .filter_map(|t| view.seg(t))
+                        .flatten()
+                        .copied()
+                        .collect(),
+                ),
             });
         }
-        let actions = match st.tensor("actions") {
-            Ok(t) => {
-                let a = t.shape().get(1).copied().unwrap_or(0);
-                Some((f32s(&t.data()[..steps * a * 4]), a))
-            }
-            Err(_) => None,
-        };
+        let actions = ep
+            .actions_all()
+            .zip(ep.action_dim())
+            .map(|(all, a)| (all[..steps * a].to_vec(), a));
         Ok(Self {
             steps,
             views,
-            proprio: f32s(&pdata[..steps * proprio_dim * 4]),
+            proprio: ep.proprio_all()[..steps * proprio_dim].to_vec(),
             proprio_dim,
             actions,
         })
