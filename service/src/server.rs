@@ -22,7 +22,7 @@ use samtm_shm_schemas::{
 use tracing::{debug, debug_span, info, trace_span, warn};
 
 use crate::config::{ServiceConfig, WaitMode};
-use crate::engine::{BatchOutput, Engine, EngineInput};
+use crate::engine::{BatchOutput, Engine, EngineError, EngineInput, EngineTimings};
 use crate::ensembler::EnsembleParams;
 use crate::metrics::Metrics;
 use crate::query_points;
@@ -49,6 +49,13 @@ struct Pending {
     received: Instant,
     queued: Instant,
     timings: [u32; NUM_STAGES],
+}
+
+/// When a batch started and when its query points were sampled (for the per-stage timings).
+#[derive(Debug, Clone, Copy)]
+struct BatchClock {
+    start: Instant,
+    sampled: Instant,
 }
 
 fn us(d: Duration) -> u32 {
@@ -579,14 +586,33 @@ impl<E: Engine> Server<E> {
         let span = debug_span!("batch", size = n);
         let _guard = span.enter();
         let batch_start = Instant::now();
-        let spec = self.engine.spec();
-        let (k_model, a) = (spec.chunk, spec.action_dim);
-        let (views, points, track_len) = (spec.views.len(), spec.points_per_view, spec.track_len);
-        let qp_len = views * points * 2;
-        let tracks_len = views * points * track_len * 2;
 
-        // Sample query points; a request that no longer validates (its memory was changed
-        // after sending) or cannot be sampled is answered with an error and leaves the batch.
+        self.sample_batch_queries(&mut pending);
+        let sampled = Instant::now();
+        let mut states = std::mem::take(&mut self.states);
+        let (result, before) = self.run_model(&pending, &mut states);
+        let ran = Instant::now();
+        self.metrics.add(Metric::ModelRuns, 1);
+        self.metrics.add(Metric::ModelSteps, pending.len() as u64);
+        let stages = BatchClock {
+            start: batch_start,
+            sampled,
+        };
+        for (b, (p, state)) in pending.drain(..).zip(states.drain(..)).enumerate() {
+            self.answer_model_step(b, p, state, &before[b], &result, stages);
+        }
+        debug!(size = n, us = us(ran - batch_start), "batch done");
+        self.batch = pending;
+        self.states = states;
+    }
+
+    /// Samples every batch member's query points; a request that no longer validates (its
+    /// memory was changed after sending) or cannot be sampled is answered with an error and
+    /// leaves the batch.
+    fn sample_batch_queries(&mut self, pending: &mut Vec<Pending>) {
+        let spec = self.engine.spec();
+        let (views, points) = (spec.views.len(), spec.points_per_view);
+        let qp_len = views * points * 2;
         let mut i = 0;
         while i < pending.len() {
             let p = &pending[i];
@@ -622,11 +648,19 @@ impl<E: Engine> Server<E> {
                 }
             }
         }
-        let sampled = Instant::now();
+    }
 
-        let mut states = std::mem::take(&mut self.states);
+    /// One forward pass over the batch. Returns the engine's result and every session's state
+    /// from before the run (a step whose output is refused keeps its session's history).
+    fn run_model(
+        &mut self,
+        pending: &[Pending],
+        states: &mut Vec<E::State>,
+    ) -> (Result<EngineTimings, EngineError>, Vec<E::State>) {
+        let spec = self.engine.spec();
+        let qp_len = spec.views.len() * spec.points_per_view * 2;
         states.clear();
-        for p in &pending {
+        for p in pending {
             let id = p.request.user_header().session_id;
             states.push(
                 self.sessions
@@ -651,120 +685,129 @@ impl<E: Engine> Server<E> {
         // session's history as it was, so the same step can be sent again.
         let before: Vec<E::State> = states.clone();
         let result = if inputs.len() == pending.len() && !inputs.is_empty() {
-            self.engine.run(&inputs, &mut states, &mut self.out)
+            self.engine.run(&inputs, states, &mut self.out)
         } else {
             Err(crate::engine::EngineError::Input(
                 "request changed while queued".into(),
             ))
         };
-        drop(inputs);
-        let ran = Instant::now();
-        self.metrics.add(Metric::ModelRuns, 1);
-        self.metrics.add(Metric::ModelSteps, pending.len() as u64);
+        (result, before)
+    }
 
-        for (b, (p, state)) in pending.drain(..).zip(states.drain(..)).enumerate() {
-            let header = *p.request.user_header();
-            let timings = match &result {
-                Ok(t) => {
-                    let mut timings = p.timings;
-                    timings[Stage::BatchWait as usize] = us(batch_start - p.queued);
-                    timings[Stage::Preprocess as usize] =
-                        us(sampled - batch_start) + t.preprocess_us;
-                    timings[Stage::Planner as usize] = t.planner_us;
-                    timings[Stage::Policy as usize] = t.policy_us;
-                    timings
+    /// Answers batch member `b` from the model's output: ensembled action, chunk and (when
+    /// asked for) tracks, or an error that leaves its session as before the step.
+    fn answer_model_step(
+        &mut self,
+        b: usize,
+        p: Pending,
+        state: E::State,
+        before: &E::State,
+        result: &Result<EngineTimings, EngineError>,
+        clock: BatchClock,
+    ) {
+        let (batch_start, sampled) = (clock.start, clock.sampled);
+        let spec = self.engine.spec();
+        let (k_model, a) = (spec.chunk, spec.action_dim);
+        let (views, points, track_len) = (spec.views.len(), spec.points_per_view, spec.track_len);
+        let qp_len = views * points * 2;
+        let tracks_len = views * points * track_len * 2;
+        let header = *p.request.user_header();
+        let timings = match &result {
+            Ok(t) => {
+                let mut timings = p.timings;
+                timings[Stage::BatchWait as usize] = us(batch_start - p.queued);
+                timings[Stage::Preprocess as usize] = us(sampled - batch_start) + t.preprocess_us;
+                timings[Stage::Planner as usize] = t.planner_us;
+                timings[Stage::Policy as usize] = t.policy_us;
+                timings
+            }
+            Err(e) => {
+                warn!(error = %e, "batch failed");
+                // the session keeps its history: a failed batch must not reset the episode
+                if let Some(session) = self.sessions.get_mut(header.session_id) {
+                    session.state = state;
+                    session.unrecord(header.step_index);
                 }
-                Err(e) => {
-                    warn!(error = %e, "batch failed");
-                    // the session keeps its history: a failed batch must not reset the episode
-                    if let Some(session) = self.sessions.get_mut(header.session_id) {
-                        session.state = state;
-                        session.unrecord(header.step_index);
-                    }
-                    self.reply_error(
-                        p.request,
-                        &header,
-                        Refusal::Internal(format!("step not recorded, send it again: {e}")),
-                    );
-                    continue;
-                }
-            };
-            let Some(session) = self.sessions.get_mut(header.session_id) else {
                 self.reply_error(
                     p.request,
                     &header,
-                    Refusal::UnknownSession("session released while queued".into()),
+                    Refusal::Internal(format!("step not recorded, send it again: {e}")),
                 );
-                continue;
-            };
-            let ens_start = Instant::now();
-            let params = *session.ensembler.params();
-            let chunk = &self.out.chunks[b * k_model * a..b * k_model * a + params.chunk * a];
-            let want_tracks = header.flags & FLAG_WANT_TRACKS != 0 && points > 0;
-            let tv = if want_tracks { views } else { 0 };
-            // The service checks its own output: a non-finite chunk (bad weights, an input the
-            // network overflows on) is an error, never an Ok reply, and is not ensembled; the
-            // session keeps its history from before this step.
-            if !all_finite(chunk) {
-                session.state = before[b].clone();
-                session.unrecord(header.step_index);
-                self.reply_error(
-                    p.request,
-                    &header,
-                    Refusal::Internal(
-                        "non-finite action chunk from the model (weights or inputs out of range); step not recorded".into(),
-                    ),
-                );
-                continue;
+                return;
             }
-            session.state = state;
-            let pushed = session
-                .ensembler
-                .push(header.step_index, chunk)
-                .and_then(|()| {
-                    session
-                        .ensembler
-                        .action(header.step_index, &mut self.action)
-                });
-            let layout = ResponseLayout::plan(a, params.chunk, tv, points, track_len);
-            let (layout, ()) = match (layout, pushed) {
-                (Ok(l), Ok(())) => (l, ()),
-                (Err(e), _) => {
-                    self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
-                    continue;
-                }
-                (_, Err(e)) => {
-                    self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
-                    continue;
-                }
-            };
-            write_f32s(&mut self.staging, layout.action_offset, &self.action);
-            write_f32s(&mut self.staging, layout.chunk_offset, chunk);
-            let mut resp = response_for(&header, Status::Ok);
-            resp.flags = RESP_FLAG_MODEL_RAN;
-            if want_tracks {
-                write_f32s(
-                    &mut self.staging,
-                    layout.tracks_offset,
-                    &self.out.tracks[b * tracks_len..(b + 1) * tracks_len],
-                );
-                write_f32s(
-                    &mut self.staging,
-                    layout.query_points_offset,
-                    &self.query_points[b * qp_len..(b + 1) * qp_len],
-                );
-                resp.flags |= RESP_FLAG_HAS_TRACKS;
-            }
-            layout.fill_header(&mut resp);
-            resp.period = params.period as u32;
-            let mut timings = timings;
-            timings[Stage::Ensemble as usize] = us(ens_start.elapsed());
-            resp.timings_us = timings;
-            self.send(p.request, &mut resp, layout.total_len, p.received);
+        };
+        let Some(session) = self.sessions.get_mut(header.session_id) else {
+            self.reply_error(
+                p.request,
+                &header,
+                Refusal::UnknownSession("session released while queued".into()),
+            );
+            return;
+        };
+        let ens_start = Instant::now();
+        let params = *session.ensembler.params();
+        let chunk = &self.out.chunks[b * k_model * a..b * k_model * a + params.chunk * a];
+        let want_tracks = header.flags & FLAG_WANT_TRACKS != 0 && points > 0;
+        let tv = if want_tracks { views } else { 0 };
+        // The service checks its own output: a non-finite chunk (bad weights, an input the
+        // network overflows on) is an error, never an Ok reply, and is not ensembled; the
+        // session keeps its history from before this step.
+        if !all_finite(chunk) {
+            session.state = before.clone();
+            session.unrecord(header.step_index);
+            self.reply_error(
+                p.request,
+                &header,
+                Refusal::Internal(
+                    "non-finite action chunk from the model (weights or inputs out of range); step not recorded".into(),
+                ),
+            );
+            return;
         }
-        debug!(size = n, us = us(ran - batch_start), "batch done");
-        self.batch = pending;
-        self.states = states;
+        session.state = state;
+        let pushed = session
+            .ensembler
+            .push(header.step_index, chunk)
+            .and_then(|()| {
+                session
+                    .ensembler
+                    .action(header.step_index, &mut self.action)
+            });
+        let layout = ResponseLayout::plan(a, params.chunk, tv, points, track_len);
+        let (layout, ()) = match (layout, pushed) {
+            (Ok(l), Ok(())) => (l, ()),
+            (Err(e), _) => {
+                self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
+                return;
+            }
+            (_, Err(e)) => {
+                self.reply_error(p.request, &header, Refusal::Internal(e.to_string()));
+                return;
+            }
+        };
+        write_f32s(&mut self.staging, layout.action_offset, &self.action);
+        write_f32s(&mut self.staging, layout.chunk_offset, chunk);
+        let mut resp = response_for(&header, Status::Ok);
+        resp.flags = RESP_FLAG_MODEL_RAN;
+        if want_tracks {
+            write_f32s(
+                &mut self.staging,
+                layout.tracks_offset,
+                &self.out.tracks[b * tracks_len..(b + 1) * tracks_len],
+            );
+            write_f32s(
+                &mut self.staging,
+                layout.query_points_offset,
+                &self.query_points[b * qp_len..(b + 1) * qp_len],
+            );
+            resp.flags |= RESP_FLAG_HAS_TRACKS;
+        }
+        layout.fill_header(&mut resp);
+        resp.period = params.period as u32;
+        let mut timings = timings;
+        timings[Stage::Ensemble as usize] = us(ens_start.elapsed());
+        resp.timings_us = timings;
+        self.send(p.request, &mut resp, layout.total_len, p.received);
     }
 
     fn reply_error(&mut self, request: Request, header: &RequestHeader, refusal: Refusal) {
