@@ -49,10 +49,18 @@ pub struct PolicyArgs {
     pub max_val_windows: usize,
     /// Smallest standard deviation used for normalisation (constant dimensions).
     pub min_std: f32,
+    /// Floor of the action std in the normalisation (`min_std` floors proprio); a larger one
+    /// keeps dimensions the demos hardly move (rotation wobble) from dominating the loss.
+    #[serde(default = "default_min_std")]
+    pub min_action_std: f32,
     /// Proprio groups the policy is not shown (`CheckpointConfig::hidden_proprio_groups`).
     #[serde(default)]
     pub hidden_proprio_groups: Vec<usize>,
     pub train: LoopConfig,
+}
+
+fn default_min_std() -> f32 {
+    1e-2
 }
 
 impl PolicyArgs {
@@ -69,6 +77,7 @@ impl PolicyArgs {
             augment: AugmentConfig::default(),
             max_val_windows: 128,
             min_std: 1e-2,
+            min_action_std: 1e-2,
             hidden_proprio_groups: Vec::new(),
             train,
         }
@@ -290,7 +299,7 @@ impl PolicyTask {
         });
         config.normalization = Normalization {
             proprio: proprio_stats,
-            actions: stats(rows, a_dim, args.min_std),
+            actions: stats(rows, a_dim, args.min_action_std),
         };
         config.validate()?;
 
