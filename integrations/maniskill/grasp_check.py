@@ -9,6 +9,11 @@ not move before the grasp). For each evaluated episode (episodes/*.json with the
 `trace`) the same offset comes from the trace. Printed: the demos' mean offset and spread, then
 per evaluated episode its close step, TCP z and the xy / z error against the demos' mean offset,
 and the closed finger width (on the object about 0.023 m, closed on nothing 0).
+
+`--reach-steps 20 30 40`: also, per evaluation and step, whether the TCP follows the actor at
+all: slope and correlation of TCP x (y) against the actor's x (y) over the episodes, and the
+median xy distance to the grasp point (actor + the demos' mean offset). A policy that reaches
+for the actor has slopes near 1 and a small distance; one blind to it slopes near 0.
 """
 from __future__ import annotations
 
@@ -75,12 +80,31 @@ def eval_offsets(eval_dir: str, actor: str) -> list[dict]:
     return out
 
 
+def reach(eval_dir: str, actor: str, step: int, ref: np.ndarray) -> dict | None:
+    tcp, pos = [], []
+    for path in sorted(glob.glob(os.path.join(eval_dir, "episodes", "*.json"))):
+        tr = json.load(open(path)).get("trace") or {}
+        if actor in tr.get("actors", {}) and len(tr["proprio"]) > step:
+            tcp.append(tr["proprio"][step][:2])
+            pos.append(tr["actors"][actor][step][:2])
+    if len(tcp) < 3:
+        return None
+    tcp, pos = np.asarray(tcp), np.asarray(pos)
+    slope = [float(np.polyfit(pos[:, i], tcp[:, i], 1)[0]) for i in range(2)]
+    corr = [float(np.corrcoef(pos[:, i], tcp[:, i])[0, 1]) for i in range(2)]
+    dist = np.linalg.norm(tcp - pos - ref[:2], axis=1)
+    return {"step": step, "episodes": len(tcp), "slope_xy": slope, "corr_xy": corr,
+            "median_dist_m": float(np.median(dist))}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--demos", required=True)
     p.add_argument("--num", type=int, default=20)
     p.add_argument("--eval", nargs="*", default=[])
     p.add_argument("--actor", default="l_shape_tool")
+    p.add_argument("--reach-steps", type=int, nargs="*", default=[],
+                   help="steps at which to test whether the TCP follows the actor (see above)")
     p.add_argument("--json", default=None, help="also write the figures here")
     a = p.parse_args(argv)
 
@@ -116,6 +140,15 @@ def main(argv=None) -> int:
             print(f"  mean error xy {np.mean(errs_xy) * 1000:.1f} mm, z {np.mean(errs_z) * 1000:+.1f} mm "
                   f"over {len(errs_xy)} closes")
         report["eval"][d] = rows
+        for step in a.reach_steps:
+            r = reach(d, a.actor, step, ref)
+            if r is None:
+                continue
+            print(f"  reach at step {step} ({r['episodes']} episodes): TCP vs {a.actor} slope x/y "
+                  f"{r['slope_xy'][0]:+.2f} / {r['slope_xy'][1]:+.2f}, correlation "
+                  f"{r['corr_xy'][0]:+.2f} / {r['corr_xy'][1]:+.2f}; median distance to the grasp "
+                  f"point {r['median_dist_m'] * 1000:.0f} mm")
+            report.setdefault("reach", {}).setdefault(d, []).append(r)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(report, f, indent=1)
