@@ -278,8 +278,9 @@ def main(argv=None) -> int:
     p.add_argument("--policy-window", type=int, default=1,
                    help="steps of history the policy sees (1: the current step only; with 10, BC on 50 demos "
                         "learned to continue the motion read from the proprio history and ignored its images; findings.md)")
-    p.add_argument("--hide-proprio-group", default="",
-                   help="proprio groups the policies are not shown (comma-separated indices; 1 = the finger widths)")
+    p.add_argument("--hide-proprio-group", default="1",
+                   help="proprio groups the policies are not shown (comma-separated indices; '' = none). Default 1, "
+                        "the finger widths: read, they made SAMTM-50 close the gripper at steps 2-8 (findings.md)")
     p.add_argument("--policy-lr", type=float, default=2e-3,
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)
