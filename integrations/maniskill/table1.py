@@ -158,6 +158,7 @@ class Experiment:
                "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "256", "--quiet"]
         if self.a.hide_proprio_group:
             cmd += ["--hide-proprio-group", self.a.hide_proprio_group]
+        cmd += ["--min-action-std", str(self.a.min_action_std)]
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
@@ -281,6 +282,9 @@ def main(argv=None) -> int:
     p.add_argument("--hide-proprio-group", default="1",
                    help="proprio groups the policies are not shown (comma-separated indices; '' = none). Default 1, "
                         "the finger widths: read, they made SAMTM-50 close the gripper at steps 2-8 (findings.md)")
+    p.add_argument("--min-action-std", type=float, default=0.1,
+                   help="action std floor of the normalisation (0.1: the rotation deltas, stds 0.02-0.04, no longer "
+                        "dominate the loss; SAMTM-50 validation 0.16 of the mean action's error instead of 0.21, findings.md)")
     p.add_argument("--policy-lr", type=float, default=2e-3,
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)
