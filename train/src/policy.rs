@@ -613,32 +613,26 @@ impl Task for PolicyTask {
             // The training mean is 0 after normalisation.
             let zeros = pred.zeros_like()?;
             base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
-            // The other windows' images with this window's tracks, proprio and targets.
+            // The other windows' images with this window's tracks, proprio and targets, and
+            // (track-guided only) their tracks with this window's images.
             let (other, _) = self.batch(sources, &augs)?;
-            let pred_other = self.policy.forward_window(
-                &PolicyWindowInput {
-                    images: &other.images,
-                    tracks: &batch.tracks,
-                    proprio: &batch.proprio,
-                    task: &batch.task,
-                },
-                false,
-            )?;
-            swapped +=
-                weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
-            // And the other windows' tracks with this window's images (track-guided only).
-            if !zero_tracks {
-                let pred_other = self.policy.forward_window(
+            let mse_with = |images: &[Tensor], tracks: &[Tensor]| -> Result<f64, TrainError> {
+                let pred = self.policy.forward_window(
                     &PolicyWindowInput {
-                        images: &batch.images,
-                        tracks: &other.tracks,
+                        images,
+                        tracks,
                         proprio: &batch.proprio,
                         task: &batch.task,
                     },
                     false,
                 )?;
-                swapped_tracks +=
-                    weight * f64::from(Self::masked_mse(&pred_other, &batch)?.to_scalar::<f32>()?);
+                Ok(f64::from(
+                    Self::masked_mse(&pred, &batch)?.to_scalar::<f32>()?,
+                ))
+            };
+            swapped += weight * mse_with(&other.images, &batch.tracks)?;
+            if !zero_tracks {
+                swapped_tracks += weight * mse_with(&batch.images, &other.tracks)?;
             }
             n += weight;
         }
