@@ -22,7 +22,7 @@ struct ViewData {
     width: u32,
     height: u32,
     rgb: Vec<u8>,
-    seg: Option<Vec<u8>>,
+    seg: Vec<u8>,
 }
 
 /// An episode in memory, in the checkpoint's view order.
@@ -95,13 +95,11 @@ impl EpisodeData {
                 width: w as u32,
                 height: h as u32,
                 rgb: view.rgb_all()[..steps * h * w * 3].to_vec(),
-                seg: Some(
-                    (0..steps)
-                        .filter_map(|t| view.seg(t))
-                        .flatten()
-                        .copied()
-                        .collect(),
-                ),
+                seg: (0..steps)
+                    .filter_map(|t| view.seg(t))
+                    .flatten()
+                    .copied()
+                    .collect(),
             });
         }
         let actions = ep
@@ -154,7 +152,7 @@ impl EpisodeData {
                 width: w as u32,
                 height: h as u32,
                 rgb,
-                seg: Some(seg),
+                seg,
             });
         }
         let proprio_dim: usize = config.policy.proprio_dims.iter().sum();
@@ -181,7 +179,7 @@ impl EpisodeData {
                     width: v.width,
                     height: v.height,
                     rgb: &v.rgb[t * px * 3..(t + 1) * px * 3],
-                    segmentation: v.seg.as_ref().map(|s| &s[t * px..(t + 1) * px]),
+                    segmentation: Some(&v.seg[t * px..(t + 1) * px]),
                 }
             })
             .collect()
