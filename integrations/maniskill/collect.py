@@ -1,9 +1,16 @@
-"""Motion-planner demonstrations with exact point tracks, written as samtm episode files.
+"""Demonstrations with exact point tracks, written as samtm episode files.
 
-    collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--speed V] [--settle K]
-            [--no-actions] [--max-steps K]
+    collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--source scripted|planner]
+            [--lift L] [--speed V] [--settle K] [--no-actions] [--max-steps K]
 
-Per seed: (1) the shipped ManiSkill motion planner solves the task in a state-only env
+With `--source scripted` (the default for PullCubeTool-v1) the demos come from scripted.py: a
+state-feedback controller that acts in pd_ee_delta_pose directly, in a state-only env,
+recording the simulator state before every step, until --settle steps after the first success
+(then (3) below). Every action is a function of the state and the current waypoint, which a
+policy can learn; the motion planner's time-parameterised actions are not (findings.md,
+session 7).
+
+With `--source planner`, per seed: (1) the shipped ManiSkill motion planner solves the task in a state-only env
 (pd_joint_pos), with its joint velocity and acceleration limits set to --speed (the shipped
 0.75 makes demos of 208-286 steps against the task's 100-step limit), except the final approach
 to a grasp, which the task file's "approach" entry slows (tasks/*.json); planning stops --settle
@@ -224,6 +231,23 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
     return rec
 
 
+def script(conv_env, seed: int, settle: int, lift: float):
+    """The scripted controller's episode in the state-only pd_ee_delta_pose env: (StepLog, None)
+    or (None, reason)."""
+    import scripted
+
+    rec = StepLog(conv_env, settle, states=True)
+    try:
+        scripted.solve(rec.env, seed, lift=lift)
+    except Solved:
+        return rec, None
+    except RuntimeError as exc:
+        return None, f"scripted controller: {exc}"
+    if rec.first_success is None:
+        return None, "scripted controller: all waypoints reached without success"
+    return rec, None
+
+
 def record(task, task_cfg, render_env, conv_env, rec, seed, args):
     """Renders the converted trajectory's states; returns (writer, success, steps)."""
     render_env.reset(seed=seed)
@@ -263,12 +287,13 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
         "action_space": space,
         "success": bool(success),
         "num_steps": 0,
-        "source": "maniskill3-motionplanner",
+        "source": "samtm-scripted" if args.source == "scripted" else "maniskill3-motionplanner",
         "extra": {
             "simulator": "mani_skill 3.0.1 physx_cpu",
-            "planner_control_mode": "pd_joint_pos",
-            "planner_speed": args.speed,
-            "planner_approach": task_cfg.get("approach"),
+            **({"scripted_lift": args.lift} if args.source == "scripted" else {
+                "planner_control_mode": "pd_joint_pos",
+                "planner_speed": args.speed,
+                "planner_approach": task_cfg.get("approach")}),
             "settle_steps": args.settle,
             "first_success_step": rec.first_success,
             "tracked_bodies": tracked.info,
@@ -316,6 +341,11 @@ def main(argv=None) -> int:
     p.add_argument("--no-actions", action="store_true", help="action-free episodes (planner data)")
     p.add_argument("--max-steps", type=int, default=0, help="cap recorded steps (smoke tests); capped episodes are kept")
     p.add_argument("--points-per-body", type=int, default=256)
+    p.add_argument("--source", choices=["scripted", "planner"], default="scripted",
+                   help="scripted: scripted.py's state-feedback controller (PullCubeTool-v1 only); "
+                        "planner: the shipped motion planner, converted to pd_ee_delta_pose")
+    p.add_argument("--lift", type=float, default=0.2,
+                   help="scripted: the tool's lift above the grasp (m; 0.10 sweeps the tool into the cube)")
     p.add_argument("--speed", type=float, default=3.0,
                    help="planner joint velocity/acceleration limits (shipped: 0.75; 0 = as shipped)")
     p.add_argument("--settle", type=int, default=5,
@@ -323,6 +353,8 @@ def main(argv=None) -> int:
     p.add_argument("--keep-failed", action="store_true", help="also write episodes whose replay did not succeed")
     args = p.parse_args(argv)
 
+    if args.source == "scripted" and args.task != "PullCubeTool-v1":
+        p.error(f"--source scripted has a controller for PullCubeTool-v1 only, not {args.task}")
     task_cfg = scene.load_task(args.task)
     os.makedirs(args.out, exist_ok=True)
     failed_path = os.path.join(args.out, "failed.jsonl")
@@ -340,9 +372,9 @@ def main(argv=None) -> int:
     if have >= args.num:
         log(f"{have} episodes already in {args.out}; nothing to do")
         return 0
-    solve = solve_fn(args.task, args.speed, task_cfg.get("approach"))
+    solve = solve_fn(args.task, args.speed, task_cfg.get("approach")) if args.source == "planner" else None
     t0 = time.time()
-    plan_env = scene.make_env(args.task, "pd_joint_pos", render=False)
+    plan_env = scene.make_env(args.task, "pd_joint_pos", render=False) if args.source == "planner" else None
     conv_env = scene.make_env(args.task, "pd_ee_delta_pose", render=False)
     render_env = scene.make_env(args.task, "pd_ee_delta_pose", render=True)
     log(f"envs ready in {time.time() - t0:.1f} s; collecting {args.num - have} more into {args.out}")
@@ -354,10 +386,16 @@ def main(argv=None) -> int:
         if os.path.exists(path_of(seed)) or seed in failed:
             continue
         t_start = time.time()
-        actions, reason = plan(plan_env, solve, seed, args.settle)
-        t_plan = time.time() - t_start
+        if args.source == "scripted":
+            rec, reason = script(conv_env, seed, args.settle, args.lift)
+            actions = rec.actions if rec is not None else None
+            t_plan, t_conv = time.time() - t_start, 0.0
+        else:
+            actions, reason = plan(plan_env, solve, seed, args.settle)
+            t_plan = time.time() - t_start
         if actions is not None:
-            rec = convert(plan_env, conv_env, actions, seed, args.settle)
+            if args.source != "scripted":
+                rec = convert(plan_env, conv_env, actions, seed, args.settle)
             t_conv = time.time() - t_start - t_plan
             if rec.first_success is None and not (args.max_steps or args.keep_failed):
                 reason = f"converted pd_ee_delta_pose trajectory does not succeed ({len(rec.actions)} steps)"
@@ -381,7 +419,8 @@ def main(argv=None) -> int:
         log(f"wrote {len(timings)} episodes, {np.mean(timings):.1f} s per episode "
             f"(min {np.min(timings):.1f}, max {np.max(timings):.1f})")
     for env in (plan_env, conv_env, render_env):
-        env.close()
+        if env is not None:
+            env.close()
     if have < args.num:
         log(f"only {have} of {args.num} episodes after {max_seeds} seeds")
         return 1

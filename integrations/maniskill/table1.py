@@ -91,6 +91,7 @@ class Experiment:
     # -- stages -------------------------------------------------------------------------------
     def collect(self) -> None:
         base = [os.path.join(HERE, "collect"), "--task", TASK, "--out", self.demos,
+                "--source", self.a.demo_source, "--lift", str(self.a.lift),
                 "--speed", str(self.a.speed), "--settle", str(self.a.settle)]
         jobs = max(1, self.a.jobs)
         if jobs > 1:
@@ -98,7 +99,7 @@ class Experiment:
             # from seed 0 that fills what is missing: the files stay in seed order, so "the
             # first 5 / 50 demos" are the same seeds as with one collector.
             share = -(-self.a.demos // jobs)
-            span = int(share * 1.15) + 5
+            span = int(share * 1.5) + 5  # scripted demos: about 70 % of seeds succeed
             procs = []
             for j in range(jobs):
                 cmd = base + ["--num", str(share), "--seed-start", str(j * span), "--max-seeds", str(span)]
@@ -109,8 +110,8 @@ class Experiment:
                 proc.wait()
         run(base + ["--num", str(self.a.demos)], self.path("logs", "collect.log"))
         files = sorted(f for f in os.listdir(self.demos) if f.endswith(".safetensors"))
-        mark_done(self.path("collect"), {"episodes": len(files), "speed": self.a.speed,
-                                         "settle": self.a.settle})
+        mark_done(self.path("collect"), {"episodes": len(files), "source": self.a.demo_source,
+                                         "lift": self.a.lift, "speed": self.a.speed, "settle": self.a.settle})
 
     def replay(self) -> None:
         files = sorted(os.path.join(self.demos, f) for f in os.listdir(self.demos) if f.endswith(".safetensors"))
@@ -269,7 +270,11 @@ def main(argv=None) -> int:
                    help="stages run side by side, each on one compute thread (2 on a 2-core machine: "
                         "about 1.7x the throughput of one stage on 2 threads)")
     p.add_argument("--demos", type=int, default=250)
-    p.add_argument("--speed", type=float, default=3.0, help="planner joint velocity/acceleration limits")
+    p.add_argument("--demo-source", choices=["scripted", "planner"], default="scripted",
+                   help="scripted: the state-feedback controller of scripted.py (a state MLP clones it, it does not "
+                        "clone the motion planner's demos; findings.md, session 7); planner: the shipped motion planner")
+    p.add_argument("--lift", type=float, default=0.2, help="scripted demos: the tool's lift (m)")
+    p.add_argument("--speed", type=float, default=3.0, help="planner joint velocity/acceleration limits (--demo-source planner)")
     p.add_argument("--settle", type=int, default=5, help="steps kept after the first success")
     p.add_argument("--planner-steps", type=int, default=3000)
     p.add_argument("--planner-batch", type=int, default=32)

@@ -1,0 +1,138 @@
+"""Scripted state-feedback demonstrations for PullCubeTool-v1, directly in pd_ee_delta_pose.
+
+Why not the motion planner: its trajectories are time-parameterised (accelerate, cruise,
+decelerate along a planned path, holds of fixed length), so the action at a state depends on
+where in the profile the arm is, which a policy that sees the state cannot know. A small MLP on
+the *true* state (TCP pose and the tool's and cube's poses) trained on 50 such demos fits them to
+validation MSE 0.04 and still succeeds in 0 of 20 episodes (findings.md, session 7); in closed
+loop it runs ahead of the profile, closes early and overshoots the 0.35 m lift into states no
+demo visits. Here every action is a function of the state and the current waypoint: a
+proportional step towards the waypoint (capped), a rotation step towards the grasp orientation,
+the gripper open until the grasp; the waypoint advances once reached. The waypoints are the
+shipped solution's (ManiSkill's motion-planning example: reach 5 cm above the grasp, grasp, lift,
+move behind the cube, lower, pull 0.35 m), with a lower lift (default 0.10 m instead of 0.35).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0.1 m
+ROT_SCALE = 0.1  # ... and rotates it 0.1 rad
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    cos = np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    n = np.linalg.norm(axis)
+    if n < 1e-9:  # 180 degrees: any axis of r + I
+        w, v = np.linalg.eigh((r + np.eye(3)) / 2)
+        return v[:, -1] * angle
+    return axis / n * angle
+
+
+class Waypoint:
+    def __init__(self, name, p, q, gripper, tol=0.01, hold=0, max_steps=60, until_success=False):
+        self.name, self.p, self.q, self.gripper = name, np.asarray(p, float), q, gripper
+        self.tol, self.hold, self.max_steps, self.until_success = tol, hold, max_steps, until_success
+
+
+class ScriptedPullCubeTool:
+    """The controller for one episode; `waypoints()` reads the scene at its first call of a
+    phase (the cube's position once the tool is lifted, as the shipped solution does)."""
+
+    def __init__(self, env, lift: float = 0.10, max_step: float = 0.5, gain: float = 1.0):
+        self.env, self.u = env, env.unwrapped
+        self.lift, self.max_step, self.gain = lift, max_step, gain
+
+    def grasp_pose(self):
+        import sapien
+        from mani_skill.examples.motionplanning.base_motionplanner.utils import (
+            compute_grasp_info_by_obb, get_actor_obb)
+
+        u = self.u
+        obb = get_actor_obb(u.l_shape_tool)
+        approaching = np.array([0, 0, -1])
+        closing_target = u.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+        info = compute_grasp_info_by_obb(obb, approaching=approaching, target_closing=closing_target, depth=0.03)
+        pose = u.agent.build_grasp_pose(approaching, info["closing"], u.l_shape_tool.pose.sp.p)
+        return pose * sapien.Pose([0.02, 0, 0])
+
+    def plan(self):
+        """The waypoints, in order (the later ones from the cube's position at reset; the cube
+        does not move before the pull)."""
+        import sapien
+
+        u = self.u
+        grasp = self.grasp_pose()
+        q = grasp.q
+        reach = grasp * sapien.Pose([0, 0, -0.05])
+        cube = u.cube.pose.sp.p
+        lift_p = grasp.p + np.array([0, 0, self.lift])
+        behind_x = cube[0] - (u.hook_length + u.cube_half_size)
+        hook_p = np.array([behind_x, cube[1] - 0.067, cube[2]])
+        # Straight above the hook pose, then straight down: with a low lift, the shipped
+        # solution's diagonal descent from over the cube sweeps the tool into it.
+        approach_p = np.array([hook_p[0], hook_p[1], lift_p[2]])
+        pull_p = hook_p + np.array([-0.35, 0, 0])
+        return [
+            Waypoint("reach", reach.p, q, 1.0, tol=0.01),
+            Waypoint("descend", grasp.p, q, 1.0, tol=0.004),
+            Waypoint("close", grasp.p, q, -1.0, tol=1.0, hold=4),
+            Waypoint("lift", lift_p, q, -1.0, tol=0.015),
+            Waypoint("approach", approach_p, q, -1.0, tol=0.015),
+            Waypoint("lower", hook_p, q, -1.0, tol=0.01),
+            Waypoint("pull", pull_p, q, -1.0, tol=0.005, max_steps=120, until_success=True),
+        ]
+
+    def action(self, wp: Waypoint) -> tuple[np.ndarray, float]:
+        """The action towards `wp` from the current state and the position error (m)."""
+        tcp = self.u.agent.tcp.pose.raw_pose[0].cpu().numpy()
+        err = wp.p - tcp[:3]
+        step = self.gain * err / POS_SCALE
+        n = np.linalg.norm(step)
+        if n > self.max_step:
+            step *= self.max_step / n
+        r_err = _rotation_vector(_quat_to_matrix(np.asarray(wp.q, float)) @ _quat_to_matrix(tcp[3:7]).T)
+        # Measured (mani_skill 3.0.1, physx_cpu): a positive rotation action turns the TCP by a
+        # negative angle about that root axis, so the step towards the target is -error.
+        rot = np.clip(-r_err / ROT_SCALE, -1, 1)
+        return np.concatenate([step, rot, [wp.gripper]]).astype(np.float32), float(np.linalg.norm(err))
+
+
+def solve(env, seed: int, lift: float = 0.10, max_step: float = 0.5, max_total: int = 400):
+    """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
+    stops it once the task has succeeded long enough). Returns the waypoint names and the step
+    each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
+    env.reset(seed=seed)
+    ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step)
+    reached, total = [], 0
+    for wp in ctl.plan():
+        held = 0
+        for k in range(wp.max_steps):
+            act, err = ctl.action(wp)
+            if err < wp.tol and not wp.until_success:
+                if held >= wp.hold:
+                    break
+                held += 1
+            env.step(act)
+            total += 1
+            if total >= max_total:
+                raise RuntimeError(f"no success in {max_total} steps (phase {wp.name})")
+        else:
+            if not wp.until_success:
+                raise RuntimeError(f"waypoint {wp.name} not reached in {wp.max_steps} steps (error {err * 1000:.0f} mm)")
+        reached.append((wp.name, total))
+    return reached

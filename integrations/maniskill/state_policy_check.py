@@ -1,0 +1,229 @@
+"""Sanity step 2 without vision: can the demonstrations be cloned at all from the true state?
+
+Trains a small MLP (PyTorch, CPU) on the same action-labelled demos as the sanity policies, but
+with privileged inputs instead of images and tracks: the TCP pose (the policy's proprio, finger
+widths left out as in the table's policies) and the tool's and cube's poses at reset (read from
+the simulator reset with each demo's seed; the replay check shows the reset reproduces the
+scene). Then it runs the MLP closed loop in the simulator, one action per step, and prints the
+success rate. A state policy that succeeds says the demos, the action alignment and the
+controller are learnable and a failing vision policy fails at perception; one that fails says
+the problem is in the demos or in cloning them.
+
+    state_policy_check.py --demos DIR [--train 50] [--episodes 20] [--target delta|absolute]
+
+`--target absolute` regresses the position part as a target point (TCP position + the stored
+delta x 0.1 m, the controller's scale) and converts it back to a delta in closed loop: the same
+demos, a target that does not depend on the velocity profile.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import samtm_episode  # noqa: E402
+import scene  # noqa: E402
+
+TASK = "PullCubeTool-v1"
+POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0.1 m
+
+
+def scene_state(env) -> np.ndarray:
+    """Tool position, tool yaw (sin, cos) and cube position at the current state."""
+    u = env.unwrapped
+    tool = u.scene.actors["l_shape_tool"].pose.raw_pose[0].cpu().numpy()
+    cube = u.scene.actors["cube"].pose.raw_pose[0].cpu().numpy()
+    w, x, y, z = tool[3:7]
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.array([tool[0], tool[1], np.sin(yaw), np.cos(yaw), cube[0], cube[1]], np.float32)
+
+
+def scene_state_z(env) -> float:
+    return float(env.unwrapped.scene.actors["l_shape_tool"].pose.raw_pose[0, 2])
+
+
+def features(proprio: np.ndarray, prev: np.ndarray, state0: np.ndarray, t: int, extra: set) -> np.ndarray:
+    """TCP pose + scene at reset; with `velocity` the TCP pose's change since the last step, with
+    `time` the step index / 100 (the demos are time-parameterised; a pose alone does not say
+    whether the arm is speeding up or slowing down)."""
+    parts = [proprio[:7], state0]
+    if "velocity" in extra:
+        parts.append((proprio[:7] - prev[:7]) * 10)
+    if "fingers" in extra:
+        parts.append(proprio[7:9] * 25)
+    if "time" in extra:
+        parts.append(np.array([t / 100], np.float32))
+    return np.concatenate(parts).astype(np.float32)
+
+
+def load_demos(paths, env, extra: set):
+    xs, ys = [], []
+    for path in paths:
+        meta, t = samtm_episode.read_episode(path)
+        env.reset(seed=meta["seed"])
+        s0 = scene_state(env)
+        proprio, actions = t["proprio"], t["actions"]
+        n = len(actions)
+        xs.append(np.stack([features(proprio[i], proprio[max(i - 1, 0)], s0, i, extra) for i in range(n)]))
+        ys.append(actions[:n].astype(np.float32))
+    return xs, ys
+
+
+def scripted_demos(env, n: int, lift: float, extra: set):
+    """`n` successful scripted demos (scripted.py) from seed 0 up, recorded in memory."""
+    import collect
+    import scripted
+
+    xs, ys, seed = [], [], 0
+    while len(xs) < n:
+        rec = collect.StepLog(env, 5, states=True)
+        try:
+            scripted.solve(rec.env, seed, lift=lift)
+        except collect.Solved:
+            env.reset(seed=seed)
+            s0 = scene_state(env)
+            p = np.stack(rec.proprio)
+            xs.append(np.stack([features(p[i], p[max(i - 1, 0)], s0, i, extra) for i in range(len(p))]))
+            ys.append(np.stack(rec.actions).astype(np.float32))
+        except RuntimeError:
+            pass
+        seed += 1
+    return xs, ys
+
+
+def chunked(y: np.ndarray, k: int) -> np.ndarray:
+    """(n, A) -> (n, k*A): the actions t..t+k-1 of every step, the last one repeated at the end."""
+    idx = np.minimum(np.arange(len(y))[:, None] + np.arange(k)[None], len(y) - 1)
+    return y[idx].reshape(len(y), -1)
+
+
+def to_target(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    y = a.copy()
+    y[:, :3] = x[:, :3] + POS_SCALE * a[:, :3]
+    return y
+
+
+def from_target(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    a = y.copy()
+    a[:3] = np.clip((y[:3] - x[:3]) / POS_SCALE, -1, 1)
+    return a
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demos", default=None, help="folder of action-labelled episode files")
+    ap.add_argument("--scripted-lift", type=float, default=None,
+                    help="instead of --demos: scripted demos (scripted.py) with this lift, made in memory")
+    ap.add_argument("--train", type=int, default=50, help="first N demos (seed order) to train on")
+    ap.add_argument("--val", type=int, default=3, help="the next N demos, held out")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed-start", type=int, default=100_000)
+    ap.add_argument("--horizon", type=int, default=220)
+    ap.add_argument("--steps", type=int, default=4000, help="training steps (batch 256)")
+    ap.add_argument("--target", choices=["delta", "absolute"], default="delta")
+    ap.add_argument("--extra", nargs="*", default=[], choices=["velocity", "time", "fingers"],
+                    help="inputs beyond pose and scene (see features())")
+    ap.add_argument("--chunk", type=int, default=1, help="actions predicted per step (k)")
+    ap.add_argument("--decay", type=float, default=0.01, help="temporal ensembling w_i = exp(-m i), i = 0 oldest")
+    ap.add_argument("--min-std", type=float, default=0.1, help="action std floor (as samtm-train)")
+    ap.add_argument("--json", default=None, help="write the summary here")
+    a = ap.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    env = scene.make_env(TASK, "pd_ee_delta_pose", render=False)
+    extra = set(a.extra)
+    if a.scripted_lift is not None:
+        xs, ys = scripted_demos(env, a.train + a.val, a.scripted_lift, extra)
+    else:
+        files = sorted(glob.glob(os.path.join(a.demos or ".", "*.safetensors")))
+        if len(files) < a.train + a.val:
+            raise SystemExit(f"{a.demos}: {len(files)} demos, need {a.train + a.val}")
+        xs, ys = load_demos(files[: a.train + a.val], env, extra)
+    if a.target == "absolute":
+        ys = [to_target(x, y) for x, y in zip(xs, ys)]
+    x_tr, y_tr = np.concatenate(xs[: a.train]), np.concatenate(ys[: a.train])
+    xm, xsd = x_tr.mean(0), np.maximum(x_tr.std(0), 1e-3)
+    ym, ysd = y_tr.mean(0), np.maximum(y_tr.std(0), a.min_std)
+    if a.target == "absolute":
+        ysd[:3] = np.maximum(y_tr[:, :3].std(0), 0.01)
+    ym, ysd = np.tile(ym, a.chunk), np.tile(ysd, a.chunk)
+    ys = [chunked(y, a.chunk) for y in ys]
+    y_tr, x_va, y_va = np.concatenate(ys[: a.train]), np.concatenate(xs[a.train:]), np.concatenate(ys[a.train:])
+    norm_x = lambda v: torch.tensor((v - xm) / xsd)  # noqa: E731
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x_tr.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
+        torch.nn.Linear(256, 256), torch.nn.GELU(), torch.nn.Linear(256, y_tr.shape[1]),
+    )
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps)
+    X, Y = norm_x(x_tr), torch.tensor((y_tr - ym) / ysd)
+    Xv, Yv = norm_x(x_va), torch.tensor((y_va - ym) / ysd)
+    t0 = time.time()
+    for step in range(a.steps):
+        idx = torch.randint(0, len(X), (256,))
+        loss = ((net(X[idx]) - Y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        val = float(((net(Xv) - Yv) ** 2).mean())
+        mean_val = float((Yv ** 2).mean())
+    print(f"trained {a.steps} steps in {time.time() - t0:.0f} s on {len(X)} frames: train loss {float(loss.detach()):.4f}, "
+          f"validation MSE {val:.4f} (mean action {mean_val:.4f})", flush=True)
+
+    net.eval()
+    u = env.unwrapped
+    import collect
+
+    results = []
+    for k in range(a.episodes):
+        seed = a.seed_start + k
+        env.reset(seed=seed)
+        s0 = scene_state(env)
+        success_step, first_close, tool_z0, tool_lift = None, None, float(scene_state_z(env)), 0.0
+        prev = collect.proprio_of(u)
+        chunks = []  # (step predicted, (k, A) actions)
+        for t in range(a.horizon):
+            p = collect.proprio_of(u)
+            x = features(p, prev, s0, t, extra)
+            prev = p
+            with torch.no_grad():
+                y = (net(norm_x(x[None]))[0].numpy() * ysd + ym).reshape(a.chunk, -1)
+            chunks = [(t0, c) for t0, c in chunks if t - t0 < a.chunk] + [(t, y)]
+            w = np.exp(-a.decay * np.arange(len(chunks)))
+            y = sum(wi * c[t - t0] for wi, (t0, c) in zip(w, chunks)) / w.sum()
+            act = from_target(x, y) if a.target == "absolute" else np.clip(y, -1, 1)
+            if act[6] < 0 and first_close is None:
+                first_close = t
+            env.step(act.astype(np.float32))
+            tool_lift = max(tool_lift, float(scene_state_z(env)) - tool_z0)
+            if bool(np.asarray(u.evaluate()["success"].cpu()).reshape(-1)[0]):
+                success_step = t + 1
+                break
+        results.append({"seed": seed, "success": success_step is not None, "steps": success_step,
+                        "first_close": first_close, "tool_lift_m": round(tool_lift, 3)})
+        print(f"seed {seed}: {'success at step ' + str(success_step) if success_step else 'failure'}, "
+              f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
+    n_ok = sum(r["success"] for r in results)
+    summary = {"demos": a.train, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
+               "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}
+    print(f"state policy ({a.target} targets, extra inputs {sorted(extra)}, chunk {a.chunk}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
+    if a.json:
+        with open(a.json + ".tmp", "w") as f:
+            json.dump(summary, f, indent=1)
+        os.replace(a.json + ".tmp", a.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,44 @@
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import scripted  # noqa: E402
+
+
+def _axis_angle_matrix(v):
+    angle = np.linalg.norm(v)
+    k = v / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+@pytest.mark.parametrize("v", [[0.1, 0, 0], [0.02, -0.3, 0.05], [1.0, 1.0, -0.5]])
+def test_rotation_vector_inverts_axis_angle(v):
+    v = np.array(v)
+    assert np.allclose(scripted._rotation_vector(_axis_angle_matrix(v)), v, atol=1e-6)
+
+
+def test_quaternion_matrix_is_a_rotation_and_wxyz():
+    q = np.array([0.0, 1.0, 0.0, 0.0])  # 180 degrees about x, (w, x, y, z)
+    r = scripted._quat_to_matrix(q)
+    assert np.allclose(r, np.diag([1.0, -1.0, -1.0]))
+    q = np.array([0.3, -0.5, 0.2, 0.6])
+    r = scripted._quat_to_matrix(q / np.linalg.norm(q))
+    assert np.allclose(r @ r.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(r), 1.0)
+
+
+def test_scripted_controller_solves_seed_0_in_the_simulator():
+    pytest.importorskip("mani_skill")
+    import collect
+    import scene
+
+    env = scene.make_env("PullCubeTool-v1", "pd_ee_delta_pose", render=False)
+    rec = collect.StepLog(env, 5, states=False)
+    with pytest.raises(collect.Solved):
+        scripted.solve(rec.env, 0, lift=0.2)
+    # Shorter than the task's registered 100-step limit (the motion planner needs 126+).
+    assert rec.first_success is not None and rec.first_success < 100
+    env.close()
