@@ -280,10 +280,12 @@ def main(argv=None) -> int:
     p.add_argument("--planner-batch", type=int, default=32)
     p.add_argument("--planner-lr", type=float, default=5e-4)
     p.add_argument("--policy-steps", type=int, default=1300)
-    p.add_argument("--policy-batch", type=int, default=32, help="windows per policy step")
-    p.add_argument("--policy-window", type=int, default=1,
-                   help="steps of history the policy sees (1: the current step only; with 10, BC on 50 demos "
-                        "learned to continue the motion read from the proprio history and ignored its images; findings.md)")
+    p.add_argument("--policy-batch", type=int, default=16,
+                   help="windows per policy step (16 windows x 2 steps: the 32 frames per step of earlier runs)")
+    p.add_argument("--policy-window", type=int, default=2,
+                   help="steps of history the policy sees (2: the current step and the last one, so the policy "
+                        "sees the arm's motion; a state MLP needs it to clone the scripted demos, 13/20 vs 0/20; with "
+                        "10 steps BC on the motion-planner demos copied its proprio history and ignored its images; findings.md)")
     p.add_argument("--hide-proprio-group", default="1",
                    help="proprio groups the policies are not shown (comma-separated indices; '' = none). Default 1, "
                         "the finger widths: read, they made SAMTM-50 close the gripper at steps 2-8 (findings.md)")
@@ -297,8 +299,9 @@ def main(argv=None) -> int:
     p.add_argument("--sanity-episodes", type=int, default=20)
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--eval-seed-start", type=int, default=100_000)
-    p.add_argument("--horizon", type=int, default=220,
-                   help="evaluation step cap, the same for every method (<= 2x the mean demo length)")
+    p.add_argument("--horizon", type=int, default=150,
+                   help="evaluation step cap, the same for every method (<= 2x the mean demo length: scripted "
+                        "demos, mean 78 steps; 220 for the motion planner's 126)")
     args = p.parse_args(argv)
     exp = Experiment(args)
     # One driver per data folder: two would train into the same run folders.

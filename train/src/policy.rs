@@ -504,6 +504,22 @@ impl PolicyTask {
         let denom = (batch.mask.sum_all()? * (k * a) as f64)?.clamp(1e-6, f64::MAX)?;
         Ok((se / denom)?)
     }
+
+    /// The masked MSE of every action dimension apart (A values), to see the reach dimensions
+    /// apart from the rotation and gripper ones.
+    fn masked_mse_per_dim(pred: &Tensor, batch: &PolicyBatch) -> Result<Vec<f64>, TrainError> {
+        let (_, _, k, _) = pred.dims4()?;
+        let se = (pred - &batch.targets)?
+            .sqr()?
+            .broadcast_mul(&batch.mask)?
+            .sum((0, 1, 2))?;
+        let denom = (f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?) * k as f64).max(1e-6);
+        Ok(se
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(|v| f64::from(v) / denom)
+            .collect())
+    }
 }
 
 struct PolicyBatch {
@@ -603,6 +619,7 @@ impl Task for PolicyTask {
         let (mut mse, mut base, mut swapped, mut n) = (0f64, 0f64, 0f64, 0f64);
         let zero_tracks = self.config.policy.zero_tracks;
         let mut swapped_tracks = 0f64;
+        let mut per_dim = vec![0f64; self.config.policy.action_dim];
         let size = self.args.batch.max(1);
         for (chunk, sources) in val.chunks(size).zip(swapped_sources.chunks(size)) {
             let augs = vec![SampleAugment::none(views); chunk.len()];
@@ -610,6 +627,12 @@ impl Task for PolicyTask {
             let pred = self.forward(&batch, false)?;
             let weight = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?);
             mse += weight * f64::from(Self::masked_mse(&pred, &batch)?.to_scalar::<f32>()?);
+            for (acc, v) in per_dim
+                .iter_mut()
+                .zip(Self::masked_mse_per_dim(&pred, &batch)?)
+            {
+                *acc += weight * v;
+            }
             // The training mean is 0 after normalisation.
             let zeros = pred.zeros_like()?;
             base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
@@ -644,6 +667,9 @@ impl Task for PolicyTask {
         ];
         if !zero_tracks {
             parts.push(("swapped_tracks_mse".into(), swapped_tracks / n));
+        }
+        for (i, v) in per_dim.iter().enumerate() {
+            parts.push((format!("action_mse_dim{i}"), v / n));
         }
         Ok(Some(ValLoss {
             loss: mse / n,
