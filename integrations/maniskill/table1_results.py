@@ -64,6 +64,7 @@ def demo_lengths(demos: str) -> dict | None:
     return {
         "episodes": len(metas), "seeds": [int(metas[0]["seed"]), int(metas[-1]["seed"])],
         "seeds_skipped": n_failed,
+        "source": metas[0].get("source"), "lift": metas[0]["extra"].get("scripted_lift"),
         "speed": metas[0]["extra"].get("planner_speed"), "settle": metas[0]["extra"].get("settle_steps"),
         "approach": metas[0]["extra"].get("planner_approach"),
         "steps": {"mean": round(float(steps.mean()), 1), "min": int(steps.min()), "max": int(steps.max()),
@@ -183,7 +184,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--horizon", type=int, default=220)
+    p.add_argument("--horizon", type=int, default=150)
     args = p.parse_args(argv)
     data, out = os.path.abspath(args.data), os.path.abspath(args.out)
     os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
@@ -257,11 +258,16 @@ def main(argv=None) -> int:
             md.append(f"3. Planner {v}: not trained yet.")
     if lengths:
         s = lengths["steps"]
+        if lengths.get("source") == "samtm-scripted":
+            how = (f"{lengths['episodes']} successful scripted demos (`scripted.py`; seeds {lengths['seeds'][0]}-"
+                   f"{lengths['seeds'][1]}, {lengths['seeds_skipped']} seeds skipped: the controller stopped at an "
+                   f"unreachable waypoint), lift {lengths['lift']} m, ")
+        else:
+            how = (f"{lengths['episodes']} successful demos (seeds {lengths['seeds'][0]}-{lengths['seeds'][1]}, "
+                   f"{lengths['seeds_skipped']} seeds skipped by the planner), planner speed {lengths['speed']}"
+                   f"{approach_text(lengths.get('approach'))}, ")
         md += ["", "## Demonstrations", "",
-               f"{lengths['episodes']} successful demos (seeds {lengths['seeds'][0]}-{lengths['seeds'][1]}, "
-               f"{lengths['seeds_skipped']} seeds skipped by the planner), planner speed {lengths['speed']}"
-               f"{approach_text(lengths.get('approach'))}, "
-               f"cut {lengths['settle']} steps after the first success: length mean {s['mean']}, "
+               how + f"cut {lengths['settle']} steps after the first success: length mean {s['mean']}, "
                f"min {s['min']}, p10 {s['p10']}, median {s['p50']}, p90 {s['p90']}, max {s['max']}; "
                f"{lengths['within_100']} of {lengths['episodes']} within the registered 100 steps. "
                f"Horizon for every method: {args.horizon} steps (<= 2 x the mean length).", "",
@@ -271,7 +277,8 @@ def main(argv=None) -> int:
         if t is None:
             continue
         fv = t["final_val"] or {}
-        parts = ", ".join(f"{k} {v:.4g}" for k, v in fv.items() if k != "step")
+        # The per-dimension figures stay in results.json; the table keeps the summary ones.
+        parts = ", ".join(f"{k} {v:.4g}" for k, v in fv.items() if k != "step" and "_dim" not in k)
         md.append(f"| {name} | {t['step']} | {t['seconds']} | {t['samples_per_s_median']} | {parts} |")
     if os.path.exists(os.path.join(out, "success.png")):
         md += ["", "![success per method](success.png)"]
