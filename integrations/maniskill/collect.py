@@ -389,7 +389,7 @@ def main(argv=None) -> int:
         if args.source == "scripted":
             rec, reason = script(conv_env, seed, args.settle, args.lift)
             actions = rec.actions if rec is not None else None
-            t_plan, t_conv = time.time() - t_start, 0.0
+            t_plan = time.time() - t_start
         else:
             actions, reason = plan(plan_env, solve, seed, args.settle)
             t_plan = time.time() - t_start

@@ -29,9 +29,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import samtm_episode  # noqa: E402
 import scene  # noqa: E402
+from scripted import POS_SCALE  # noqa: E402  (the controller's position scale, 0.1 m)
 
 TASK = "PullCubeTool-v1"
-POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0.1 m
 
 
 def scene_state(env) -> np.ndarray:
