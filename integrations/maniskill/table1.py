@@ -99,7 +99,7 @@ class Experiment:
             # from seed 0 that fills what is missing: the files stay in seed order, so "the
             # first 5 / 50 demos" are the same seeds as with one collector.
             share = -(-self.a.demos // jobs)
-            span = int(share * 1.5) + 5  # scripted demos: about 70 % of seeds succeed
+            span = int(share * 1.5) + 5  # scripted demos: 87 % of seeds succeed (70 % on the first 20)
             procs = []
             for j in range(jobs):
                 cmd = base + ["--num", str(share), "--seed-start", str(j * span), "--max-seeds", str(span)]
