@@ -389,10 +389,9 @@ def main(argv=None) -> int:
         if args.source == "scripted":
             rec, reason = script(conv_env, seed, args.settle, args.lift)
             actions = rec.actions if rec is not None else None
-            t_plan = time.time() - t_start
         else:
             actions, reason = plan(plan_env, solve, seed, args.settle)
-            t_plan = time.time() - t_start
+        t_plan = time.time() - t_start
         if actions is not None:
             if args.source != "scripted":
                 rec = convert(plan_env, conv_env, actions, seed, args.settle)

@@ -10,7 +10,8 @@ demo visits. Here every action is a function of the state and the current waypoi
 proportional step towards the waypoint (capped), a rotation step towards the grasp orientation,
 the gripper open until the grasp; the waypoint advances once reached. The waypoints are the
 shipped solution's (ManiSkill's motion-planning example: reach 5 cm above the grasp, grasp, lift,
-move behind the cube, lower, pull 0.35 m), with a lower lift (default 0.10 m instead of 0.35).
+move behind the cube, lower, pull 0.35 m), with a lower lift (default 0.2 m instead of 0.35;
+0.10 m sweeps the tool into the cube).
 """
 from __future__ import annotations
 
@@ -50,10 +51,10 @@ class Waypoint:
 
 
 class ScriptedPullCubeTool:
-    """The controller for one episode; `waypoints()` reads the scene at its first call of a
-    phase (the cube's position once the tool is lifted, as the shipped solution does)."""
+    """The controller for one episode: `plan()` reads the waypoints from the scene at reset,
+    `action()` steps towards one."""
 
-    def __init__(self, env, lift: float = 0.10, max_step: float = 0.5, gain: float = 1.0):
+    def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0):
         self.env, self.u = env, env.unwrapped
         self.lift, self.max_step, self.gain = lift, max_step, gain
 
@@ -112,7 +113,7 @@ class ScriptedPullCubeTool:
         return np.concatenate([step, rot, [wp.gripper]]).astype(np.float32), float(np.linalg.norm(err))
 
 
-def solve(env, seed: int, lift: float = 0.10, max_step: float = 0.5, max_total: int = 400):
+def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough). Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""

@@ -626,11 +626,10 @@ impl Task for PolicyTask {
             let (batch, _) = self.batch(chunk, &augs)?;
             let pred = self.forward(&batch, false)?;
             let weight = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?);
-            mse += weight * f64::from(Self::masked_mse(&pred, &batch)?.to_scalar::<f32>()?);
-            for (acc, v) in per_dim
-                .iter_mut()
-                .zip(Self::masked_mse_per_dim(&pred, &batch)?)
-            {
+            // The action MSE is the mean over the dimensions' (the same denominators).
+            let dims = Self::masked_mse_per_dim(&pred, &batch)?;
+            mse += weight * dims.iter().sum::<f64>() / dims.len().max(1) as f64;
+            for (acc, v) in per_dim.iter_mut().zip(dims) {
                 *acc += weight * v;
             }
             // The training mean is 0 after normalisation.
