@@ -25,6 +25,26 @@ use samtm_train::train_loop::{LoopConfig, RunOptions};
 #[global_allocator]
 static GLOBAL: MiMalloc = MiMalloc;
 
+// mimalloc (v3, the default of libmimalloc-sys 0.1.49) hands freed pages back to the OS after
+// a delay, and the next step's buffers fault them in again, zeroed: 5-10 % of a policy step
+// went to `clear_page` in `perf`. Training holds about the same buffers every step, so keeping
+// them is free; measured with `samtm-train bench --policy-batch 16 --window 2`: policy 38-39 ->
+// 45-53 samples/s (docs/training.md).
+#[allow(unsafe_code)]
+extern "C" {
+    fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+}
+/// `mi_option_purge_delay` in mimalloc v3's `mi_option_e` (include/mimalloc.h).
+const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
+
+#[allow(unsafe_code)]
+fn keep_freed_pages() {
+    // SAFETY: mi_option_set stores one integer in mimalloc's option table (thread-safe, any
+    // time); -1 is its documented "never purge". The symbol is mimalloc's own, linked through
+    // the global allocator's crate.
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "samtm-train",
@@ -307,6 +327,9 @@ fn fmt(v: Option<f64>) -> String {
 }
 
 fn main() -> anyhow::Result<()> {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        keep_freed_pages();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
