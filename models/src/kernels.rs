@@ -1,5 +1,6 @@
-//! Fused CPU kernels with analytic backward passes: layer norm, softmax over the last dim and
-//! exact (erf) GELU, as candle `CustomOp`s.
+//! Fused CPU kernels with analytic backward passes: layer norm, softmax over the last dim,
+//! exact (erf) GELU, batch norm over rows (+ ReLU), dropout and whole scaled dot-product
+//! attention, as candle `CustomOp`s.
 //!
 //! candle 0.11's fused layer norm and softmax have no backward pass, so a training graph had to
 //! use composed versions (a dozen element-wise ops, each a serial loop with its own buffer and
@@ -23,7 +24,9 @@ use crate::error::Result;
 const MIN_ELEMS_PER_TASK: usize = 16 * 1024;
 
 /// Element types the kernels run on.
-trait Elem: WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync {
+trait Elem:
+    WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync + 'static
+{
     fn erf(self) -> Self;
 }
 
@@ -479,6 +482,989 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     Ok(x.apply_op1(Gelu)?)
 }
 
+// ---------------------------------------------------------------------------------------------
+// Batch norm over rows (training mode): every column normalised with the mean and biased
+// variance of that column over all rows, then y = xhat * w + b, optionally ReLU'd. This is
+// BatchNorm2d on a channels-last (pixels, channels) matrix. candle_nn's BatchNorm wants the
+// channels at dim 1 and builds a dozen graph nodes on the full activation (transposes,
+// contiguous copies, broadcast ops), each with its own buffers and its own backward: on the
+// policy's 64x64x8 feature maps that was most of a training step.
+
+struct RowBatchNorm {
+    eps: f64,
+    relu: bool,
+}
+
+/// Per-column (mean, biased variance) over the rows of an (n, d) matrix, accumulated in f64
+/// (a column can span hundreds of thousands of rows), in two passes.
+fn column_stats<T: Elem>(x: &[T], d: usize) -> (Vec<f64>, Vec<f64>) {
+    let rows = x.len() / d.max(1);
+    let per = rows_per_task(d) * d;
+    let sum_cols = |f: &(dyn Fn(usize, T) -> f64 + Sync)| -> Vec<f64> {
+        x.par_chunks(per)
+            .map(|xs| {
+                let mut acc = vec![0f64; d];
+                for row in xs.chunks_exact(d) {
+                    for (i, (a, &v)) in acc.iter_mut().zip(row).enumerate() {
+                        *a += f(i, v);
+                    }
+                }
+                acc
+            })
+            .reduce(
+                || vec![0f64; d],
+                |mut a, b| {
+                    for (x, y) in a.iter_mut().zip(b) {
+                        *x += y;
+                    }
+                    a
+                },
+            )
+    };
+    let n = rows.max(1) as f64;
+    let mean: Vec<f64> = sum_cols(&|_, v| WithDType::to_f64(v))
+        .into_iter()
+        .map(|s| s / n)
+        .collect();
+    let var: Vec<f64> = sum_cols(&|i, v| {
+        let c = WithDType::to_f64(v) - mean[i];
+        c * c
+    })
+    .into_iter()
+    .map(|s| s / n)
+    .collect();
+    (mean, var)
+}
+
+/// Per-column (mean, 1 / sqrt(var + eps)) in the element type.
+fn column_norm<T: Elem>(x: &[T], d: usize, eps: f64) -> (Vec<T>, Vec<T>) {
+    let (mean, var) = column_stats(x, d);
+    let cast = |v: f64| T::from(v).unwrap_or_else(T::zero);
+    (
+        mean.iter().map(|&m| cast(m)).collect(),
+        var.iter().map(|&v| cast(1.0 / (v + eps).sqrt())).collect(),
+    )
+}
+
+fn row_batch_norm_fwd<T: Elem>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    s3: &CpuStorage,
+    l3: &Layout,
+    op: &RowBatchNorm,
+) -> candle_core::Result<Vec<T>> {
+    let (_, d) = rows_of(l1)?;
+    let (x, w, b) = (
+        values::<T>(s1, l1)?,
+        values::<T>(s2, l2)?,
+        values::<T>(s3, l3)?,
+    );
+    if w.len() != d || b.len() != d {
+        candle_core::bail!(
+            "batch_norm_rows: weight/bias of {}/{} for rows of {d}",
+            w.len(),
+            b.len()
+        );
+    }
+    let (mean, rstd) = column_norm(&x, d, op.eps);
+    // Per column y = x * scale + shift.
+    let scale: Vec<T> = rstd.iter().zip(w.iter()).map(|(&r, &wi)| r * wi).collect();
+    let shift: Vec<T> = (0..d).map(|i| b[i] - mean[i] * scale[i]).collect();
+    let mut out = vec![T::zero(); x.len()];
+    let per = rows_per_task(d) * d;
+    out.par_chunks_mut(per)
+        .zip(x.par_chunks(per))
+        .for_each(|(o, xs)| {
+            for (orow, xrow) in o.chunks_exact_mut(d).zip(xs.chunks_exact(d)) {
+                for i in 0..d {
+                    let y = xrow[i] * scale[i] + shift[i];
+                    orow[i] = if op.relu && y < T::zero() {
+                        T::zero()
+                    } else {
+                        y
+                    };
+                }
+            }
+        });
+    Ok(out)
+}
+
+impl CustomOp3 for RowBatchNorm {
+    fn name(&self) -> &'static str {
+        "samtm-row-batch-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = dispatch!(
+            self.name(),
+            s1,
+            row_batch_norm_fwd(s1, l1, s2, l2, s3, l3, self)
+        )?;
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = x.dims().last().copied().unwrap_or(1);
+        let rows = x.elem_count() / d.max(1);
+        // The ReLU's gate is recomputed from x, w and b, so the grad op takes both vectors.
+        let wb = Tensor::stack(&[w, b], 0)?;
+        let packed = x.apply_op3_no_bwd(
+            &wb,
+            grad,
+            &RowBatchNormGrad {
+                eps: self.eps,
+                relu: self.relu,
+            },
+        )?;
+        let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, rows, 1)?.reshape(d)?;
+        let db = packed.narrow(0, rows + 1, 1)?.reshape(d)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// Backward of [`RowBatchNorm`]: inputs (x, [w; b], dy), output (rows + 2, D) = [dx; dw; db].
+struct RowBatchNormGrad {
+    eps: f64,
+    relu: bool,
+}
+
+fn row_batch_norm_bwd<T: Elem>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    s3: &CpuStorage,
+    l3: &Layout,
+    op: &RowBatchNormGrad,
+) -> candle_core::Result<Vec<T>> {
+    let (rows, d) = rows_of(l1)?;
+    let (x, wb, g) = (
+        values::<T>(s1, l1)?,
+        values::<T>(s2, l2)?,
+        values::<T>(s3, l3)?,
+    );
+    if wb.len() != 2 * d || g.len() != x.len() {
+        candle_core::bail!("batch_norm_rows backward: shapes do not match rows of {d}");
+    }
+    let (w, b) = wb.split_at(d);
+    let (mean, rstd) = column_norm(&x, d, op.eps);
+    let per = rows_per_task(d) * d;
+    // The incoming gradient behind the ReLU's gate (y > 0, as the forward's y < 0 -> 0).
+    let gated = |xv: T, gv: T, i: usize| -> (T, T) {
+        let xhat = (xv - mean[i]) * rstd[i];
+        let open = !op.relu || xhat * w[i] + b[i] >= T::zero();
+        (xhat, if open { gv } else { T::zero() })
+    };
+    // Pass 1: per-column sums of g and g * xhat (= db and dw).
+    let sums = x
+        .par_chunks(per)
+        .zip(g.par_chunks(per))
+        .map(|(xs, gs)| {
+            let mut acc = vec![T::zero(); 2 * d];
+            for (xr, gr) in xs.chunks_exact(d).zip(gs.chunks_exact(d)) {
+                for i in 0..d {
+                    let (xhat, gv) = gated(xr[i], gr[i], i);
+                    acc[i] += gv * xhat;
+                    acc[d + i] += gv;
+                }
+            }
+            acc
+        })
+        .reduce(
+            || vec![T::zero(); 2 * d],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        );
+    let n = T::from(rows.max(1)).unwrap_or_else(T::one);
+    let (dw, db) = sums.split_at(d);
+    // dx = w * rstd * (g - mean(g) - xhat * mean(g * xhat)), column by column.
+    let mut out = vec![T::zero(); (rows + 2) * d];
+    let (dx, tail) = out.split_at_mut(rows * d);
+    dx.par_chunks_mut(per)
+        .zip(x.par_chunks(per).zip(g.par_chunks(per)))
+        .for_each(|(dxs, (xs, gs))| {
+            for ((dxr, xr), gr) in dxs
+                .chunks_exact_mut(d)
+                .zip(xs.chunks_exact(d))
+                .zip(gs.chunks_exact(d))
+            {
+                for i in 0..d {
+                    let (xhat, gv) = gated(xr[i], gr[i], i);
+                    dxr[i] = w[i] * rstd[i] * (gv - db[i] / n - xhat * dw[i] / n);
+                }
+            }
+        });
+    tail[..d].copy_from_slice(dw);
+    tail[d..].copy_from_slice(db);
+    Ok(out)
+}
+
+impl CustomOp3 for RowBatchNormGrad {
+    fn name(&self) -> &'static str {
+        "samtm-row-batch-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (rows, d) = rows_of(l1)?;
+        let out = dispatch!(
+            self.name(),
+            s1,
+            row_batch_norm_bwd(s1, l1, s2, l2, s3, l3, self)
+        )?;
+        Ok((out, Shape::from((rows + 2, d))))
+    }
+}
+
+/// Training-mode batch norm of the rows of `x` (..., D): each of the D columns normalised with
+/// its own batch mean and biased variance, scaled by `w` and shifted by `b`, then ReLU'd when
+/// `relu`. One graph node; see [`column_moments`] for the running statistics.
+pub fn batch_norm_rows(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64, relu: bool) -> Result<Tensor> {
+    Ok(x.apply_op3(w, b, RowBatchNorm { eps, relu })?)
+}
+
+struct ColumnMoments;
+
+fn column_moments_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T>> {
+    let (_, d) = rows_of(l)?;
+    let x = values::<T>(s, l)?;
+    let (mean, var) = column_stats(&x, d);
+    Ok(mean
+        .into_iter()
+        .chain(var)
+        .map(|v| T::from(v).unwrap_or_else(T::zero))
+        .collect())
+}
+
+impl CustomOp1 for ColumnMoments {
+    fn name(&self) -> &'static str {
+        "samtm-column-moments"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (_, d) = rows_of(l)?;
+        Ok((
+            dispatch!(self.name(), s, column_moments_fwd(s, l))?,
+            Shape::from((2, d)),
+        ))
+    }
+}
+
+/// (2, D): the per-column mean and biased variance over the rows of `x` (..., D), with no
+/// gradient (for a BatchNorm's running statistics).
+pub fn column_moments(x: &Tensor) -> Result<Tensor> {
+    Ok(x.detach().apply_op1_no_bwd(&ColumnMoments)?)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Dropout: y = x * keep / (1 - p), keep drawn per element from a hash of (seed, index), so the
+// backward regenerates the same mask instead of storing it. candle_nn's dropout is five graph
+// nodes (rand, compare, cast, multiply, scale) on the full tensor, attention maps included.
+
+struct Dropout {
+    p: f32,
+    seed: u64,
+}
+
+/// splitmix64's output function: a well-mixed 64-bit hash of `z`.
+fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+fn dropout_fwd<T: Elem>(s: &CpuStorage, l: &Layout, op: &Dropout) -> candle_core::Result<Vec<T>> {
+    let x = values::<T>(s, l)?;
+    let (threshold, scale) = dropout_threshold(op.p);
+    let scale = T::from(scale).unwrap_or_else(T::one);
+    let base = mix64(op.seed);
+    let mut out = vec![T::zero(); x.len()];
+    out.par_chunks_mut(MIN_ELEMS_PER_TASK)
+        .zip(x.par_chunks(MIN_ELEMS_PER_TASK))
+        .enumerate()
+        .for_each(|(c, (o, xs))| {
+            let start = (c * MIN_ELEMS_PER_TASK) as u64;
+            for (j, (y, &v)) in o.iter_mut().zip(xs).enumerate() {
+                if kept(base, start + j as u64, threshold) {
+                    *y = v * scale;
+                }
+            }
+        });
+    Ok(out)
+}
+
+impl CustomOp1 for Dropout {
+    fn name(&self) -> &'static str {
+        "samtm-dropout"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        Ok((
+            dispatch!(self.name(), s, dropout_fwd(s, l, self))?,
+            l.shape().clone(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        // The same mask and scale on the gradient: the same op with the same seed.
+        let same = Dropout {
+            p: self.p,
+            seed: self.seed,
+        };
+        Ok(Some(grad.apply_op1_no_bwd(&same)?))
+    }
+}
+
+/// Draws for successive dropout calls; each call's mask comes from its own seed.
+static DROPOUT_CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Inverted dropout with probability `p` in [0, 1): each element zeroed with probability p,
+/// the rest scaled by 1 / (1 - p). One graph node, its backward one pass with the same mask.
+pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
+    let call = DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    dropout_seeded(x, p, mix64(call ^ 0x5eed_d20b_0000_0000))
+}
+
+/// [`dropout`] with an explicit seed (the same seed gives the same mask).
+pub fn dropout_seeded(x: &Tensor, p: f32, seed: u64) -> Result<Tensor> {
+    if !(0.0..1.0).contains(&p) {
+        return Err(crate::error::ModelError::InvalidConfig {
+            reason: format!("dropout probability {p} is outside [0, 1)"),
+        });
+    }
+    Ok(x.apply_op1(Dropout { p, seed })?)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention: O = dropout(softmax(scale * Q K^T + mask)) V, per group (batch x head), as one
+// graph node. The composed version built four nodes on the (groups, Lq, Lk) score tensor (the
+// largest activation of the policy: 32 x 2 x 193 x 193 per layer), and candle's backward gives
+// every node a zeroed gradient buffer plus an add; here the scores live in a per-group scratch
+// buffer that stays in cache, and the backward recomputes them instead of saving them.
+
+/// A row-major matrix view with explicit strides (elements), for the GEMM calls.
+#[derive(Clone, Copy)]
+struct MatRef<'a, T> {
+    data: &'a [T],
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a, T> MatRef<'a, T> {
+    /// A contiguous row-major (rows, cols) matrix.
+    fn rows(data: &'a [T], rows: usize, cols: usize) -> Self {
+        Self {
+            data,
+            rows,
+            cols,
+            row_stride: cols,
+            col_stride: 1,
+        }
+    }
+
+    /// The transpose, without copying.
+    fn t(self) -> Self {
+        Self {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            row_stride: self.col_stride,
+            col_stride: self.row_stride,
+        }
+    }
+
+    /// Whether every element the strides address lies inside `data`.
+    fn in_bounds(&self) -> bool {
+        self.rows == 0
+            || self.cols == 0
+            || (self.rows - 1) * self.row_stride + (self.cols - 1) * self.col_stride
+                < self.data.len()
+    }
+}
+
+/// dst (a.rows x b.cols, contiguous row-major) = alpha * a b, on the calling thread.
+fn matmul_into<T: Elem + 'static>(dst: &mut [T], a: MatRef<'_, T>, b: MatRef<'_, T>, alpha: T) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    // Checked, not assumed: these bounds are what makes the raw-pointer call below sound.
+    assert!(
+        b.rows == k && dst.len() == m * n && a.in_bounds() && b.in_bounds(),
+        "attention matmul: ({m}x{k}) x ({}x{n}) into {}",
+        b.rows,
+        dst.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst.iter_mut().for_each(|v| *v = T::zero());
+        return;
+    }
+    let signed = |v: usize| v as isize;
+    // SAFETY: dst holds exactly m x n elements written with row stride n and column stride 1;
+    // a and b address only elements inside their slices (checked above); dst does not alias
+    // a or b (it is a distinct &mut slice); read_dst is false, so dst's prior contents are
+    // never read; Parallelism::None keeps the call on this thread (the caller parallelises).
+    #[allow(unsafe_code)]
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            signed(n),
+            false,
+            a.data.as_ptr(),
+            signed(a.col_stride),
+            signed(a.row_stride),
+            b.data.as_ptr(),
+            signed(b.col_stride),
+            signed(b.row_stride),
+            T::zero(),
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Shapes of one attention call: `groups` independent (Lq x D) x (Lk x D) problems.
+#[derive(Clone, Copy, Debug)]
+struct AttnDims {
+    groups: usize,
+    lq: usize,
+    lk: usize,
+    d: usize,
+    dv: usize,
+}
+
+impl AttnDims {
+    fn of(q: &Layout, k: &Layout, v: &Layout) -> candle_core::Result<Self> {
+        let split = |l: &Layout| -> candle_core::Result<(usize, usize, usize)> {
+            let dims = l.dims();
+            if dims.len() < 2 {
+                candle_core::bail!("attention: inputs need at least 2 dims, got {dims:?}");
+            }
+            let (r, c) = (dims[dims.len() - 2], dims[dims.len() - 1]);
+            Ok((dims[..dims.len() - 2].iter().product(), r, c))
+        };
+        let ((gq, lq, d), (gk, lk, dk), (gv, lv, dv)) = (split(q)?, split(k)?, split(v)?);
+        if gq != gk || gq != gv || dk != d || lv != lk {
+            candle_core::bail!(
+                "attention: q {:?}, k {:?}, v {:?} do not match",
+                q.dims(),
+                k.dims(),
+                v.dims()
+            );
+        }
+        Ok(Self {
+            groups: gq,
+            lq,
+            lk,
+            d,
+            dv,
+        })
+    }
+}
+
+/// The settings of one attention call (shared by the forward and its backward).
+#[derive(Clone, Debug)]
+struct Attention {
+    scale: f64,
+    /// Additive (Lq, Lk) mask (0 or -inf), broadcast over the groups.
+    mask: Option<Vec<f64>>,
+    /// Dropout on the attention probabilities: (p, seed).
+    dropout: Option<(f32, u64)>,
+}
+
+/// Keep-threshold and rescale of a dropout probability (see [`dropout_fwd`]).
+fn dropout_threshold(p: f32) -> (u64, f64) {
+    (
+        (f64::from(p) * 4_294_967_296.0) as u64,
+        1.0 / (1.0 - f64::from(p)),
+    )
+}
+
+/// Whether element `index` survives dropout under the mask of `base` (a mixed seed).
+fn kept(base: u64, index: u64, threshold: u64) -> bool {
+    (mix64(base ^ index.wrapping_mul(0x9e37_79b9_7f4a_7c15)) >> 32) >= threshold
+}
+
+impl Attention {
+    /// Fills `p` (Lq x Lk) with softmax(scale * q k^T + mask) of group `g`; with dropout, also
+    /// `keep` with the dropout factors (0 or 1 / (1 - p)) of each probability.
+    fn probabilities<T: Elem + 'static>(
+        &self,
+        dims: AttnDims,
+        g: usize,
+        (q, k): (&[T], &[T]),
+        mask: Option<&[T]>,
+        p: &mut [T],
+        keep: &mut [T],
+    ) {
+        let AttnDims { lq, lk, d, .. } = dims;
+        let scale = T::from(self.scale).unwrap_or_else(T::one);
+        matmul_into(p, MatRef::rows(q, lq, d), MatRef::rows(k, lk, d).t(), scale);
+        for (i, row) in p.chunks_exact_mut(lk).enumerate() {
+            if let Some(m) = mask {
+                for (v, &mv) in row.iter_mut().zip(&m[i * lk..(i + 1) * lk]) {
+                    *v += mv;
+                }
+            }
+            let max = row.iter().fold(T::neg_infinity(), |a, &v| Float::max(a, v));
+            if max == T::neg_infinity() {
+                // A fully masked row attends nothing.
+                row.iter_mut().for_each(|v| *v = T::zero());
+                continue;
+            }
+            let mut sum = T::zero();
+            for v in row.iter_mut() {
+                *v = (*v - max).exp();
+                sum += *v;
+            }
+            let inv = sum.recip();
+            row.iter_mut().for_each(|v| *v *= inv);
+        }
+        if let Some((prob, seed)) = self.dropout {
+            let (threshold, rescale) = dropout_threshold(prob);
+            let rescale = T::from(rescale).unwrap_or_else(T::one);
+            let base = mix64(seed);
+            let start = (g * lq * lk) as u64;
+            for (j, f) in keep.iter_mut().enumerate() {
+                *f = if kept(base, start + j as u64, threshold) {
+                    rescale
+                } else {
+                    T::zero()
+                };
+            }
+        }
+    }
+
+    fn mask_as<T: Elem>(&self) -> Option<Vec<T>> {
+        self.mask.as_ref().map(|m| {
+            m.iter()
+                .map(|&v| T::from(v).unwrap_or_else(T::neg_infinity))
+                .collect()
+        })
+    }
+
+    fn check_mask(&self, dims: AttnDims) -> candle_core::Result<()> {
+        match &self.mask {
+            Some(m) if m.len() != dims.lq * dims.lk => candle_core::bail!(
+                "attention: mask of {} values for {}x{} scores",
+                m.len(),
+                dims.lq,
+                dims.lk
+            ),
+            _ => Ok(()),
+        }
+    }
+}
+
+fn attention_fwd<T: Elem + 'static>(
+    op: &Attention,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+    s3: &CpuStorage,
+    l3: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let dims = AttnDims::of(l1, l2, l3)?;
+    op.check_mask(dims)?;
+    let AttnDims { lq, lk, d, dv, .. } = dims;
+    let (q, k, v) = (
+        values::<T>(s1, l1)?,
+        values::<T>(s2, l2)?,
+        values::<T>(s3, l3)?,
+    );
+    let mask = op.mask_as::<T>();
+    let mut out = vec![T::zero(); dims.groups * lq * dv];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let keep_len = if op.dropout.is_some() { lq * lk } else { 0 };
+    out.par_chunks_mut(lq * dv).enumerate().for_each_init(
+        || (vec![T::zero(); lq * lk], vec![T::zero(); keep_len]),
+        |(p, keep), (g, o)| {
+            let (qg, kg) = (
+                &q[g * lq * d..(g + 1) * lq * d],
+                &k[g * lk * d..(g + 1) * lk * d],
+            );
+            op.probabilities(dims, g, (qg, kg), mask.as_deref(), p, keep);
+            if op.dropout.is_some() {
+                p.iter_mut().zip(keep.iter()).for_each(|(a, &f)| *a *= f);
+            }
+            let vg = &v[g * lk * dv..(g + 1) * lk * dv];
+            matmul_into(
+                o,
+                MatRef::rows(p, lq, lk),
+                MatRef::rows(vg, lk, dv),
+                T::one(),
+            );
+        },
+    );
+    Ok(out)
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "samtm-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let dims = AttnDims::of(l1, l2, l3)?;
+        let mut shape = l1.dims().to_vec();
+        if let Some(last) = shape.last_mut() {
+            *last = dims.dv;
+        }
+        let out = dispatch!(self.name(), s1, attention_fwd(self, s1, l1, s2, l2, s3, l3))?;
+        Ok((out, Shape::from(shape)))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // One pass over the groups: [dq | dk | dv] flattened, then split.
+        let qkv = Tensor::cat(&[q.flatten_all()?, k.flatten_all()?, v.flatten_all()?], 0)?;
+        let packed = qkv.apply_op2_no_bwd(
+            grad,
+            &AttentionGrad {
+                op: self.clone(),
+                q: q.shape().clone(),
+                k: k.shape().clone(),
+                v: v.shape().clone(),
+            },
+        )?;
+        let (nq, nk) = (q.elem_count(), k.elem_count());
+        let dq = packed.narrow(0, 0, nq)?.reshape(q.shape())?;
+        let dk = packed.narrow(0, nq, nk)?.reshape(k.shape())?;
+        let dv = packed
+            .narrow(0, nq + nk, v.elem_count())?
+            .reshape(v.shape())?;
+        Ok((Some(dq), Some(dk), Some(dv)))
+    }
+}
+
+/// Backward of [`Attention`]: inputs ([q | k | v] flattened, dO), output [dq | dk | dv].
+struct AttentionGrad {
+    op: Attention,
+    q: Shape,
+    k: Shape,
+    v: Shape,
+}
+
+fn attention_bwd<T: Elem + 'static>(
+    op: &AttentionGrad,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let dims = AttnDims::of(
+        &Layout::contiguous(op.q.clone()),
+        &Layout::contiguous(op.k.clone()),
+        &Layout::contiguous(op.v.clone()),
+    )?;
+    op.op.check_mask(dims)?;
+    let AttnDims {
+        groups,
+        lq,
+        lk,
+        d,
+        dv,
+    } = dims;
+    let (qkv, go) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let (nq, nk, nv) = (groups * lq * d, groups * lk * d, groups * lk * dv);
+    if qkv.len() != nq + nk + nv || go.len() != groups * lq * dv {
+        candle_core::bail!("attention backward: inputs do not match {dims:?}");
+    }
+    let (q, rest) = qkv.split_at(nq);
+    let (k, v) = rest.split_at(nk);
+    let mask = op.op.mask_as::<T>();
+    let scale = T::from(op.op.scale).unwrap_or_else(T::one);
+    let mut out = vec![T::zero(); nq + nk + nv];
+    if groups == 0 || lq == 0 || lk == 0 {
+        return Ok(out);
+    }
+    let (dq, rest) = out.split_at_mut(nq);
+    let (dk, dvs) = rest.split_at_mut(nk);
+    let dropout = op.op.dropout.is_some();
+    let chunk = |n: usize| n.max(1);
+    dq.par_chunks_mut(chunk(lq * d))
+        .zip(dk.par_chunks_mut(chunk(lk * d)))
+        .zip(dvs.par_chunks_mut(chunk(lk * dv)))
+        .enumerate()
+        .for_each_init(
+            || {
+                let n = lq * lk;
+                (vec![T::zero(); n], vec![T::zero(); n], vec![T::zero(); n])
+            },
+            |(p, keep, dp), (g, ((dqg, dkg), dvg))| {
+                let qg = &q[g * lq * d..(g + 1) * lq * d];
+                let kg = &k[g * lk * d..(g + 1) * lk * d];
+                let vg = &v[g * lk * dv..(g + 1) * lk * dv];
+                let gog = &go[g * lq * dv..(g + 1) * lq * dv];
+                op.op
+                    .probabilities(dims, g, (qg, kg), mask.as_deref(), p, keep);
+                // dV = P'^T dO, with P' = P * keep (reusing `dp` for P').
+                let used: &[T] = if dropout {
+                    dp.iter_mut()
+                        .zip(p.iter().zip(keep.iter()))
+                        .for_each(|(o, (&a, &f))| *o = a * f);
+                    dp
+                } else {
+                    p
+                };
+                matmul_into(
+                    dvg,
+                    MatRef::rows(used, lq, lk).t(),
+                    MatRef::rows(gog, lq, dv),
+                    T::one(),
+                );
+                // dP' = dO V^T, then dP = dP' * keep.
+                matmul_into(
+                    dp,
+                    MatRef::rows(gog, lq, dv),
+                    MatRef::rows(vg, lk, dv).t(),
+                    T::one(),
+                );
+                if dropout {
+                    dp.iter_mut().zip(keep.iter()).for_each(|(a, &f)| *a *= f);
+                }
+                // dS = P * (dP - rowsum(dP * P)), into dp.
+                for (dprow, prow) in dp.chunks_exact_mut(lk).zip(p.chunks_exact(lk)) {
+                    let dot = dprow
+                        .iter()
+                        .zip(prow)
+                        .fold(T::zero(), |a, (&x, &y)| a + x * y);
+                    for (x, &y) in dprow.iter_mut().zip(prow) {
+                        *x = y * (*x - dot);
+                    }
+                }
+                // dQ = scale dS K, dK = scale dS^T Q.
+                matmul_into(
+                    dqg,
+                    MatRef::rows(dp, lq, lk),
+                    MatRef::rows(kg, lk, d),
+                    scale,
+                );
+                matmul_into(
+                    dkg,
+                    MatRef::rows(dp, lq, lk).t(),
+                    MatRef::rows(qg, lq, d),
+                    scale,
+                );
+            },
+        );
+    Ok(out)
+}
+
+impl CustomOp2 for AttentionGrad {
+    fn name(&self) -> &'static str {
+        "samtm-attention-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let n = self.q.elem_count() + self.k.elem_count() + self.v.elem_count();
+        Ok((
+            dispatch!(self.name(), s1, attention_bwd(self, s1, l1, s2, l2))?,
+            Shape::from(n),
+        ))
+    }
+}
+
+/// Scaled dot-product attention over the last two dims: q (..., Lq, D), k (..., Lk, D),
+/// v (..., Lk, Dv) with the same leading dims; returns softmax(scale q k^T + mask) v, shape
+/// (..., Lq, Dv). `mask` is an additive (Lq, Lk) mask (0 or -inf) shared by every group;
+/// `dropout` > 0 drops attention probabilities (training). One graph node, with an analytic
+/// backward.
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+    dropout: f32,
+) -> Result<Tensor> {
+    let seed = (dropout > 0.0).then(|| {
+        mix64(DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) ^ 0xa77e_0000)
+    });
+    attention_seeded(q, k, v, mask, scale, dropout, seed.unwrap_or(0))
+}
+
+/// [`attention`] with an explicit dropout seed.
+pub fn attention_seeded(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+    dropout: f32,
+    seed: u64,
+) -> Result<Tensor> {
+    if !(0.0..1.0).contains(&dropout) {
+        return Err(crate::error::ModelError::InvalidConfig {
+            reason: format!("attention dropout {dropout} is outside [0, 1)"),
+        });
+    }
+    let mask = match mask {
+        Some(m) => Some(
+            m.to_dtype(candle_core::DType::F64)?
+                .flatten_all()?
+                .to_vec1::<f64>()?,
+        ),
+        None => None,
+    };
+    let op = Attention {
+        scale,
+        mask,
+        dropout: (dropout > 0.0).then_some((dropout, seed)),
+    };
+    Ok(q.apply_op3(k, v, op)?)
+}
+
+// ---------------------------------------------------------------------------------------------
+// y = x W^T for an input that needs no gradient (unfolded image patches). candle's backward
+// computes the gradient of every argument of a node whether or not it is tracked: for the
+// policy's first conv that was a (64 x 4096 x 147) input gradient per step, zero-filled, added
+// and thrown away, most of a training step. This op gives the weight its gradient and the
+// input none.
+
+struct FrozenInputMatmul;
+
+/// Rows per parallel GEMM task.
+const MATMUL_ROWS_PER_TASK: usize = 1024;
+
+fn frozen_matmul_fwd<T: Elem + 'static>(
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let (rows, k) = rows_of(l1)?;
+    let w_dims = l2.dims();
+    if w_dims.len() != 2 || w_dims[1] != k {
+        candle_core::bail!("frozen-input matmul: weight {w_dims:?} for inputs of {k}");
+    }
+    let n = w_dims[0];
+    let (x, w) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let mut out = vec![T::zero(); rows * n];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let wt = MatRef::rows(&w, n, k).t();
+    out.par_chunks_mut(MATMUL_ROWS_PER_TASK * n)
+        .zip(x.par_chunks(MATMUL_ROWS_PER_TASK * k))
+        .for_each(|(o, xs)| {
+            matmul_into(o, MatRef::rows(xs, xs.len() / k, k), wt, T::one());
+        });
+    Ok(out)
+}
+
+impl CustomOp2 for FrozenInputMatmul {
+    fn name(&self) -> &'static str {
+        "samtm-frozen-input-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let mut shape = l1.dims().to_vec();
+        if let (Some(last), Some(&n)) = (shape.last_mut(), l2.dims().first()) {
+            *last = n;
+        }
+        Ok((
+            dispatch!(self.name(), s1, frozen_matmul_fwd(s1, l1, s2, l2))?,
+            Shape::from(shape),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, k) = w.dims2()?;
+        let rows = x.elem_count() / k.max(1);
+        // dW = dY^T X, one GEMM over all rows; no gradient for x.
+        let dw = grad
+            .reshape((rows, n))?
+            .t()?
+            .matmul(&x.reshape((rows, k))?)?;
+        Ok((None, Some(dw)))
+    }
+}
+
+/// `x W^T` over the last dim of `x` (..., K), W (N, K), where `x` is data that needs no
+/// gradient: the backward computes W's gradient only.
+pub fn matmul_frozen_input(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    Ok(x.apply_op2(w, FrozenInputMatmul)?)
+}
+
 #[cfg(test)]
 mod tests {
     //! Every backward against central finite differences in f64, and every forward against
@@ -684,5 +1670,223 @@ mod tests {
             gs.get(w.as_tensor()).unwrap(),
             1e-9,
         );
+    }
+
+    #[test]
+    fn batch_norm_rows_backward_matches_finite_differences() {
+        // Columns normalised over 12 rows (4 x 3), with and without the ReLU.
+        let x = randn(&[4, 3, 5], 22);
+        let w = randn(&[5], 23);
+        let b = randn(&[5], 24);
+        for relu in [false, true] {
+            check_grads(&[x.clone(), w.clone(), b.clone()], |t| {
+                batch_norm_rows(&t[0], &t[1], &t[2], 1e-5, relu).unwrap()
+            });
+        }
+        // A strided input (the transpose of a contiguous one).
+        check_grads(&[randn(&[5, 12], 25), w, b], |t| {
+            batch_norm_rows(&t[0].t().unwrap(), &t[1], &t[2], 1e-5, true).unwrap()
+        });
+    }
+
+    #[test]
+    fn batch_norm_rows_matches_candle_batch_norm_and_its_running_stats() {
+        use candle_nn::{ModuleT, VarBuilder, VarMap};
+        let x = randn(&[300, 6], 26).to_dtype(DType::F32).unwrap();
+        let (w, b) = (
+            randn(&[6], 27).to_dtype(DType::F32).unwrap(),
+            randn(&[6], 28).to_dtype(DType::F32).unwrap(),
+        );
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+        let bn = candle_nn::batch_norm(6, 1e-5, vb).unwrap();
+        for (name, value) in [("weight", &w), ("bias", &b)] {
+            map.data().lock().unwrap()[name].set(value).unwrap();
+        }
+        // candle's BatchNorm wants channels at dim 1: (300, 6) is (N, C) already.
+        let theirs = bn.forward_t(&x, true).unwrap().relu().unwrap();
+        let ours = batch_norm_rows(&x, &w, &b, 1e-5, true).unwrap();
+        assert_close(&ours, &theirs, 1e-5);
+        let m = column_moments(&x).unwrap();
+        // candle's running mean after one step from 0 is 0.1 * mean; its variance update
+        // uses the unbiased batch variance.
+        let mean = (m.get(0).unwrap() * 0.1).unwrap();
+        assert_close(&mean, bn.running_mean(), 1e-6);
+        let var = ((m.get(1).unwrap() * (0.1 * 300.0 / 299.0)).unwrap() + 0.9).unwrap();
+        assert_close(&var, bn.running_var(), 1e-5);
+    }
+
+    #[test]
+    fn dropout_drops_a_share_p_and_its_backward_uses_the_same_mask() {
+        let x =
+            Var::from_tensor(&Tensor::ones((200, 100), DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let y = dropout_seeded(x.as_tensor(), 0.25, 99).unwrap();
+        let v = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let dropped = v.iter().filter(|&&e| e == 0.0).count() as f64 / v.len() as f64;
+        assert!((dropped - 0.25).abs() < 0.02, "dropped {dropped}");
+        assert!(v.iter().all(|&e| e == 0.0 || (e - 1.0 / 0.75).abs() < 1e-6));
+        // d(sum y)/dx is the mask times the scale: the forward's values exactly.
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let gx = g.get(x.as_tensor()).unwrap();
+        assert_close(gx, &y, 0.0);
+        // The same seed gives the same mask, another seed another one.
+        let again = dropout_seeded(x.as_tensor(), 0.25, 99).unwrap();
+        assert_close(&again, &y, 0.0);
+        let other = dropout_seeded(x.as_tensor(), 0.25, 100).unwrap();
+        let diff = (other - &y).unwrap().abs().unwrap().sum_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() > 0.0);
+        // Out of range is an error, not a NaN.
+        assert!(dropout(x.as_tensor(), 1.0).is_err());
+        assert!(dropout(x.as_tensor(), -0.1).is_err());
+    }
+
+    #[test]
+    fn dropout_backward_matches_finite_differences() {
+        check_grads(&[randn(&[6, 7], 29)], |t| {
+            dropout_seeded(&t[0], 0.3, 5).unwrap()
+        });
+        check_grads(&[randn(&[7, 6], 30)], |t| {
+            dropout_seeded(&t[0].t().unwrap(), 0.3, 6).unwrap()
+        });
+    }
+
+    /// The composed reference: softmax(scale q k^T + mask) v with candle's own ops.
+    fn attention_composed(
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+        scale: f64,
+    ) -> Tensor {
+        let mut s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+        if let Some(m) = mask {
+            s = s.broadcast_add(m).unwrap();
+        }
+        candle_nn::ops::softmax(&s, D::Minus1)
+            .unwrap()
+            .matmul(v)
+            .unwrap()
+    }
+
+    #[test]
+    fn attention_matches_the_composed_ops_and_finite_differences() {
+        // (batch 2, heads 3, 5 queries, 4 keys), head dim 6, value dim 7.
+        let (q, k, v) = (
+            randn(&[2, 3, 5, 6], 31),
+            randn(&[2, 3, 4, 6], 32),
+            randn(&[2, 3, 4, 7], 33),
+        );
+        let ours = attention(&q, &k, &v, None, 0.4, 0.0).unwrap();
+        assert_eq!(ours.dims(), &[2, 3, 5, 7]);
+        assert_close(&ours, &attention_composed(&q, &k, &v, None, 0.4), 1e-12);
+        check_grads(&[q, k, v], |t| {
+            attention(&t[0], &t[1], &t[2], None, 0.4, 0.0).unwrap()
+        });
+    }
+
+    #[test]
+    fn masked_attention_kernel_matches_finite_differences() {
+        let mask = crate::nn::block_causal_mask(3, 2, &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
+        let (q, k, v) = (
+            randn(&[2, 6, 4], 34),
+            randn(&[2, 6, 4], 35),
+            randn(&[2, 6, 4], 36),
+        );
+        let ours = attention(&q, &k, &v, Some(&mask), 0.5, 0.0).unwrap();
+        assert_close(
+            &ours,
+            &attention_composed(&q, &k, &v, Some(&mask), 0.5),
+            1e-12,
+        );
+        let m = mask.clone();
+        check_grads(&[q, k, v], move |t| {
+            attention(&t[0], &t[1], &t[2], Some(&m), 0.5, 0.0).unwrap()
+        });
+    }
+
+    #[test]
+    fn attention_with_dropout_and_strided_inputs_matches_finite_differences() {
+        // The same seed in every evaluation: the dropout mask is fixed, the map differentiable.
+        let (q, k, v) = (
+            randn(&[3, 5, 4], 37),
+            randn(&[3, 5, 4], 38),
+            randn(&[3, 5, 4], 39),
+        );
+        check_grads(&[q, k, v], |t| {
+            attention_seeded(&t[0], &t[1], &t[2], None, 0.5, 0.3, 11).unwrap()
+        });
+        // Strided q (a transposed view) gives what its contiguous copy gives.
+        let qt = randn(&[3, 4, 5], 40);
+        let strided = qt.transpose(1, 2).unwrap();
+        assert!(!strided.is_contiguous());
+        let k = randn(&[3, 6, 4], 41);
+        let v = randn(&[3, 6, 2], 42);
+        let a = attention(&strided, &k, &v, None, 0.5, 0.0).unwrap();
+        let b = attention(&strided.contiguous().unwrap(), &k, &v, None, 0.5, 0.0).unwrap();
+        assert_close(&a, &b, 0.0);
+        check_grads(&[qt, k, v], |t| {
+            attention(&t[0].transpose(1, 2).unwrap(), &t[1], &t[2], None, 0.5, 0.0).unwrap()
+        });
+    }
+
+    #[test]
+    fn attention_dropout_zeroes_a_share_of_the_probabilities() {
+        // With v = identity, the output rows are the (dropped, rescaled) probabilities.
+        let n = 64;
+        let q = Tensor::zeros((1, n, 4), DType::F32, &Device::Cpu).unwrap();
+        let k = Tensor::zeros((1, n, 4), DType::F32, &Device::Cpu).unwrap();
+        let v = Tensor::eye(n, DType::F32, &Device::Cpu)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap();
+        let y = attention_seeded(&q, &k, &v, None, 1.0, 0.25, 3).unwrap();
+        let vals = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let zero = vals.iter().filter(|&&e| e == 0.0).count() as f64 / vals.len() as f64;
+        assert!((zero - 0.25).abs() < 0.03, "dropped {zero}");
+        let kept = 1.0 / n as f32 / 0.75;
+        assert!(vals.iter().all(|&e| e == 0.0 || (e - kept).abs() < 1e-6));
+        assert!(attention(&q, &k, &v, None, 1.0, 1.0).is_err());
+    }
+
+    #[test]
+    fn f32_attention_matches_candle_at_policy_size() {
+        // The policy's spatial layer: 4 groups of 193 tokens, head dim 32 (several rayon tasks).
+        let q = randn(&[4, 193, 32], 43).to_dtype(DType::F32).unwrap();
+        let k = randn(&[4, 193, 32], 44).to_dtype(DType::F32).unwrap();
+        let v = randn(&[4, 193, 32], 45).to_dtype(DType::F32).unwrap();
+        let ours = attention(&q, &k, &v, None, 0.177, 0.0).unwrap();
+        assert_close(&ours, &attention_composed(&q, &k, &v, None, 0.177), 1e-5);
+    }
+
+    #[test]
+    fn frozen_input_matmul_matches_matmul_and_gives_the_weight_its_gradient() {
+        let x = randn(&[3, 700, 5], 46); // several row tasks
+        let w = Var::from_tensor(&randn(&[4, 5], 47)).unwrap();
+        let ours = matmul_frozen_input(&x, w.as_tensor()).unwrap();
+        let theirs = x
+            .reshape((2100, 5))
+            .unwrap()
+            .matmul(&w.as_tensor().t().unwrap())
+            .unwrap()
+            .reshape((3, 700, 4))
+            .unwrap();
+        assert_close(&ours, &theirs, 1e-12);
+        let x = randn(&[2, 3, 5], 48);
+        check_grads(&[randn(&[4, 5], 49)], |t| {
+            matmul_frozen_input(&x, &t[0]).unwrap()
+        });
+        // The input, even a variable, gets no gradient.
+        let xv = Var::from_tensor(&x).unwrap();
+        let g = matmul_frozen_input(xv.as_tensor(), w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g.get(xv.as_tensor()).is_none());
+        assert!(g.get(w.as_tensor()).is_some());
     }
 }

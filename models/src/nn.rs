@@ -44,6 +44,16 @@ impl Dense {
         &self.weight
     }
 
+    /// `forward` for an input that needs no gradient (image patches): the backward skips the
+    /// input's gradient, which candle would otherwise compute and discard.
+    pub(crate) fn forward_frozen_input(&self, x: &Tensor) -> Result<Tensor> {
+        let y = kernels::matmul_frozen_input(x, &self.weight)?;
+        Ok(match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        })
+    }
+
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let in_dim = dims.last().copied().unwrap_or(0);
@@ -113,7 +123,7 @@ pub(crate) fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
     if !train || p <= 0.0 {
         return Ok(x.clone());
     }
-    Ok(candle_nn::ops::dropout(x, p)?)
+    kernels::dropout(x, p)
 }
 
 /// Fixed tensors that are not trainable parameters (sin-cos tables, the planner's zero
@@ -204,19 +214,19 @@ impl MqaLayer {
         let (b, l, _) = x.dims3()?;
         let scale = (self.head_dim as f64).powf(-0.5);
         // Only the queries see the normalised stream; keys/values read the raw residual.
-        let q = (self.to_q.forward(&self.attn_norm.forward(x)?)? * scale)?;
+        let q = self.to_q.forward(&self.attn_norm.forward(x)?)?;
         let kv = self.to_kv.forward(x)?;
         let k = kv.narrow(2, 0, self.head_dim)?;
         let v = kv.narrow(2, self.head_dim, self.head_dim)?;
         // One shared key/value head: rows (l, h) of q attend the same L keys, so q needs no
         // transpose and the output reshapes straight back to (B, L, H * dh).
         let q = q.reshape((b, l * self.heads, self.head_dim))?;
-        let scores = q.matmul(&k.t()?)?;
-        let attn = kernels::softmax_last(&scores)?;
-        let attn = dropout(&attn, self.dropout, train)?;
-        let o = attn
-            .matmul(&v)?
-            .reshape((b, l, self.heads * self.head_dim))?;
+        let p = if train { self.dropout } else { 0.0 };
+        let o = kernels::attention(&q, &k, &v, None, scale, p)?.reshape((
+            b,
+            l,
+            self.heads * self.head_dim,
+        ))?;
         let o = dropout(&self.to_out.forward(&o)?, self.dropout, train)?;
         let x = (o + x)?;
         let h = kernels::gelu_erf(&self.ff_in.forward(&self.ff_norm.forward(&x)?)?)?;
@@ -294,17 +304,9 @@ impl VitLayer {
             // several needs the heads laid out contiguously.
             Ok(if b == 1 { t } else { t.contiguous()? })
         };
-        let q = (split(0)? * scale)?;
-        let k = split(1)?;
-        let v = split(2)?;
-        let mut scores = q.matmul(&k.t()?)?;
-        if let Some(m) = mask {
-            scores = scores.broadcast_add(m)?;
-        }
-        let attn = kernels::softmax_last(&scores)?;
-        let attn = dropout(&attn, self.dropout, train)?;
-        let o = attn
-            .matmul(&v)?
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        let p = if train { self.dropout } else { 0.0 };
+        let o = kernels::attention(&q, &k, &v, mask, scale, p)?
             .transpose(1, 2)?
             .contiguous()?
             .reshape((b, l, inner))?;

@@ -6,11 +6,63 @@
 //! conv weights once (running statistics). The unfolding copies only the input frame, which
 //! never needs a gradient, so the training path stays differentiable in the weights.
 
-use candle_core::{ModuleT, Tensor};
-use candle_nn::{batch_norm, BatchNorm, VarBuilder};
+use candle_core::{Tensor, Var};
+use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
+use crate::kernels;
 use crate::nn::{linear_init, Dense};
+
+/// A BatchNorm over the channels of channels-last activations (..., C), under PyTorch's keys
+/// (`weight`, `bias`, `running_mean`, `running_var`). Training normalises with the batch
+/// statistics through one fused kernel ([`kernels::batch_norm_rows`]) and updates the running
+/// statistics as torch.nn.BatchNorm2d does (momentum 0.1, unbiased running variance).
+#[derive(Debug, Clone)]
+struct ChannelNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl ChannelNorm {
+    fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        let running_mean = vb.get_with_hints(channels, "running_mean", Init::Const(0.))?;
+        let running_var = vb.get_with_hints(channels, "running_var", Init::Const(1.))?;
+        Ok(Self {
+            weight: vb.get_with_hints(channels, "weight", Init::Const(1.))?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.))?,
+            // Shares the storage of a trainable VarMap's tensor (so the update is saved).
+            running_mean: Var::from_tensor(&running_mean)?,
+            running_var: Var::from_tensor(&running_var)?,
+        })
+    }
+
+    /// Training mode: batch statistics over every row, then ReLU when `relu`.
+    fn forward_train(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let moments = kernels::column_moments(x)?;
+        let rows = (x.elem_count() / x.dims().last().copied().unwrap_or(1).max(1)) as f64;
+        let (mean, var) = (moments.get(0)?, moments.get(1)?);
+        let keep = 1.0 - BN_MOMENTUM;
+        let unbiased = BN_MOMENTUM * rows / (rows - 1.0).max(1.0);
+        self.running_mean
+            .set(&((self.running_mean.as_tensor() * keep)? + (mean * BN_MOMENTUM)?)?)?;
+        self.running_var
+            .set(&((self.running_var.as_tensor() * keep)? + (var * unbiased)?)?)?;
+        kernels::batch_norm_rows(x, &self.weight, &self.bias, BN_EPS, relu)
+    }
+
+    /// Eval mode as y = x * scale + shift (running statistics).
+    fn affine(&self) -> Result<(Tensor, Tensor)> {
+        let inv = (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?;
+        let scale = (&self.weight * &inv)?;
+        let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+        Ok((scale, shift))
+    }
+}
 
 #[derive(Debug, Clone)]
 struct Folded {
@@ -23,10 +75,10 @@ struct Folded {
 pub(crate) struct PatchEncoder {
     /// Conv k7 weight as (mid, 3*7*7).
     conv0: Dense,
-    bn0: BatchNorm,
+    bn0: ChannelNorm,
     proj_w: Tensor,
     proj_b: Tensor,
-    bn1: BatchNorm,
+    bn1: ChannelNorm,
     out_channels: usize,
     folded: Option<Folded>,
 }
@@ -42,12 +94,12 @@ impl PatchEncoder {
             linear_init(3 * K0 * K0),
         )?;
         let conv0 = Dense::from_parts(w0.reshape((mid, 3 * K0 * K0))?, None);
-        let bn0 = batch_norm(mid, 1e-5, vb.pp("conv").pp("1"))?;
+        let bn0 = ChannelNorm::new(mid, vb.pp("conv").pp("1"))?;
         let pvb = vb.pp("proj");
         let proj_w =
             pvb.get_with_hints((out, mid, K1, K1), "weight", linear_init(mid * K1 * K1))?;
         let proj_b = pvb.get_with_hints(out, "bias", linear_init(mid * K1 * K1))?;
-        let bn1 = batch_norm(out, 1e-5, vb.pp("bn"))?;
+        let bn1 = ChannelNorm::new(out, vb.pp("bn"))?;
         let mut enc = Self {
             conv0,
             bn0,
@@ -65,10 +117,10 @@ impl PatchEncoder {
 
     /// Folds both BatchNorms (running stats) into the conv weights.
     fn fold(&self) -> Result<Folded> {
-        let (s0, b0) = bn_affine(&self.bn0)?;
+        let (s0, b0) = self.bn0.affine()?;
         let w0 = self.conv0.weight().broadcast_mul(&s0.unsqueeze(1)?)?;
         let conv0 = Dense::from_parts(w0, Some(b0));
-        let (scale, shift) = bn_affine(&self.bn1)?;
+        let (scale, shift) = self.bn1.affine()?;
         let c = self.out_channels;
         let w = self
             .proj_w
@@ -88,7 +140,7 @@ impl PatchEncoder {
         let side = h / 2;
         if !train {
             let run = |f: &Folded| -> Result<Tensor> {
-                let x = f.conv0.forward(&cols)?.relu()?;
+                let x = f.conv0.forward_frozen_input(&cols)?.relu()?;
                 f.proj.forward(&unfold_channels_last(&x, side)?)
             };
             return match &self.folded {
@@ -96,17 +148,15 @@ impl PatchEncoder {
                 None => run(&self.fold()?),
             };
         }
-        // Training: batch statistics; BatchNorm wants channels at dim 1.
-        let bn = |bn: &BatchNorm, x: &Tensor| -> Result<Tensor> {
-            let y = bn.forward_t(&x.transpose(1, 2)?.contiguous()?, true)?;
-            Ok(y.transpose(1, 2)?.contiguous()?)
-        };
-        let x = bn(&self.bn0, &self.conv0.forward(&cols)?)?.relu()?;
+        // Training: batch statistics, channels-last throughout.
+        let x = self
+            .bn0
+            .forward_train(&self.conv0.forward_frozen_input(&cols)?, true)?;
         let c = self.out_channels;
         let w = self.proj_w.reshape((c, ()))?;
         let proj = Dense::from_parts(w, Some(self.proj_b.clone()));
         let t = proj.forward(&unfold_channels_last(&x, side)?)?;
-        bn(&self.bn1, &t)
+        self.bn1.forward_train(&t, false)
     }
 }
 
@@ -164,21 +214,4 @@ fn unfold_channels_last(x: &Tensor, side: usize) -> Result<Tensor> {
         .permute((0, 1, 3, 5, 2, 4))?
         .contiguous()?
         .reshape((b, s * s, c * K1 * K1))?)
-}
-
-/// Eval-mode BatchNorm as y = x * scale + shift.
-fn bn_affine(bn: &BatchNorm) -> Result<(Tensor, Tensor)> {
-    let inv = (bn.running_var() + bn.eps())?.sqrt()?.recip()?;
-    let (scale, shift) = match bn.weight_and_bias() {
-        Some((w, b)) => {
-            let scale = (w * &inv)?;
-            let shift = (b - (bn.running_mean() * &scale)?)?;
-            (scale, shift)
-        }
-        None => {
-            let shift = (bn.running_mean() * &inv)?.neg()?;
-            (inv, shift)
-        }
-    };
-    Ok((scale, shift))
 }

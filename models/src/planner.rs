@@ -166,7 +166,7 @@ impl TrackPlanner {
 
         // Image tokens (B, P, D).
         let patches = self.unfold_patches(image)?;
-        let mut img_tokens = self.img_proj.forward(&patches)?;
+        let mut img_tokens = self.img_proj.forward_frozen_input(&patches)?;
         let patch_mask = if train && cfg.mask_ratio > 0.0 {
             let np = img_tokens.dim(1)?;
             let m = Tensor::rand(0f32, 1f32, (b, np), image.device())?
