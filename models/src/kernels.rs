@@ -1465,6 +1465,216 @@ pub fn matmul_frozen_input(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     Ok(x.apply_op2(w, FrozenInputMatmul)?)
 }
 
+// ---------------------------------------------------------------------------------------------
+// The policy's first conv (k7, s2, p3, no bias) on raw frames, unfolded one image at a time into
+// a scratch buffer that stays in cache, weight gradient only (the frames need none). Unfolding
+// the whole batch first wrote a (B x 4096 x 147) tensor per step (154 MB at B = 64) and read it
+// back twice; this was a quarter of a policy training step.
+
+/// Kernel size, stride and padding of [`conv_k7s2p3`].
+const CONV_K: usize = 7;
+const CONV_STRIDE: usize = 2;
+const CONV_PAD: usize = 3;
+
+/// Output side of the k7 s2 p3 conv for an input side.
+fn conv_out(side: usize) -> usize {
+    (side + 2 * CONV_PAD - CONV_K) / CONV_STRIDE + 1
+}
+
+/// One image (C, H, W) -> its (OH * OW, C * 7 * 7) patches times `scale`, zero padded; row =
+/// output position (row-major), column = (channel, ky, kx), the Conv2d weight layout.
+fn unfold_k7s2p3<T: Elem>(img: &[T], (c, h, w): (usize, usize, usize), scale: T, out: &mut Vec<T>) {
+    let (oh, ow) = (conv_out(h), conv_out(w));
+    out.clear();
+    out.reserve(oh * ow * c * CONV_K * CONV_K);
+    for oy in 0..oh {
+        for ox in 0..ow {
+            // Padded coordinates: input pixel (iy - 3, ix - 3).
+            let x0 = CONV_STRIDE * ox;
+            let interior = x0 >= CONV_PAD && x0 + CONV_K - CONV_PAD <= w;
+            for ci in 0..c {
+                let plane = &img[ci * h * w..(ci + 1) * h * w];
+                for ky in 0..CONV_K {
+                    let iy = CONV_STRIDE * oy + ky;
+                    if iy < CONV_PAD || iy - CONV_PAD >= h {
+                        out.extend(std::iter::repeat_n(T::zero(), CONV_K));
+                        continue;
+                    }
+                    let src = &plane[(iy - CONV_PAD) * w..(iy - CONV_PAD + 1) * w];
+                    if interior {
+                        let row = &src[x0 - CONV_PAD..x0 - CONV_PAD + CONV_K];
+                        out.extend(row.iter().map(|&v| v * scale));
+                    } else {
+                        out.extend((x0..x0 + CONV_K).map(|ix| {
+                            if ix >= CONV_PAD && ix - CONV_PAD < w {
+                                src[ix - CONV_PAD] * scale
+                            } else {
+                                T::zero()
+                            }
+                        }));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Shapes of a conv call: images (B, C, H, W), weight (M, C * 49).
+fn conv_dims(
+    images: &Layout,
+    w: &Layout,
+) -> candle_core::Result<(usize, usize, usize, usize, usize)> {
+    let (b, c, h, wd) = match images.dims() {
+        &[b, c, h, w] => (b, c, h, w),
+        d => candle_core::bail!("conv k7 s2: images must be (B, C, H, W), got {d:?}"),
+    };
+    match w.dims() {
+        &[m, k] if k == c * CONV_K * CONV_K => Ok((b, c, h, wd, m)),
+        d => candle_core::bail!("conv k7 s2: weight {d:?} for {c} input channels"),
+    }
+}
+
+struct ConvK7S2 {
+    scale: f64,
+}
+
+fn conv_fwd<T: Elem>(
+    op: &ConvK7S2,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let (b, c, h, w, m) = conv_dims(l1, l2)?;
+    let (x, wt) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let (p, k) = (conv_out(h) * conv_out(w), c * CONV_K * CONV_K);
+    let scale = T::from(op.scale).unwrap_or_else(T::one);
+    let mut out = vec![T::zero(); b * p * m];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let wmat = MatRef::rows(&wt, m, k).t();
+    out.par_chunks_mut(p * m)
+        .enumerate()
+        .for_each_init(Vec::new, |cols, (i, o)| {
+            unfold_k7s2p3(
+                &x[i * c * h * w..(i + 1) * c * h * w],
+                (c, h, w),
+                scale,
+                cols,
+            );
+            matmul_into(o, MatRef::rows(cols, p, k), wmat, T::one());
+        });
+    Ok(out)
+}
+
+impl CustomOp2 for ConvK7S2 {
+    fn name(&self) -> &'static str {
+        "samtm-conv-k7s2p3"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, _, h, w, m) = conv_dims(l1, l2)?;
+        Ok((
+            dispatch!(self.name(), s1, conv_fwd(self, s1, l1, s2, l2))?,
+            Shape::from((b, conv_out(h) * conv_out(w), m)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        images: &Tensor,
+        _w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let dw = images.apply_op2_no_bwd(grad, &ConvK7S2WeightGrad { scale: self.scale })?;
+        Ok((None, Some(dw)))
+    }
+}
+
+/// dW of [`ConvK7S2`]: inputs (images, dY (B, P, M)), output (M, C * 49) = sum_b dY_b^T cols_b.
+struct ConvK7S2WeightGrad {
+    scale: f64,
+}
+
+fn conv_wgrad<T: Elem>(
+    op: &ConvK7S2WeightGrad,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let (b, c, h, w) = match l1.dims() {
+        &[b, c, h, w] => (b, c, h, w),
+        d => candle_core::bail!("conv k7 s2 backward: images {d:?}"),
+    };
+    let (p, k) = (conv_out(h) * conv_out(w), c * CONV_K * CONV_K);
+    let m = match l2.dims() {
+        &[gb, gp, m] if gb == b && gp == p => m,
+        d => candle_core::bail!("conv k7 s2 backward: gradient {d:?} for {b} x {p} outputs"),
+    };
+    let (x, g) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let scale = T::from(op.scale).unwrap_or_else(T::one);
+    let zero = || vec![T::zero(); m * k];
+    let total = (0..b)
+        .into_par_iter()
+        .fold(
+            || (Vec::new(), zero(), zero()),
+            |(mut cols, mut acc, mut part), i| {
+                unfold_k7s2p3(
+                    &x[i * c * h * w..(i + 1) * c * h * w],
+                    (c, h, w),
+                    scale,
+                    &mut cols,
+                );
+                let gi = MatRef::rows(&g[i * p * m..(i + 1) * p * m], p, m).t();
+                matmul_into(&mut part, gi, MatRef::rows(&cols, p, k), T::one());
+                acc.iter_mut().zip(&part).for_each(|(a, &v)| *a += v);
+                (cols, acc, part)
+            },
+        )
+        .map(|(_, acc, _)| acc)
+        .reduce(zero, |mut a, b| {
+            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
+            a
+        });
+    Ok(total)
+}
+
+impl CustomOp2 for ConvK7S2WeightGrad {
+    fn name(&self) -> &'static str {
+        "samtm-conv-k7s2p3-weight-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let c = l1.dims().get(1).copied().unwrap_or(0);
+        let m = l2.dims().last().copied().unwrap_or(0);
+        Ok((
+            dispatch!(self.name(), s1, conv_wgrad(self, s1, l1, s2, l2))?,
+            Shape::from((m, c * CONV_K * CONV_K)),
+        ))
+    }
+}
+
+/// Conv2d k7 s2 p3 without bias of `images` (B, C, H, W) times `scale`, with the weight as a
+/// (M, C * 7 * 7) matrix; returns channels-last (B, OH * OW, M). The images get no gradient.
+pub fn conv_k7s2p3(images: &Tensor, w: &Tensor, scale: f64) -> Result<Tensor> {
+    Ok(images.apply_op2(w, ConvK7S2 { scale })?)
+}
+
 #[cfg(test)]
 mod tests {
     //! Every backward against central finite differences in f64, and every forward against
@@ -1888,5 +2098,36 @@ mod tests {
             .unwrap();
         assert!(g.get(xv.as_tensor()).is_none());
         assert!(g.get(w.as_tensor()).is_some());
+    }
+
+    #[test]
+    fn conv_k7s2p3_matches_candle_conv2d_and_finite_differences() {
+        // 2 images of 3 x 10 x 12 (odd and even sides exercise the padding), 4 output channels.
+        let x = randn(&[2, 3, 10, 12], 50);
+        let w = randn(&[4, 3, 7, 7], 51);
+        let ours = conv_k7s2p3(&x, &w.reshape((4, 147)).unwrap(), 0.5).unwrap();
+        let theirs = (x.conv2d(&w, 3, 2, 1, 1).unwrap() * 0.5)
+            .unwrap()
+            .flatten_from(2)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap();
+        assert_eq!(ours.dims(), theirs.dims());
+        assert_close(&ours, &theirs, 1e-12);
+        let x = randn(&[2, 3, 6, 5], 52);
+        check_grads(&[randn(&[2, 147], 53)], |t| {
+            conv_k7s2p3(&x, &t[0], 0.5).unwrap()
+        });
+        // The images, even a variable, get no gradient.
+        let xv = Var::from_tensor(&x).unwrap();
+        let wv = Var::from_tensor(&randn(&[2, 147], 54)).unwrap();
+        let g = conv_k7s2p3(xv.as_tensor(), wv.as_tensor(), 1.0)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g.get(xv.as_tensor()).is_none());
+        assert!(g.get(wv.as_tensor()).is_some());
     }
 }

@@ -3,8 +3,9 @@
 //!
 //! Both convs run as GEMMs over unfolded patches in channels-last layout (candle's generic
 //! conv2d is several times slower here), and at inference the BatchNorms are folded into the
-//! conv weights once (running statistics). The unfolding copies only the input frame, which
-//! never needs a gradient, so the training path stays differentiable in the weights.
+//! conv weights once (running statistics). The first conv is one fused kernel
+//! (`kernels::conv_k7s2p3`: each frame unfolded into a scratch buffer, weight gradient only,
+//! as the frames need none).
 
 use candle_core::{Tensor, Var};
 use candle_nn::{Init, VarBuilder};
@@ -135,12 +136,13 @@ impl PatchEncoder {
 
     /// images (B, 3, H, W) in 0..255 -> tokens (B, (H/16)^2, C).
     pub(crate) fn forward(&self, images: &Tensor, train: bool) -> Result<Tensor> {
-        let cols = im2col_k7s2p3(images, 1.0 / 255.0)?;
         let (_, _, h, _) = images.dims4()?;
         let side = h / 2;
+        // The k7 s2 conv on the raw frames (scaled to [0, 1]), channels-last, no bias.
+        let conv0 = |d: &Dense| kernels::conv_k7s2p3(images, d.weight(), 1.0 / 255.0);
         if !train {
             let run = |f: &Folded| -> Result<Tensor> {
-                let x = f.conv0.forward_frozen_input(&cols)?.relu()?;
+                let x = f.conv0.add_bias(&conv0(&f.conv0)?)?.relu()?;
                 f.proj.forward(&unfold_channels_last(&x, side)?)
             };
             return match &self.folded {
@@ -149,60 +151,13 @@ impl PatchEncoder {
             };
         }
         // Training: batch statistics, channels-last throughout.
-        let x = self
-            .bn0
-            .forward_train(&self.conv0.forward_frozen_input(&cols)?, true)?;
+        let x = self.bn0.forward_train(&conv0(&self.conv0)?, true)?;
         let c = self.out_channels;
         let w = self.proj_w.reshape((c, ()))?;
         let proj = Dense::from_parts(w, Some(self.proj_b.clone()));
         let t = proj.forward(&unfold_channels_last(&x, side)?)?;
         self.bn1.forward_train(&t, false)
     }
-}
-
-/// (B, 3, H, W) -> (B, (H/2)*(W/2), 3*7*7) patches of the k7 s2 p3 conv (zero padding), values
-/// multiplied by `scale`; row = output position (row-major), column = (channel, ky, kx), the
-/// Conv2d weight layout.
-fn im2col_k7s2p3(x: &Tensor, scale: f32) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let data = x.flatten_all()?.to_vec1::<f32>()?;
-    let (oh, ow) = ((h + 6 - K0) / 2 + 1, (w + 6 - K0) / 2 + 1);
-    let k = c * K0 * K0;
-    // Written in order, never zero-filled first: these buffers are megabytes per view, and a
-    // zeroed fresh allocation cost as much as the copy itself (memset and page faults).
-    let mut out = Vec::with_capacity(b * oh * ow * k);
-    for bi in 0..b {
-        for oy in 0..oh {
-            for ox in 0..ow {
-                // Padded coordinates: input pixel (iy - 3, ix - 3).
-                let x0 = 2 * ox;
-                let interior = x0 >= 3 && x0 + K0 - 3 <= w;
-                for ci in 0..c {
-                    let plane = &data[(bi * c + ci) * h * w..(bi * c + ci + 1) * h * w];
-                    for ky in 0..K0 {
-                        let iy = 2 * oy + ky;
-                        if iy < 3 || iy - 3 >= h {
-                            out.extend_from_slice(&[0.0; K0]);
-                            continue;
-                        }
-                        let src = &plane[(iy - 3) * w..(iy - 2) * w];
-                        if interior {
-                            out.extend(src[x0 - 3..x0 - 3 + K0].iter().map(|v| v * scale));
-                        } else {
-                            out.extend((x0..x0 + K0).map(|ix| {
-                                if ix >= 3 && ix - 3 < w {
-                                    src[ix - 3] * scale
-                                } else {
-                                    0.0
-                                }
-                            }));
-                        }
-                    }
-                }
-            }
-        }
-    }
-    Ok(Tensor::from_vec(out, (b, oh * ow, k), x.device())?)
 }
 
 /// Channels-last (B, side*side, C) -> (B, (side/8)^2, C*8*8): the k8 s8 patches, patches
