@@ -35,7 +35,7 @@ TASK = "PullCubeTool-v1"
 # mimalloc keeps freed memory instead of returning it to the OS: candle allocates every
 # intermediate tensor afresh, and with purging each large one was a fresh zeroed page fault
 # (docs/performance.md: 46,392 vs 1,452 page faults in a 3-iteration training bench).
-TRAIN_ENV = {"RUST_LOG": "samtm_train=info", "MIMALLOC_PURGE_DELAY": "-1"}
+TRAIN_ENV = {"RUST_LOG": "samtm_train=info"}  # samtm-train keeps freed pages itself
 
 
 def log(msg: str) -> None:
