@@ -81,6 +81,43 @@ fn rows_per_task(d: usize) -> usize {
     (MIN_ELEMS_PER_TASK / d.max(1)).max(1)
 }
 
+/// Rows of `x` (..., D) with a weight and a bias of D values each: (D, x, w, b).
+type RowInputs<'a, T> = (usize, Cow<'a, [T]>, Cow<'a, [T]>, Cow<'a, [T]>);
+
+fn row_inputs<'a, T: WithDType>(
+    name: &str,
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    (s3, l3): (&'a CpuStorage, &Layout),
+) -> candle_core::Result<RowInputs<'a, T>> {
+    let (_, d) = rows_of(l1)?;
+    let (x, w, b) = (
+        values::<T>(s1, l1)?,
+        values::<T>(s2, l2)?,
+        values::<T>(s3, l3)?,
+    );
+    if w.len() != d || b.len() != d {
+        candle_core::bail!(
+            "{name}: weight/bias of {}/{} for rows of {d}",
+            w.len(),
+            b.len()
+        );
+    }
+    Ok((d, x, w, b))
+}
+
+/// Gradients of x (rows, D) and of two D-vectors from a packed (rows + 2, D) [dx; dw; db].
+type RowGrads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
+
+fn unpack_row_grads(packed: &Tensor, x: &Tensor) -> candle_core::Result<RowGrads> {
+    let d = x.dims().last().copied().unwrap_or(1);
+    let rows = x.elem_count() / d.max(1);
+    let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
+    let dw = packed.narrow(0, rows, 1)?.reshape(d)?;
+    let db = packed.narrow(0, rows + 1, 1)?.reshape(d)?;
+    Ok((Some(dx), Some(dw), Some(db)))
+}
+
 /// Calls `$f::<T>` with the storage's element type (f32 or f64), wrapping the Vec it returns.
 macro_rules! dispatch {
     ($name:expr, $s:expr, $f:ident ( $($arg:expr),* )) => {{
@@ -125,19 +162,7 @@ fn layer_norm_fwd<T: Elem>(
     l3: &Layout,
     eps: f64,
 ) -> candle_core::Result<Vec<T>> {
-    let (_, d) = rows_of(l1)?;
-    let (x, w, b) = (
-        values::<T>(s1, l1)?,
-        values::<T>(s2, l2)?,
-        values::<T>(s3, l3)?,
-    );
-    if w.len() != d || b.len() != d {
-        candle_core::bail!(
-            "layer_norm: weight/bias of {}/{} for rows of {d}",
-            w.len(),
-            b.len()
-        );
-    }
+    let (d, x, w, b) = row_inputs::<T>("layer_norm", (s1, l1), (s2, l2), (s3, l3))?;
     let mut out = vec![T::zero(); x.len()];
     let per = rows_per_task(d) * d;
     out.par_chunks_mut(per)
@@ -183,14 +208,9 @@ impl CustomOp3 for LayerNorm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = x.dims().last().copied().unwrap_or(1);
-        let rows = x.elem_count() / d.max(1);
-        // One pass: dx in the first `rows` rows, then dw, then db.
+        // One pass: dx in the first rows, then dw, then db.
         let packed = x.apply_op3_no_bwd(w, grad, &LayerNormGrad { eps: self.eps })?;
-        let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
-        let dw = packed.narrow(0, rows, 1)?.reshape(d)?;
-        let db = packed.narrow(0, rows + 1, 1)?.reshape(d)?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        unpack_row_grads(&packed, x)
     }
 }
 
@@ -555,19 +575,7 @@ fn row_batch_norm_fwd<T: Elem>(
     l3: &Layout,
     op: &RowBatchNorm,
 ) -> candle_core::Result<Vec<T>> {
-    let (_, d) = rows_of(l1)?;
-    let (x, w, b) = (
-        values::<T>(s1, l1)?,
-        values::<T>(s2, l2)?,
-        values::<T>(s3, l3)?,
-    );
-    if w.len() != d || b.len() != d {
-        candle_core::bail!(
-            "batch_norm_rows: weight/bias of {}/{} for rows of {d}",
-            w.len(),
-            b.len()
-        );
-    }
+    let (d, x, w, b) = row_inputs::<T>("batch_norm_rows", (s1, l1), (s2, l2), (s3, l3))?;
     let (mean, rstd) = column_norm(&x, d, op.eps);
     // Per column y = x * scale + shift.
     let scale: Vec<T> = rstd.iter().zip(w.iter()).map(|(&r, &wi)| r * wi).collect();
@@ -621,8 +629,6 @@ impl CustomOp3 for RowBatchNorm {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = x.dims().last().copied().unwrap_or(1);
-        let rows = x.elem_count() / d.max(1);
         // The ReLU's gate is recomputed from x, w and b, so the grad op takes both vectors.
         let wb = Tensor::stack(&[w, b], 0)?;
         let packed = x.apply_op3_no_bwd(
@@ -633,10 +639,7 @@ impl CustomOp3 for RowBatchNorm {
                 relu: self.relu,
             },
         )?;
-        let dx = packed.narrow(0, 0, rows)?.reshape(x.shape())?;
-        let dw = packed.narrow(0, rows, 1)?.reshape(d)?;
-        let db = packed.narrow(0, rows + 1, 1)?.reshape(d)?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        unpack_row_grads(&packed, x)
     }
 }
 
