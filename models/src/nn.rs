@@ -1,7 +1,8 @@
 //! Building blocks shared by both networks: dense layers that flatten leading dims into one
 //! GEMM, layer norm, and the two transformer blocks of the reference (multi-query for the
-//! planner, ViT-style for the policy). Layer norm, softmax and GELU are samtm's own fused
-//! kernels with analytic backward passes (`crate::kernels`), the same in training and inference.
+//! planner, ViT-style for the policy). Layer norm, attention, GELU and dropout are samtm's own
+//! fused kernels with analytic backward passes (`crate::kernels`), the same in training and
+//! inference.
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder};
