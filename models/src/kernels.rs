@@ -52,6 +52,27 @@ fn values<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> candle_core::Resul
     let stride = l.stride();
     let n = l.shape().elem_count();
     let mut out = Vec::with_capacity(n);
+    // Rows contiguous in the last dim (a transpose of the leading dims, a narrow of the last):
+    // copy whole rows.
+    if let (Some(&row), Some(&1)) = (dims.last(), stride.last()) {
+        if row > 0 && dims.len() > 1 {
+            let lead = &dims[..dims.len() - 1];
+            let mut idx = vec![0usize; lead.len()];
+            for _ in 0..n / row {
+                let off =
+                    l.start_offset() + idx.iter().zip(stride).map(|(i, s)| i * s).sum::<usize>();
+                out.extend_from_slice(&data[off..off + row]);
+                for d in (0..lead.len()).rev() {
+                    idx[d] += 1;
+                    if idx[d] < lead[d] {
+                        break;
+                    }
+                    idx[d] = 0;
+                }
+            }
+            return Ok(Cow::Owned(out));
+        }
+    }
     let mut idx = vec![0usize; dims.len()];
     for _ in 0..n {
         let off = l.start_offset() + idx.iter().zip(stride).map(|(i, s)| i * s).sum::<usize>();
@@ -2132,5 +2153,25 @@ mod tests {
             .unwrap();
         assert!(g.get(xv.as_tensor()).is_none());
         assert!(g.get(wv.as_tensor()).is_some());
+    }
+
+    #[test]
+    fn inputs_strided_in_the_leading_dims_are_gathered_row_by_row() {
+        // (4, 3, 6) with its leading dims swapped: rows of 6 stay contiguous, rows are not.
+        let x = randn(&[4, 3, 6], 55).transpose(0, 1).unwrap();
+        assert!(!x.is_contiguous());
+        let c = x.contiguous().unwrap();
+        assert_close(&softmax_last(&x).unwrap(), &softmax_last(&c).unwrap(), 0.0);
+        // A narrow of the last dim: row stride 10, rows of 4.
+        let y = randn(&[5, 10], 56).narrow(1, 3, 4).unwrap();
+        assert!(!y.is_contiguous());
+        let yc = y.contiguous().unwrap();
+        assert_close(&gelu_erf(&y).unwrap(), &gelu_erf(&yc).unwrap(), 0.0);
+        let (k, v) = (randn(&[3, 5, 6], 57), randn(&[3, 5, 2], 58));
+        assert_close(
+            &attention(&x, &k, &v, None, 0.3, 0.0).unwrap(),
+            &attention(&c, &k, &v, None, 0.3, 0.0).unwrap(),
+            0.0,
+        );
     }
 }

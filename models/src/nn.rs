@@ -305,8 +305,8 @@ impl VitLayer {
                 .narrow(2, i * inner, inner)?
                 .reshape((b, l, h, dh))?
                 .transpose(1, 2)?;
-            // The strided view feeds the GEMM directly when the batch is one; a batch of
-            // several needs the heads laid out contiguously.
+            // At batch one the attention kernel gathers the strided view row by row; a batch
+            // of several is laid out once by candle's copy.
             Ok(if b == 1 { t } else { t.contiguous()? })
         };
         let (q, k, v) = (split(0)?, split(1)?, split(2)?);
