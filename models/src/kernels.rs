@@ -1782,6 +1782,14 @@ mod tests {
         assert!(d <= tol, "max difference {d}");
     }
 
+    /// The temporal transformer's block-causal mask (3 steps of 2 tokens), in f64.
+    fn causal_mask_f64() -> Tensor {
+        crate::nn::block_causal_mask(3, 2, &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+    }
+
     #[test]
     fn layer_norm_backward_matches_finite_differences() {
         let x = randn(&[3, 4, 6], 1);
@@ -1813,10 +1821,7 @@ mod tests {
     #[test]
     fn masked_attention_backward_matches_finite_differences() {
         // scores = q k^T + block-causal mask (-inf above the blocks), softmax, times v.
-        let mask = crate::nn::block_causal_mask(3, 2, &Device::Cpu)
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap();
+        let mask = causal_mask_f64();
         let (q, k, v) = (
             randn(&[2, 6, 4], 9),
             randn(&[2, 6, 4], 10),
@@ -2020,10 +2025,7 @@ mod tests {
 
     #[test]
     fn masked_attention_kernel_matches_finite_differences() {
-        let mask = crate::nn::block_causal_mask(3, 2, &Device::Cpu)
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap();
+        let mask = causal_mask_f64();
         let (q, k, v) = (
             randn(&[2, 6, 4], 34),
             randn(&[2, 6, 4], 35),
