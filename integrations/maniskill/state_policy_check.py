@@ -125,7 +125,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed-start", type=int, default=100_000)
     ap.add_argument("--horizon", type=int, default=220)
-    ap.add_argument("--steps", type=int, default=4000, help="training steps (batch 256)")
+    ap.add_argument("--steps", type=int, default=4000, help="training steps")
+    ap.add_argument("--batch", type=int, default=256, help="frames per training step")
     ap.add_argument("--target", choices=["delta", "absolute"], default="delta")
     ap.add_argument("--extra", nargs="*", default=[], choices=["velocity", "time", "fingers"],
                     help="inputs beyond pose and scene (see features())")
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
     Xv, Yv = norm_x(x_va), torch.tensor((y_va - ym) / ysd)
     t0 = time.time()
     for step in range(a.steps):
-        idx = torch.randint(0, len(X), (256,))
+        idx = torch.randint(0, len(X), (a.batch,))
         loss = ((net(X[idx]) - Y[idx]) ** 2).mean()
         opt.zero_grad()
         loss.backward()

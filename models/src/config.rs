@@ -164,7 +164,18 @@ pub struct PolicyConfig {
     /// Stochastic depth on the feed-forward branch in training mode.
     #[serde(default = "default_drop_path")]
     pub drop_path: f32,
+    /// The head also reads the newest step's (normalised) proprio and its change since the
+    /// step before, scaled by [`HEAD_VELOCITY_SCALE`] (samtm's addition; ATM's head reads the
+    /// CLS output and the tracks only). Through the temporal transformer alone the last step's
+    /// motion arrives weakly, and the scripted demos' actions depend on it
+    /// (docs/results/table1/findings.md, session 9).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_proprio: bool,
 }
+
+/// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
+/// TCP by about a tenth of its normalised spread, so the change is brought to unit size.
+pub const HEAD_VELOCITY_SCALE: f64 = 10.0;
 
 impl PolicyConfig {
     /// Query points of view `v`.
@@ -192,7 +203,16 @@ impl PolicyConfig {
     }
     /// Input width of the action head.
     pub fn head_input_dim(&self) -> usize {
-        self.temporal_width + self.total_points() * self.horizon * 2
+        let proprio = if self.head_proprio {
+            2 * self.proprio_dim()
+        } else {
+            0
+        };
+        self.temporal_width + self.total_points() * self.horizon * 2 + proprio
+    }
+    /// Proprio values over all groups.
+    pub fn proprio_dim(&self) -> usize {
+        self.proprio_dims.iter().sum()
     }
     /// Checks the dimension rules.
     pub fn validate(&self) -> Result<()> {

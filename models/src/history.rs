@@ -1,5 +1,6 @@
 //! Per-session temporal history of the policy: the temporal tokens of the last `window` steps,
-//! without position encoding (positions are re-assigned every step, oldest kept = 0).
+//! without position encoding (positions are re-assigned every step, oldest kept = 0), and the
+//! newest step's proprio (for a head that reads the proprio's change, `head_proprio`).
 
 use std::collections::VecDeque;
 
@@ -12,6 +13,8 @@ use crate::error::Result;
 #[derive(Debug, Clone, Default)]
 pub struct PolicyHistory {
     steps: VecDeque<Tensor>,
+    /// (P,) normalised proprio of the newest step, all groups concatenated.
+    last_proprio: Option<Tensor>,
 }
 
 impl PolicyHistory {
@@ -33,6 +36,7 @@ impl PolicyHistory {
     /// Forgets every step.
     pub fn clear(&mut self) {
         self.steps.clear();
+        self.last_proprio = None;
     }
 
     /// Shape of one stored step (tokens_per_step, temporal_width), if any.
@@ -41,13 +45,21 @@ impl PolicyHistory {
     }
 
     /// A copy with `step` appended and the oldest steps dropped to keep at most `window`.
-    pub(crate) fn pushed(&self, step: Tensor, window: usize) -> Self {
+    /// The newest step's proprio, if any step was pushed with one.
+    pub(crate) fn last_proprio(&self) -> Option<&Tensor> {
+        self.last_proprio.as_ref()
+    }
+
+    pub(crate) fn pushed(&self, step: Tensor, proprio: Option<Tensor>, window: usize) -> Self {
         let mut steps = self.steps.clone();
         steps.push_back(step);
         while steps.len() > window {
             steps.pop_front();
         }
-        Self { steps }
+        Self {
+            steps,
+            last_proprio: proprio,
+        }
     }
 
     /// (S, tokens_per_step, temporal_width).

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::config::PolicyConfig;
+use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE};
 use crate::error::{expect_dims, ModelError, Result};
 use crate::history::PolicyHistory;
 use crate::nn::{block_causal_mask, sincos_1d, Dense, VitDims, VitStack};
@@ -39,6 +39,10 @@ pub struct PolicyWindowInput<'a> {
     pub tracks: &'a [Tensor],
     /// Per proprio group g: (B, W, d_g).
     pub proprio: &'a [Tensor],
+    /// Per proprio group g: (B, d_g), the step before the window (the window's first step
+    /// again at an episode start, as serving sees it). Needed with `head_proprio` only; may be
+    /// empty otherwise.
+    pub prev_proprio: &'a [Tensor],
     /// (B, E).
     pub task: &'a Tensor,
 }
@@ -350,10 +354,14 @@ impl TrackPolicy {
         Ok(y.reshape((b, s, per, tw))?.i((.., .., 0, ..))?)
     }
 
-    /// Head: (R, tw) CLS outputs and (R, sum T*N_v*2) tracks -> (R, k, A).
-    fn head(&self, cls: &Tensor, tracks_flat: &Tensor) -> Result<Tensor> {
+    /// Head: (R, tw) CLS outputs, (R, sum T*N_v*2) tracks and, with `head_proprio`, the
+    /// (R, 2P) proprio features -> (R, k, A).
+    fn head(&self, cls: &Tensor, tracks_flat: &Tensor, proprio: Option<&Tensor>) -> Result<Tensor> {
         let r = cls.dim(0)?;
-        let x = Tensor::cat(&[cls, tracks_flat], 1)?;
+        let x = match proprio {
+            Some(p) => Tensor::cat(&[cls, tracks_flat, p], 1)?,
+            None => Tensor::cat(&[cls, tracks_flat], 1)?,
+        };
         let x = self.head[0].forward(&x)?.relu()?;
         let x = self.head[1].forward(&x)?.relu()?;
         let x = self.head[2].forward(&x)?;
@@ -375,6 +383,12 @@ impl TrackPolicy {
         }
         let tracks = self.check_step(x, b)?;
         let (tokens, tracks_flat) = self.encode_step(x, &tracks, false)?;
+        // (B, P) proprio now, for the head and the next step's change.
+        let proprio_now = if self.cfg.head_proprio {
+            Some(Tensor::cat(x.proprio, 1)?)
+        } else {
+            None
+        };
         let per = self.cfg.tokens_per_step();
         let tw = self.cfg.temporal_width;
         let mut updated: Vec<PolicyHistory> = Vec::with_capacity(b);
@@ -388,8 +402,26 @@ impl TrackPolicy {
                     });
                 }
             }
-            updated.push(h.pushed(tokens.i(i)?, self.cfg.window));
+            let now = proprio_now.as_ref().map(|p| p.i(i)).transpose()?;
+            updated.push(h.pushed(tokens.i(i)?, now, self.cfg.window));
         }
+        let proprio_features = match &proprio_now {
+            // A session's first step has no change: its previous proprio is itself.
+            Some(now) => {
+                let prev = histories
+                    .iter()
+                    .enumerate()
+                    .map(|(i, h)| match h.last_proprio() {
+                        Some(p) => Ok(p.clone()),
+                        None => now.i(i),
+                    })
+                    .collect::<std::result::Result<Vec<_>, _>>()?;
+                let prev = Tensor::stack(&prev, 0)?;
+                expect_dims("policy history proprio", &prev, now.dims())?;
+                Some(head_proprio_features(now, &prev)?)
+            }
+            None => None,
+        };
         let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
         for (i, h) in updated.iter().enumerate() {
             groups.entry(h.len()).or_default().push(i);
@@ -410,7 +442,7 @@ impl TrackPolicy {
         }
         let cls_rows: Vec<Tensor> = cls_rows.into_iter().flatten().collect();
         let cls = Tensor::stack(&cls_rows, 0)?;
-        let actions = self.head(&cls, &tracks_flat)?;
+        let actions = self.head(&cls, &tracks_flat, proprio_features.as_ref())?;
         for (h, u) in histories.iter_mut().zip(updated) {
             *h = u;
         }
@@ -467,9 +499,54 @@ impl TrackPolicy {
         let cls = self
             .temporal(&tokens, train)?
             .reshape((b * w, cfg.temporal_width))?;
-        let out = self.head(&cls, &tracks_flat)?;
+        let proprio_features = if cfg.head_proprio {
+            Some(self.window_proprio_features(x, &proprio, b, w)?)
+        } else {
+            None
+        };
+        let out = self.head(&cls, &tracks_flat, proprio_features.as_ref())?;
         Ok(out.reshape((b, w, cfg.chunk, cfg.action_dim))?)
     }
+}
+
+impl TrackPolicy {
+    /// The head's proprio features of every window step (B*W, 2P): each step's proprio and its
+    /// change since the step before (`x.prev_proprio` for the first). `proprio` holds the
+    /// window's groups already flattened to (B*W, d_g).
+    fn window_proprio_features(
+        &self,
+        x: &PolicyWindowInput,
+        proprio: &[Tensor],
+        b: usize,
+        w: usize,
+    ) -> Result<Tensor> {
+        let cfg = &self.cfg;
+        if x.prev_proprio.len() != cfg.proprio_dims.len() {
+            return Err(count_error(
+                "policy prev_proprio groups (head_proprio)",
+                cfg.proprio_dims.len(),
+                x.prev_proprio.len(),
+            ));
+        }
+        for (p, &d) in x.prev_proprio.iter().zip(&cfg.proprio_dims) {
+            expect_dims("policy prev_proprio", p, &[b, d])?;
+        }
+        let pd = cfg.proprio_dim();
+        let now = Tensor::cat(proprio, 1)?.reshape((b, w, pd))?;
+        let first = Tensor::cat(x.prev_proprio, 1)?.unsqueeze(1)?;
+        let prev = if w > 1 {
+            Tensor::cat(&[&first, &now.narrow(1, 0, w - 1)?], 1)?
+        } else {
+            first
+        };
+        head_proprio_features(&now.reshape((b * w, pd))?, &prev.reshape((b * w, pd))?)
+    }
+}
+
+/// (R, P) proprio now and before -> (R, 2P): [now, (now - before) x HEAD_VELOCITY_SCALE].
+fn head_proprio_features(now: &Tensor, prev: &Tensor) -> Result<Tensor> {
+    let change = ((now - prev)? * HEAD_VELOCITY_SCALE)?;
+    Ok(Tensor::cat(&[now, &change], 1)?)
 }
 
 /// Overwrites the shared channels of `tok` (view v > 0) with those of view 0 for the points

@@ -109,6 +109,7 @@ impl Preset {
                 view_points: Vec::new(),
                 dropout: 0.1,
                 drop_path: 0.1,
+                head_proprio: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -139,6 +140,7 @@ impl Preset {
                 view_points: Vec::new(),
                 dropout: 0.1,
                 drop_path: 0.1,
+                head_proprio: false,
             },
         };
         if variant == Variant::Bc {

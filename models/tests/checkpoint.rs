@@ -330,3 +330,105 @@ fn hidden_proprio_groups_are_zeroed_and_the_others_normalised() {
     let err = cfg.validate().expect_err("out of range");
     assert!(err.to_string().contains("hidden_proprio_groups"), "{err}");
 }
+
+/// With `head_proprio` the served step path (the change read from the session's history) and
+/// the training window path (the change read from the window, `prev_proprio` before it) give
+/// the same chunks, and the head does read the change.
+#[test]
+fn head_proprio_step_path_matches_the_window_path() {
+    let mut cfg = tiny_config(Variant::Samtm);
+    cfg.policy.head_proprio = true;
+    let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+    let cfg = &ck.config;
+    let w = cfg.policy.window.min(3);
+    assert!(w >= 2, "the fixture's window is {}", cfg.policy.window);
+    let pts = points(cfg, 1);
+    let mut histories = vec![PolicyHistory::new()];
+    let (mut images, mut tracks, mut proprio, mut served) = (vec![], vec![], vec![], vec![]);
+    let mut task = None;
+    for s in 0..w {
+        // Seeds 0, 2, 4: the proprio changes between steps.
+        let (im, pr, tk) = step_inputs(cfg, 1, 2.0 * s as f64);
+        let tr: Vec<Tensor> = im
+            .iter()
+            .map(|img| {
+                ck.planner
+                    .forward(img, &pts, &tk, false, false)
+                    .expect("planner")
+                    .tracks
+            })
+            .collect();
+        let out = ck
+            .policy
+            .step(
+                &PolicyStepInput {
+                    images: &im,
+                    tracks: &tr,
+                    proprio: &pr,
+                    task: &tk,
+                },
+                &mut histories,
+            )
+            .expect("step");
+        served.push(out);
+        images.push(im);
+        tracks.push(tr);
+        proprio.push(pr);
+        task = Some(tk);
+    }
+    let task = task.expect("task");
+    // (B=1, W, ...) per view / group.
+    let stack = |per_step: &[Vec<Tensor>], i: usize| -> Tensor {
+        let v: Vec<Tensor> = per_step.iter().map(|s| s[i].clone()).collect();
+        Tensor::stack(&v, 1).expect("stack")
+    };
+    let nv = cfg.policy.num_views;
+    let ng = cfg.policy.proprio_dims.len();
+    let win_images: Vec<Tensor> = (0..nv).map(|i| stack(&images, i)).collect();
+    let win_tracks: Vec<Tensor> = (0..nv).map(|i| stack(&tracks, i)).collect();
+    let win_proprio: Vec<Tensor> = (0..ng).map(|g| stack(&proprio, g)).collect();
+    let window = |prev: &[Tensor]| -> Tensor {
+        ck.policy
+            .forward_window(
+                &samtm_models::PolicyWindowInput {
+                    images: &win_images,
+                    tracks: &win_tracks,
+                    proprio: &win_proprio,
+                    prev_proprio: prev,
+                    task: &task,
+                },
+                false,
+            )
+            .expect("window")
+    };
+    // An episode start: the step before the window is its first step.
+    let out = window(&proprio[0]);
+    for (s, want) in served.iter().enumerate() {
+        let got = out.i((.., s)).expect("step");
+        let diff = common::max_abs_diff(&got, want);
+        assert!(
+            diff < 1e-4,
+            "step {s}: window and served chunks differ by {diff}"
+        );
+    }
+    // Another previous proprio changes the first step's chunk (the change is read) ...
+    let other: Vec<Tensor> = proprio[0].iter().map(|p| (p + 1.0).expect("add")).collect();
+    let moved = window(&other);
+    let d0 = common::max_abs_diff(&moved.i((.., 0)).expect("s0"), &served[0]);
+    assert!(d0 > 1e-4, "the head ignores the proprio change ({d0})");
+    // ... and a window without it is refused with a typed error.
+    let err = ck
+        .policy
+        .forward_window(
+            &samtm_models::PolicyWindowInput {
+                images: &win_images,
+                tracks: &win_tracks,
+                proprio: &win_proprio,
+                prev_proprio: &[],
+                task: &task,
+            },
+            false,
+        )
+        .expect_err("no prev_proprio");
+    assert!(err.to_string().contains("prev_proprio"), "{err}");
+}

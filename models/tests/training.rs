@@ -126,6 +126,7 @@ fn policy_window_trains_through_every_part() {
                 images: &images,
                 tracks: &tracks,
                 proprio: &proprio,
+                prev_proprio: &[],
                 task: &task,
             },
             true,

@@ -142,6 +142,7 @@ pub fn candle_policy(
             images: &images,
             tracks: &tracks,
             proprio: &proprio,
+            prev_proprio: &[],
             task: &task,
         };
         let out = net.forward_window(&input, true)?;

@@ -208,6 +208,10 @@ struct PolicyCmd {
     /// shown; e.g. 1 = the finger widths of PullCubeTool's [pose 7, fingers 2].
     #[arg(long, value_delimiter = ',')]
     hide_proprio_group: Vec<usize>,
+    /// The head also reads the proprio and its change since the step before (samtm's
+    /// addition to ATM's head; docs/training.md).
+    #[arg(long)]
+    head_proprio: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -294,6 +298,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.window = cmd.window;
     args.max_val_windows = cmd.max_val_windows;
     args.hidden_proprio_groups = cmd.hide_proprio_group;
+    args.head_proprio = cmd.head_proprio;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -56,6 +56,9 @@ pub struct PolicyArgs {
     /// Proprio groups the policy is not shown (`CheckpointConfig::hidden_proprio_groups`).
     #[serde(default)]
     pub hidden_proprio_groups: Vec<usize>,
+    /// Sets `PolicyConfig::head_proprio` (the head reads the proprio and its change).
+    #[serde(default)]
+    pub head_proprio: bool,
     pub train: LoopConfig,
 }
 
@@ -79,6 +82,7 @@ impl PolicyArgs {
             min_std: 1e-2,
             min_action_std: 1e-2,
             hidden_proprio_groups: Vec::new(),
+            head_proprio: false,
             train,
         }
     }
@@ -190,6 +194,7 @@ fn resolve_config(
     // BC: tracks zeroed and the language token on (as ATM's BC baseline).
     policy.zero_tracks = args.variant == Variant::Bc;
     policy.language_token = args.variant == Variant::Bc;
+    policy.head_proprio |= args.head_proprio;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;
@@ -397,6 +402,7 @@ impl PolicyTask {
         let mut images = vec![Vec::with_capacity(b * w * 3 * size * size); v_n];
         let mut tracks = vec![Vec::new(); v_n];
         let mut proprio: Vec<Vec<f32>> = vec![Vec::new(); p.proprio_dims.len()];
+        let mut prev_proprio: Vec<Vec<f32>> = vec![Vec::new(); p.proprio_dims.len()];
         let mut targets = Vec::with_capacity(b * w * k * a_dim);
         let mut mask = Vec::with_capacity(b * w);
         let per_step = p.horizon * p.num_points * 2;
@@ -405,6 +411,10 @@ impl PolicyTask {
             let used = &self.episodes[s.episode as usize];
             let ep = &self.set.episodes[used.index];
             let last = used.steps - 1;
+            // The step before the window; at an episode start the first step itself (no
+            // change), as a serving session's first step.
+            let before = (s.start as usize).saturating_sub(1).min(last);
+            push_proprio(cfg, ep, before, &p.proprio_dims, &mut prev_proprio)?;
             for i in 0..w {
                 let raw = s.start as usize + i;
                 let t = raw.min(last);
@@ -426,18 +436,7 @@ impl PolicyTask {
                             .extend_from_slice(&used.tracks[v][t * per_step..(t + 1) * per_step]);
                     }
                 }
-                let mut row = ep
-                    .proprio(t)
-                    .ok_or_else(|| {
-                        TrainError::Config(format!("{}: no proprio at {t}", ep.path().display()))
-                    })?
-                    .to_vec();
-                cfg.prepare_proprio(&mut row);
-                let mut off = 0;
-                for (g, &d) in p.proprio_dims.iter().enumerate() {
-                    proprio[g].extend_from_slice(&row[off..off + d]);
-                    off += d;
-                }
+                push_proprio(cfg, ep, t, &p.proprio_dims, &mut proprio)?;
                 for j in 0..k {
                     // Chunks past the episode end repeat the last action.
                     let ta = (t + j).min(last);
@@ -468,6 +467,11 @@ impl PolicyTask {
             .zip(&p.proprio_dims)
             .map(|(x, &dg)| Tensor::from_vec(x, (b, w, dg), d))
             .collect::<Result<Vec<_>, _>>()?;
+        let prev_proprio = prev_proprio
+            .into_iter()
+            .zip(&p.proprio_dims)
+            .map(|(x, &dg)| Tensor::from_vec(x, (b, dg), d))
+            .collect::<Result<Vec<_>, _>>()?;
         let targets = Tensor::from_vec(targets, (b, w, k, a_dim), d)?;
         let mask = Tensor::from_vec(mask, (b, w, 1, 1), d)?;
         let task = Tensor::zeros((b, p.task_dim), DType::F32, d)?;
@@ -476,6 +480,7 @@ impl PolicyTask {
                 images,
                 tracks,
                 proprio,
+                prev_proprio,
                 targets,
                 mask,
                 task,
@@ -489,6 +494,7 @@ impl PolicyTask {
             images: &batch.images,
             tracks: &batch.tracks,
             proprio: &batch.proprio,
+            prev_proprio: &batch.prev_proprio,
             task: &batch.task,
         };
         Ok(self.policy.forward_window(&input, train)?)
@@ -526,9 +532,33 @@ struct PolicyBatch {
     images: Vec<Tensor>,
     tracks: Vec<Tensor>,
     proprio: Vec<Tensor>,
+    /// Per group (B, d_g): the step before each window (for `head_proprio`).
+    prev_proprio: Vec<Tensor>,
     targets: Tensor,
     mask: Tensor,
     task: Tensor,
+}
+
+/// Appends step `t`'s proprio of `ep`, prepared as the service prepares it (normalised, hidden
+/// groups at their mean), to the per-group buffers.
+fn push_proprio(
+    cfg: &CheckpointConfig,
+    ep: &samtm_dataset::Episode,
+    t: usize,
+    dims: &[usize],
+    groups: &mut [Vec<f32>],
+) -> Result<(), TrainError> {
+    let mut row = ep
+        .proprio(t)
+        .ok_or_else(|| TrainError::Config(format!("{}: no proprio at {t}", ep.path().display())))?
+        .to_vec();
+    cfg.prepare_proprio(&mut row);
+    let mut off = 0;
+    for (g, &d) in dims.iter().enumerate() {
+        groups[g].extend_from_slice(&row[off..off + d]);
+        off += d;
+    }
+    Ok(())
 }
 
 /// Runs the frozen planner on every step and view of episode `e` (batched, no grad).
@@ -644,6 +674,7 @@ impl Task for PolicyTask {
                         images,
                         tracks,
                         proprio: &batch.proprio,
+                        prev_proprio: &batch.prev_proprio,
                         task: &batch.task,
                     },
                     false,

@@ -154,6 +154,7 @@ pub fn check_policy_io(
                 images: &images,
                 tracks: &tracks,
                 proprio: &proprio,
+                prev_proprio: &[],
                 task,
             },
             false,

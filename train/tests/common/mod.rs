@@ -304,6 +304,7 @@ pub fn tiny_policy() -> PolicyConfig {
         view_points: Vec::new(),
         dropout: 0.0,
         drop_path: 0.0,
+        head_proprio: false,
     }
 }
 
