@@ -79,6 +79,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--min-std", type=float, default=0.1)
+    ap.add_argument("--raw-points", action="store_true",
+                    help="feed the point coordinates unstandardised (0..1), as the policy's head gets its tracks; "
+                         "proprio features stay standardised")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
 
@@ -102,6 +105,8 @@ def main(argv=None) -> int:
     x_tr, y_tr = np.concatenate(xs[: a.train]), np.concatenate(ys[: a.train])
     x_va, y_va = np.concatenate(xs[a.train:]), np.concatenate(ys[a.train:])
     xm, xsd = x_tr.mean(0), np.maximum(x_tr.std(0), 1e-3)
+    if a.raw_points:
+        xm[14:], xsd[14:] = 0.0, 1.0  # after the 7 pose and 7 velocity features
     ym, ysd = y_tr.mean(0), np.maximum(y_tr.std(0), a.min_std)
     norm_x = lambda v: torch.tensor((v - xm) / xsd)  # noqa: E731
     net = torch.nn.Sequential(

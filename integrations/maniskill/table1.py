@@ -160,12 +160,16 @@ class Experiment:
         if self.a.hide_proprio_group:
             cmd += ["--hide-proprio-group", self.a.hide_proprio_group]
         cmd += ["--min-action-std", str(self.a.min_action_std)]
+        if self.a.head_proprio:
+            cmd.append("--head-proprio")
+        if self.a.track_samplings > 1:
+            cmd += ["--track-samplings", str(self.a.track_samplings)]
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
         t0 = time.time()
         run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
-                        "last_run_s": round(time.time() - t0)})
+                        "head_proprio": self.a.head_proprio, "last_run_s": round(time.time() - t0)})
 
     def policy_dims(self, planner: str) -> str:
         """The planner folder's policy dimensions with the history window set to --policy-window
@@ -292,6 +296,12 @@ def main(argv=None) -> int:
     p.add_argument("--min-action-std", type=float, default=0.1,
                    help="action std floor of the normalisation (0.1: the rotation deltas, stds 0.02-0.04, no longer "
                         "dominate the loss; SAMTM-50 validation 0.16 of the mean action's error instead of 0.21, findings.md)")
+    p.add_argument("--head-proprio", action=argparse.BooleanOptionalAction, default=True,
+                   help="the policies' head reads the proprio and its change (samtm-train --head-proprio; the "
+                        "scripted demos' actions depend on the last step's motion, findings.md, session 9)")
+    p.add_argument("--track-samplings", type=int, default=1,
+                   help="query-point samplings per frame whose planner tracks the policy training caches (mask "
+                        "sampling; one drawn per step). 1 in the session-9 runs")
     p.add_argument("--policy-lr", type=float, default=2e-3,
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)

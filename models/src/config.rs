@@ -171,6 +171,12 @@ pub struct PolicyConfig {
     /// (docs/results/table1/findings.md, session 9).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_proprio: bool,
+    /// The head's track input passes a BatchNorm (`policy_head.track_norm.*`) first (samtm's
+    /// addition). The tracks are image coordinates in 0..1 whose spread over the demos is
+    /// small (the tool's centroid: std 0.035-0.05), so unscaled they hardly move the head;
+    /// a state MLP given the same points unstandardised fails (findings.md, session 9).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_track_norm: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the

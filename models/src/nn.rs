@@ -4,7 +4,7 @@
 //! fused kernels with analytic backward passes (`crate::kernels`), the same in training and
 //! inference.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
@@ -406,4 +406,61 @@ pub(crate) fn block_causal_mask(steps: usize, per_step: usize, dev: &Device) -> 
         }
     }
     Ok(Tensor::from_vec(m, (l, l), dev)?)
+}
+
+/// A BatchNorm over the channels of channels-last activations (..., C), under PyTorch's keys
+/// (`weight`, `bias`, `running_mean`, `running_var`). Training normalises with the batch
+/// statistics through one fused kernel ([`kernels::batch_norm_rows`]) and updates the running
+/// statistics as torch.nn.BatchNorm2d does (momentum 0.1, unbiased running variance).
+#[derive(Debug, Clone)]
+pub(crate) struct ChannelNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Var,
+    running_var: Var,
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl ChannelNorm {
+    pub(crate) fn new(channels: usize, vb: VarBuilder) -> Result<Self> {
+        let running_mean = vb.get_with_hints(channels, "running_mean", Init::Const(0.))?;
+        let running_var = vb.get_with_hints(channels, "running_var", Init::Const(1.))?;
+        Ok(Self {
+            weight: vb.get_with_hints(channels, "weight", Init::Const(1.))?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.))?,
+            // Shares the storage of a trainable VarMap's tensor (so the update is saved).
+            running_mean: Var::from_tensor(&running_mean)?,
+            running_var: Var::from_tensor(&running_var)?,
+        })
+    }
+
+    /// Training mode: batch statistics over every row, then ReLU when `relu`.
+    pub(crate) fn forward_train(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let moments = kernels::column_moments(x)?;
+        let rows = (x.elem_count() / x.dims().last().copied().unwrap_or(1).max(1)) as f64;
+        let (mean, var) = (moments.get(0)?, moments.get(1)?);
+        let keep = 1.0 - BN_MOMENTUM;
+        let unbiased = BN_MOMENTUM * rows / (rows - 1.0).max(1.0);
+        self.running_mean
+            .set(&((self.running_mean.as_tensor() * keep)? + (mean * BN_MOMENTUM)?)?)?;
+        self.running_var
+            .set(&((self.running_var.as_tensor() * keep)? + (var * unbiased)?)?)?;
+        kernels::batch_norm_rows(x, &self.weight, &self.bias, BN_EPS, relu)
+    }
+
+    /// Eval mode as y = x * scale + shift (running statistics).
+    pub(crate) fn affine(&self) -> Result<(Tensor, Tensor)> {
+        let inv = (self.running_var.as_tensor() + BN_EPS)?.sqrt()?.recip()?;
+        let scale = (&self.weight * &inv)?;
+        let shift = (&self.bias - (self.running_mean.as_tensor() * &scale)?)?;
+        Ok((scale, shift))
+    }
+
+    /// Eval mode on (..., C) rows: the running statistics.
+    pub(crate) fn forward_eval(&self, x: &Tensor) -> Result<Tensor> {
+        let (scale, shift) = self.affine()?;
+        Ok(x.broadcast_mul(&scale)?.broadcast_add(&shift)?)
+    }
 }

@@ -14,7 +14,7 @@ use candle_nn::{Init, VarBuilder};
 use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE};
 use crate::error::{expect_dims, ModelError, Result};
 use crate::history::PolicyHistory;
-use crate::nn::{block_causal_mask, sincos_1d, Dense, VitDims, VitStack};
+use crate::nn::{block_causal_mask, sincos_1d, ChannelNorm, Dense, VitDims, VitStack};
 use crate::patch_encoder::PatchEncoder;
 
 /// One control step for a batch of B sessions.
@@ -68,6 +68,8 @@ pub struct TrackPolicy {
     proprio_encoders: Vec<Dense>,
     temporal: VitStack,
     head: [Dense; 3],
+    /// With `head_track_norm`: a BatchNorm over the head's track input.
+    head_track_norm: Option<ChannelNorm>,
     /// Token order of the track tokens (point-major) as indices into the view-major list.
     track_order: Tensor,
     /// Modality index of every spatial token after the spatial token.
@@ -185,6 +187,14 @@ impl TrackPolicy {
                 hvb.pp("4"),
             )?,
         ];
+        let head_track_norm = if cfg.head_track_norm {
+            Some(ChannelNorm::new(
+                cfg.total_points() * cfg.horizon * 2,
+                vb.pp("policy_head").pp("track_norm"),
+            )?)
+        } else {
+            None
+        };
         let (track_order, modality_index) = token_tables(cfg, &dev)?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -203,6 +213,7 @@ impl TrackPolicy {
             proprio_encoders,
             temporal,
             head,
+            head_track_norm,
             track_order,
             modality_index,
         })
@@ -356,8 +367,26 @@ impl TrackPolicy {
 
     /// Head: (R, tw) CLS outputs, (R, sum T*N_v*2) tracks and, with `head_proprio`, the
     /// (R, 2P) proprio features -> (R, k, A).
-    fn head(&self, cls: &Tensor, tracks_flat: &Tensor, proprio: Option<&Tensor>) -> Result<Tensor> {
+    fn head(
+        &self,
+        cls: &Tensor,
+        tracks_flat: &Tensor,
+        proprio: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let r = cls.dim(0)?;
+        let normed;
+        let tracks_flat = match &self.head_track_norm {
+            Some(norm) => {
+                normed = if train {
+                    norm.forward_train(tracks_flat, false)?
+                } else {
+                    norm.forward_eval(tracks_flat)?
+                };
+                &normed
+            }
+            None => tracks_flat,
+        };
         let x = match proprio {
             Some(p) => Tensor::cat(&[cls, tracks_flat, p], 1)?,
             None => Tensor::cat(&[cls, tracks_flat], 1)?,
@@ -442,7 +471,7 @@ impl TrackPolicy {
         }
         let cls_rows: Vec<Tensor> = cls_rows.into_iter().flatten().collect();
         let cls = Tensor::stack(&cls_rows, 0)?;
-        let actions = self.head(&cls, &tracks_flat, proprio_features.as_ref())?;
+        let actions = self.head(&cls, &tracks_flat, proprio_features.as_ref(), false)?;
         for (h, u) in histories.iter_mut().zip(updated) {
             *h = u;
         }
@@ -504,7 +533,7 @@ impl TrackPolicy {
         } else {
             None
         };
-        let out = self.head(&cls, &tracks_flat, proprio_features.as_ref())?;
+        let out = self.head(&cls, &tracks_flat, proprio_features.as_ref(), train)?;
         Ok(out.reshape((b, w, cfg.chunk, cfg.action_dim))?)
     }
 }

@@ -110,6 +110,7 @@ impl Preset {
                 dropout: 0.1,
                 drop_path: 0.1,
                 head_proprio: false,
+                head_track_norm: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -141,6 +142,7 @@ impl Preset {
                 dropout: 0.1,
                 drop_path: 0.1,
                 head_proprio: false,
+                head_track_norm: false,
             },
         };
         if variant == Variant::Bc {

@@ -338,6 +338,7 @@ fn hidden_proprio_groups_are_zeroed_and_the_others_normalised() {
 fn head_proprio_step_path_matches_the_window_path() {
     let mut cfg = tiny_config(Variant::Samtm);
     cfg.policy.head_proprio = true;
+    cfg.policy.head_track_norm = true;
     let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
     let cfg = &ck.config;
     let w = cfg.policy.window.min(3);

@@ -212,6 +212,14 @@ struct PolicyCmd {
     /// addition to ATM's head; docs/training.md).
     #[arg(long)]
     head_proprio: bool,
+    /// Query-point samplings per frame with cached planner tracks (mask sampling; one drawn
+    /// per training step, as serving samples afresh every step).
+    #[arg(long, default_value_t = 1)]
+    track_samplings: usize,
+    /// A BatchNorm on the head's track input (the tracks' spread is small in 0..1 image
+    /// coordinates; docs/training.md).
+    #[arg(long)]
+    head_track_norm: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -299,6 +307,8 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.max_val_windows = cmd.max_val_windows;
     args.hidden_proprio_groups = cmd.hide_proprio_group;
     args.head_proprio = cmd.head_proprio;
+    args.track_samplings = cmd.track_samplings;
+    args.head_track_norm = cmd.head_track_norm;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

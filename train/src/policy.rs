@@ -59,6 +59,14 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_proprio` (the head reads the proprio and its change).
     #[serde(default)]
     pub head_proprio: bool,
+    /// Query-point samplings per frame whose planner tracks are cached (mask sampling only;
+    /// a grid is the same every time). Each training step takes one at random, as serving
+    /// samples afresh at every step; validation uses the first.
+    #[serde(default = "one_sampling")]
+    pub track_samplings: usize,
+    /// Sets `PolicyConfig::head_track_norm` (a BatchNorm on the head's track input).
+    #[serde(default)]
+    pub head_track_norm: bool,
     pub train: LoopConfig,
 }
 
@@ -83,6 +91,8 @@ impl PolicyArgs {
             min_action_std: 1e-2,
             hidden_proprio_groups: Vec::new(),
             head_proprio: false,
+            track_samplings: 1,
+            head_track_norm: false,
             train,
         }
     }
@@ -95,12 +105,14 @@ struct WindowStart {
     start: u32,
 }
 
-/// One used episode and its cached planner tracks, (step, view) -> T x N x 2.
+/// One used episode and its cached planner tracks, (sampling, step, view) -> T x N x 2.
 struct UsedEpisode {
     index: usize,
     steps: usize,
-    /// Per view: steps * T * N * 2 (empty for BC).
+    /// Per view: samplings * steps * T * N * 2 (empty for BC).
     tracks: Vec<Vec<f32>>,
+    /// Query-point samplings cached per frame.
+    samplings: usize,
 }
 
 struct PolicyTask {
@@ -195,6 +207,7 @@ fn resolve_config(
     policy.zero_tracks = args.variant == Variant::Bc;
     policy.language_token = args.variant == Variant::Bc;
     policy.head_proprio |= args.head_proprio;
+    policy.head_track_norm |= args.head_track_norm;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;
@@ -316,6 +329,11 @@ impl PolicyTask {
         let mut used = Vec::new();
         let mut index_of = std::collections::HashMap::new();
         let mut queries = QueryBuilder::new(config.sampling.clone())?;
+        let samplings = if config.sampling.mode == SamplingMode::Masks {
+            args.track_samplings.max(1)
+        } else {
+            1
+        };
         for &e in train_eps.iter().chain(&val_eps) {
             if index_of.contains_key(&e) {
                 continue;
@@ -331,6 +349,7 @@ impl PolicyTask {
                     &config,
                     &mut queries,
                     args.train.seed,
+                    samplings,
                     &device,
                 )?
             };
@@ -338,6 +357,7 @@ impl PolicyTask {
                 index: e,
                 steps: set.episodes[e].num_steps(),
                 tracks,
+                samplings,
             });
         }
         let starts = |eps: &[usize], stride: usize| -> Vec<WindowStart> {
@@ -387,11 +407,14 @@ impl PolicyTask {
         })
     }
 
-    /// Builds the window tensors for `starts`, augmenting with `augs[i]`.
+    /// Builds the window tensors for `starts`, augmenting with `augs[i]`; step i of window j
+    /// takes the cached track sampling `picks[j * W + i]` (modulo the episode's samplings;
+    /// empty: the first).
     fn batch(
         &mut self,
         starts: &[WindowStart],
         augs: &[SampleAugment],
+        picks: &[u32],
     ) -> Result<(PolicyBatch, usize), TrainError> {
         let cfg = &self.config;
         let p = &cfg.policy;
@@ -407,7 +430,7 @@ impl PolicyTask {
         let mut mask = Vec::with_capacity(b * w);
         let per_step = p.horizon * p.num_points * 2;
         let mut valid_steps = 0usize;
-        for (s, aug) in starts.iter().zip(augs) {
+        for (j, (s, aug)) in starts.iter().zip(augs).enumerate() {
             let used = &self.episodes[s.episode as usize];
             let ep = &self.set.episodes[used.index];
             let last = used.steps - 1;
@@ -432,8 +455,11 @@ impl PolicyTask {
                     aug.apply_image(v, &mut self.rgb, size, size);
                     push_chw(&self.rgb, size, size, img);
                     if !used.tracks.is_empty() {
-                        tracks[v]
-                            .extend_from_slice(&used.tracks[v][t * per_step..(t + 1) * per_step]);
+                        let pick = picks.get(j * w + i).map_or(0, |&p| p as usize);
+                        let row = (pick % used.samplings) * used.steps + t;
+                        tracks[v].extend_from_slice(
+                            &used.tracks[v][row * per_step..(row + 1) * per_step],
+                        );
                     }
                 }
                 push_proprio(cfg, ep, t, &p.proprio_dims, &mut proprio)?;
@@ -561,7 +587,13 @@ fn push_proprio(
     Ok(())
 }
 
-/// Runs the frozen planner on every step and view of episode `e` (batched, no grad).
+fn one_sampling() -> usize {
+    1
+}
+
+/// Runs the frozen planner on every step and view of episode `e` (batched, no grad), for
+/// `samplings` query-point samplings per frame: per view, sampling-major.
+#[allow(clippy::too_many_arguments)]
 fn planner_tracks(
     set: &EpisodeSet,
     e: usize,
@@ -569,6 +601,7 @@ fn planner_tracks(
     config: &CheckpointConfig,
     queries: &mut QueryBuilder,
     seed: u64,
+    samplings: usize,
     device: &Device,
 ) -> Result<Vec<Vec<f32>>, TrainError> {
     let _span = tracing::debug_span!("planner_tracks", episode = e).entered();
@@ -584,18 +617,20 @@ fn planner_tracks(
         let view = ep
             .view(v)
             .ok_or_else(|| TrainError::Config(format!("{}: no view {v}", ep.path().display())))?;
-        let mut all = Vec::with_capacity(ep.num_steps() * pc.horizon * n * 2);
-        let steps: Vec<usize> = (0..ep.num_steps()).collect();
+        let mut all = Vec::with_capacity(samplings * ep.num_steps() * pc.horizon * n * 2);
+        let steps: Vec<(usize, usize)> = (0..samplings)
+            .flat_map(|s| (0..ep.num_steps()).map(move |t| (s, t)))
+            .collect();
         for chunk in steps.chunks(CHUNK) {
             let mut images = Vec::with_capacity(chunk.len() * 3 * size * size);
             let mut points = Vec::with_capacity(chunk.len() * n * 2);
-            for &t in chunk {
+            for &(s, t) in chunk {
                 let src = view.rgb(t).ok_or_else(|| {
                     TrainError::Config(format!("{}: no step {t}", ep.path().display()))
                 })?;
                 rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
                 push_chw(&rgb, size, size, &mut images);
-                queries.sample(&view, t, query_seed(seed, e, t, v, 0), &mut q)?;
+                queries.sample(&view, t, query_seed(seed, e, t, v, s as u32), &mut q)?;
                 points.extend_from_slice(&q.xy);
             }
             let b = chunk.len();
@@ -624,7 +659,15 @@ impl Task for PolicyTask {
             starts.push(self.train[rng.random_range(0..self.train.len())]);
             augs.push(SampleAugment::sample(rng, &self.args.augment, views));
         }
-        let (batch, steps) = self.batch(&starts, &augs)?;
+        // One cached sampling per step (no draws with one sampling: older runs resume alike).
+        let picks: Vec<u32> = if self.args.track_samplings > 1 {
+            (0..self.args.batch * self.args.window)
+                .map(|_| rng.random_range(0..self.args.track_samplings as u32))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let (batch, steps) = self.batch(&starts, &augs, &picks)?;
         let pred = self.forward(&batch, true)?;
         let loss = Self::masked_mse(&pred, &batch)?;
         Ok(BatchLoss {
@@ -653,7 +696,7 @@ impl Task for PolicyTask {
         let size = self.args.batch.max(1);
         for (chunk, sources) in val.chunks(size).zip(swapped_sources.chunks(size)) {
             let augs = vec![SampleAugment::none(views); chunk.len()];
-            let (batch, _) = self.batch(chunk, &augs)?;
+            let (batch, _) = self.batch(chunk, &augs, &[])?;
             let pred = self.forward(&batch, false)?;
             let weight = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?);
             // The action MSE is the mean over the dimensions' (the same denominators).
@@ -667,7 +710,7 @@ impl Task for PolicyTask {
             base += weight * f64::from(Self::masked_mse(&zeros, &batch)?.to_scalar::<f32>()?);
             // The other windows' images with this window's tracks, proprio and targets, and
             // (track-guided only) their tracks with this window's images.
-            let (other, _) = self.batch(sources, &augs)?;
+            let (other, _) = self.batch(sources, &augs, &[])?;
             let mse_with = |images: &[Tensor], tracks: &[Tensor]| -> Result<f64, TrainError> {
                 let pred = self.policy.forward_window(
                     &PolicyWindowInput {

@@ -107,6 +107,37 @@ fn planner_and_policy_learn_the_synthetic_task() {
         "action MSE {mse} not below half of {base}"
     );
 
+    // The same with the head reading the proprio and its change, and three cached query
+    // samplings per frame (one drawn per step): it learns too, and the checkpoint says so.
+    let hp_dir = tmp.path().join("policy-hp");
+    let mut qa = PolicyArgs::new(
+        data.clone(),
+        planner_dir.clone(),
+        Variant::Samtm,
+        loop_cfg(120, 3e-3),
+    );
+    qa.demos = Some(12);
+    qa.batch = 8;
+    qa.window = 4;
+    qa.augment = AugmentConfig::off();
+    qa.head_proprio = true;
+    qa.track_samplings = 3;
+    qa.head_track_norm = true;
+    let report = train_policy(qa, &hp_dir, QUIET).unwrap();
+    let (mse_hp, base_hp) = (
+        report.val_action_mse.unwrap(),
+        report.val_mean_action_mse.unwrap(),
+    );
+    eprintln!(
+        "policy (head_proprio, 3 samplings): val action MSE {mse_hp:.6}, baseline {base_hp:.6}"
+    );
+    assert!(
+        mse_hp < 0.5 * base_hp,
+        "action MSE {mse_hp} not below half of {base_hp}"
+    );
+    let hp = Checkpoint::load(&hp_dir, &candle_core::Device::Cpu).unwrap();
+    assert!(hp.config.policy.head_proprio && hp.config.policy.head_track_norm);
+
     // The result is a complete checkpoint with the statistics of the training demos.
     let ckpt = Checkpoint::load(&policy_dir, &candle_core::Device::Cpu).unwrap();
     assert_eq!(ckpt.config.variant, Variant::Samtm);

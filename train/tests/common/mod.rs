@@ -305,6 +305,7 @@ pub fn tiny_policy() -> PolicyConfig {
         dropout: 0.0,
         drop_path: 0.0,
         head_proprio: false,
+        head_track_norm: false,
     }
 }
 
