@@ -19,16 +19,15 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 import sys
-import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import samtm_episode  # noqa: E402
 import scene  # noqa: E402
+from state_policy_check import fit_mlp, write_json  # noqa: E402
 
 TASK = "PullCubeTool-v1"
 VIEW = "base_camera"
@@ -109,27 +108,10 @@ def main(argv=None) -> int:
         xm[14:], xsd[14:] = 0.0, 1.0  # after the 7 pose and 7 velocity features
     ym, ysd = y_tr.mean(0), np.maximum(y_tr.std(0), a.min_std)
     norm_x = lambda v: torch.tensor((v - xm) / xsd)  # noqa: E731
-    net = torch.nn.Sequential(
-        torch.nn.Linear(x_tr.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
-        torch.nn.Linear(256, 256), torch.nn.GELU(), torch.nn.Linear(256, 7),
-    )
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps)
     X, Y = norm_x(x_tr), torch.tensor((y_tr - ym) / ysd)
     Xv, Yv = norm_x(x_va), torch.tensor((y_va - ym) / ysd)
-    t0 = time.time()
-    for _ in range(a.steps):
-        idx = torch.randint(0, len(X), (a.batch,))
-        loss = ((net(X[idx]) - Y[idx]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    net.eval()
-    with torch.no_grad():
-        val = float(((net(Xv) - Yv) ** 2).mean())
-        mean_val = float((Yv ** 2).mean())
-    print(f"trained {a.steps} x {a.batch} in {time.time() - t0:.0f} s on {len(X) // a.samplings} frames: "
+    net, val, mean_val, _, secs = fit_mlp(X, Y, Xv, Yv, a.steps, a.batch)
+    print(f"trained {a.steps} x {a.batch} in {secs:.0f} s on {len(X) // a.samplings} frames: "
           f"validation MSE {val:.4f} (mean action {mean_val:.4f})", flush=True)
 
     env = scene.make_env(TASK, "pd_ee_delta_pose", render=True)
@@ -164,9 +146,7 @@ def main(argv=None) -> int:
                "episodes_detail": results}
     print(f"points policy ({a.points}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
     if a.json:
-        with open(a.json + ".tmp", "w") as f:
-            json.dump(summary, f, indent=1)
-        os.replace(a.json + ".tmp", a.json)
+        write_json(a.json, summary)
     return 0
 
 

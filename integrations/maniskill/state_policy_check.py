@@ -115,6 +115,40 @@ def from_target(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return a
 
 
+def write_json(path: str, obj) -> None:
+    """Atomically: a temporary file, then a rename."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def fit_mlp(X, Y, Xv, Yv, steps: int, batch: int):
+    """The checks' MLP (3 x 256, GELU), AdamW 1e-3 with a cosine schedule, on standardised
+    tensors. Returns (net in eval mode, validation MSE, the mean action's MSE, last training
+    loss, seconds)."""
+    import torch
+
+    net = torch.nn.Sequential(
+        torch.nn.Linear(X.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
+        torch.nn.Linear(256, 256), torch.nn.GELU(), torch.nn.Linear(256, Y.shape[1]),
+    )
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    t0 = time.time()
+    for _ in range(steps):
+        idx = torch.randint(0, len(X), (batch,))
+        loss = ((net(X[idx]) - Y[idx]) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    net.eval()
+    with torch.no_grad():
+        val = float(((net(Xv) - Yv) ** 2).mean())
+        mean_val = float((Yv ** 2).mean())
+    return net, val, mean_val, float(loss.detach()), time.time() - t0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demos", default=None, help="folder of action-labelled episode files")
@@ -160,29 +194,12 @@ def main(argv=None) -> int:
     ys = [chunked(y, a.chunk) for y in ys]
     y_tr, x_va, y_va = np.concatenate(ys[: a.train]), np.concatenate(xs[a.train:]), np.concatenate(ys[a.train:])
     norm_x = lambda v: torch.tensor((v - xm) / xsd)  # noqa: E731
-    net = torch.nn.Sequential(
-        torch.nn.Linear(x_tr.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
-        torch.nn.Linear(256, 256), torch.nn.GELU(), torch.nn.Linear(256, y_tr.shape[1]),
-    )
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.steps)
     X, Y = norm_x(x_tr), torch.tensor((y_tr - ym) / ysd)
     Xv, Yv = norm_x(x_va), torch.tensor((y_va - ym) / ysd)
-    t0 = time.time()
-    for step in range(a.steps):
-        idx = torch.randint(0, len(X), (a.batch,))
-        loss = ((net(X[idx]) - Y[idx]) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    with torch.no_grad():
-        val = float(((net(Xv) - Yv) ** 2).mean())
-        mean_val = float((Yv ** 2).mean())
-    print(f"trained {a.steps} steps in {time.time() - t0:.0f} s on {len(X)} frames: train loss {float(loss.detach()):.4f}, "
+    net, val, mean_val, loss, secs = fit_mlp(X, Y, Xv, Yv, a.steps, a.batch)
+    print(f"trained {a.steps} steps in {secs:.0f} s on {len(X)} frames: train loss {loss:.4f}, "
           f"validation MSE {val:.4f} (mean action {mean_val:.4f})", flush=True)
 
-    net.eval()
     u = env.unwrapped
     import collect
 
@@ -220,9 +237,7 @@ def main(argv=None) -> int:
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}
     print(f"state policy ({a.target} targets, extra inputs {sorted(extra)}, chunk {a.chunk}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
     if a.json:
-        with open(a.json + ".tmp", "w") as f:
-            json.dump(summary, f, indent=1)
-        os.replace(a.json + ".tmp", a.json)
+        write_json(a.json, summary)
     return 0
 
 
