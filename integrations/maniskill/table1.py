@@ -162,6 +162,8 @@ class Experiment:
         cmd += ["--min-action-std", str(self.a.min_action_std)]
         if self.a.head_proprio:
             cmd.append("--head-proprio")
+        if self.a.head_track_norm:
+            cmd.append("--head-track-norm")
         if self.a.track_samplings > 1:
             cmd += ["--track-samplings", str(self.a.track_samplings)]
         if os.path.exists(os.path.join(out, "training", "latest")):
@@ -169,7 +171,8 @@ class Experiment:
         t0 = time.time()
         run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
-                        "head_proprio": self.a.head_proprio, "last_run_s": round(time.time() - t0)})
+                        "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
+                        "last_run_s": round(time.time() - t0)})
 
     def policy_dims(self, planner: str) -> str:
         """The planner folder's policy dimensions with the history window set to --policy-window
@@ -299,6 +302,9 @@ def main(argv=None) -> int:
     p.add_argument("--head-proprio", action=argparse.BooleanOptionalAction, default=True,
                    help="the policies' head reads the proprio and its change (samtm-train --head-proprio; the "
                         "scripted demos' actions depend on the last step's motion, findings.md, session 9)")
+    p.add_argument("--head-track-norm", action=argparse.BooleanOptionalAction, default=True,
+                   help="a BatchNorm on the policy head's track input (samtm-train --head-track-norm; an MLP on "
+                        "unstandardised mask points: 1/20 against 5/20, findings.md, session 9)")
     p.add_argument("--track-samplings", type=int, default=1,
                    help="query-point samplings per frame whose planner tracks the policy training caches (mask "
                         "sampling; one drawn per step). 1 in the session-9 runs")
