@@ -44,12 +44,13 @@ impl PolicyHistory {
         self.steps.front().map(|t| t.dims())
     }
 
-    /// A copy with `step` appended and the oldest steps dropped to keep at most `window`.
     /// The newest step's proprio, if any step was pushed with one.
     pub(crate) fn last_proprio(&self) -> Option<&Tensor> {
         self.last_proprio.as_ref()
     }
 
+    /// A copy with `step` appended and the oldest steps dropped to keep at most `window`;
+    /// `proprio` becomes the newest step's proprio.
     pub(crate) fn pushed(&self, step: Tensor, proprio: Option<Tensor>, window: usize) -> Self {
         let mut steps = self.steps.clone();
         steps.push_back(step);

@@ -536,9 +536,7 @@ impl TrackPolicy {
         let out = self.head(&cls, &tracks_flat, proprio_features.as_ref(), train)?;
         Ok(out.reshape((b, w, cfg.chunk, cfg.action_dim))?)
     }
-}
 
-impl TrackPolicy {
     /// The head's proprio features of every window step (B*W, 2P): each step's proprio and its
     /// change since the step before (`x.prev_proprio` for the first). `proprio` holds the
     /// window's groups already flattened to (B*W, d_g).

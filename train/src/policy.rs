@@ -222,7 +222,7 @@ fn resolve_config(
     policy.num_points = cfg.sampling.points_per_view as usize;
     let ep = &set.episodes[0];
     let proprio_dim = ep.proprio_dim();
-    let groups: usize = policy.proprio_dims.iter().sum();
+    let groups = policy.proprio_dim();
     if groups != proprio_dim {
         return Err(TrainError::Config(format!(
             "policy.proprio_dims {:?} sum to {groups}, the episodes have {proprio_dim} proprio values",
@@ -435,9 +435,11 @@ impl PolicyTask {
             let ep = &self.set.episodes[used.index];
             let last = used.steps - 1;
             // The step before the window; at an episode start the first step itself (no
-            // change), as a serving session's first step.
-            let before = (s.start as usize).saturating_sub(1).min(last);
-            push_proprio(cfg, ep, before, &p.proprio_dims, &mut prev_proprio)?;
+            // change), as a serving session's first step. Only a head that reads it.
+            if p.head_proprio {
+                let before = (s.start as usize).saturating_sub(1).min(last);
+                push_proprio(cfg, ep, before, &p.proprio_dims, &mut prev_proprio)?;
+            }
             for i in 0..w {
                 let raw = s.start as usize + i;
                 let t = raw.min(last);
@@ -493,11 +495,15 @@ impl PolicyTask {
             .zip(&p.proprio_dims)
             .map(|(x, &dg)| Tensor::from_vec(x, (b, w, dg), d))
             .collect::<Result<Vec<_>, _>>()?;
-        let prev_proprio = prev_proprio
-            .into_iter()
-            .zip(&p.proprio_dims)
-            .map(|(x, &dg)| Tensor::from_vec(x, (b, dg), d))
-            .collect::<Result<Vec<_>, _>>()?;
+        let prev_proprio = if p.head_proprio {
+            prev_proprio
+                .into_iter()
+                .zip(&p.proprio_dims)
+                .map(|(x, &dg)| Tensor::from_vec(x, (b, dg), d))
+                .collect::<Result<Vec<_>, _>>()?
+        } else {
+            Vec::new()
+        };
         let targets = Tensor::from_vec(targets, (b, w, k, a_dim), d)?;
         let mask = Tensor::from_vec(mask, (b, w, 1, 1), d)?;
         let task = Tensor::zeros((b, p.task_dim), DType::F32, d)?;
@@ -660,9 +666,10 @@ impl Task for PolicyTask {
             augs.push(SampleAugment::sample(rng, &self.args.augment, views));
         }
         // One cached sampling per step (no draws with one sampling: older runs resume alike).
-        let picks: Vec<u32> = if self.args.track_samplings > 1 {
+        let samplings = self.episodes.first().map_or(1, |u| u.samplings) as u32;
+        let picks: Vec<u32> = if samplings > 1 {
             (0..self.args.batch * self.args.window)
-                .map(|_| rng.random_range(0..self.args.track_samplings as u32))
+                .map(|_| rng.random_range(0..samplings))
                 .collect()
         } else {
             Vec::new()
