@@ -164,6 +164,8 @@ class Experiment:
             cmd.append("--head-proprio")
         if self.a.head_track_norm:
             cmd.append("--head-track-norm")
+        if self.a.spatial_token_norm:
+            cmd.append("--spatial-token-norm")
         if self.a.track_samplings > 1:
             cmd += ["--track-samplings", str(self.a.track_samplings)]
         if os.path.exists(os.path.join(out, "training", "latest")):
@@ -172,6 +174,7 @@ class Experiment:
         run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
+                        "spatial_token_norm": self.a.spatial_token_norm,
                         "last_run_s": round(time.time() - t0)})
 
     def policy_dims(self, planner: str) -> str:
@@ -305,6 +308,10 @@ def main(argv=None) -> int:
     p.add_argument("--head-track-norm", action=argparse.BooleanOptionalAction, default=True,
                    help="a BatchNorm on the policy head's track input (samtm-train --head-track-norm; an MLP on "
                         "unstandardised mask points: 1/20 against 5/20, findings.md, session 9)")
+    p.add_argument("--spatial-token-norm", action=argparse.BooleanOptionalAction, default=True,
+                   help="a BatchNorm on the policies' spatial token (samtm-train --spatial-token-norm; without it a "
+                        "constant offset a thousand times the images' effect made every policy ignore its images, "
+                        "findings.md, session 10)")
     p.add_argument("--track-samplings", type=int, default=1,
                    help="query-point samplings per frame whose planner tracks the policy training caches (mask "
                         "sampling; one drawn per step). 1 in the session-9 runs")

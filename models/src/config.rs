@@ -177,6 +177,14 @@ pub struct PolicyConfig {
     /// a state MLP given the same points unstandardised fails (findings.md, session 9).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_track_norm: bool,
+    /// The spatial token (the spatial transformer's CLS output after `spatial_downsample`)
+    /// passes a BatchNorm (`spatial_token_norm.*`) before the temporal transformer (samtm's
+    /// addition). Without it the token is dominated by a large input-independent offset
+    /// (|x| up to 370 in trained runs) against a frame-to-frame change below 1, so the
+    /// temporal transformer's LayerNorm leaves next to nothing of the images and every
+    /// trained policy ignored them (findings.md, session 10).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub spatial_token_norm: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the

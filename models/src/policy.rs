@@ -70,6 +70,8 @@ pub struct TrackPolicy {
     head: [Dense; 3],
     /// With `head_track_norm`: a BatchNorm over the head's track input.
     head_track_norm: Option<ChannelNorm>,
+    /// With `spatial_token_norm`: a BatchNorm over the spatial token.
+    spatial_token_norm: Option<ChannelNorm>,
     /// Token order of the track tokens (point-major) as indices into the view-major list.
     track_order: Tensor,
     /// Modality index of every spatial token after the spatial token.
@@ -195,6 +197,14 @@ impl TrackPolicy {
         } else {
             None
         };
+        let spatial_token_norm = if cfg.spatial_token_norm {
+            Some(ChannelNorm::new(
+                cfg.spatial_out_dim,
+                vb.pp("spatial_token_norm"),
+            )?)
+        } else {
+            None
+        };
         let (track_order, modality_index) = token_tables(cfg, &dev)?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -214,6 +224,7 @@ impl TrackPolicy {
             temporal,
             head,
             head_track_norm,
+            spatial_token_norm,
             track_order,
             modality_index,
         })
@@ -326,7 +337,13 @@ impl TrackPolicy {
         let cls = self.spatial_token.broadcast_as((b, 1, w))?;
         let seq = Tensor::cat(&[&cls, &body], 1)?;
         let out = self.spatial.forward(&seq, None, train)?;
-        let spatial = self.spatial_downsample.forward(&out.i((.., 0..1, ..))?)?;
+        let spatial = self.spatial_downsample.forward(&out.i((.., 0, ..))?)?;
+        let spatial = match &self.spatial_token_norm {
+            Some(norm) if train => norm.forward_train(&spatial, false)?,
+            Some(norm) => norm.forward_eval(&spatial)?,
+            None => spatial,
+        }
+        .unsqueeze(1)?;
 
         let mut tokens = vec![self.action_cls_token.broadcast_as((b, 1, tw))?];
         if let Some(text) = &self.temporal_text {
@@ -342,6 +359,20 @@ impl TrackPolicy {
             .map(|tr| tr.reshape((b, ())))
             .collect::<candle_core::Result<_>>()?;
         Ok((tokens, Tensor::cat(&flat, 1)?))
+    }
+
+    /// The temporal transformer's input tokens of one step in inference mode (B,
+    /// tokens_per_step, tw), before the position encoding: the action CLS, the text token
+    /// (BC), the spatial token, one per proprio group. For diagnosis (the scale of the spatial
+    /// token against its change with the images: `examples/spatial_token_scale.rs`).
+    pub fn step_tokens(&self, x: &PolicyStepInput) -> Result<Tensor> {
+        let tracks = self.check_step(x, x.task.dim(0)?)?;
+        Ok(self.encode_step(x, &tracks, false)?.0)
+    }
+
+    /// Index of the spatial token in [`TrackPolicy::step_tokens`].
+    pub fn spatial_token_index(&self) -> usize {
+        1 + usize::from(self.cfg.language_token)
     }
 
     /// Temporal transformer over (B, S, tokens_per_step, tw); returns the action-CLS outputs of

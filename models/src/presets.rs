@@ -111,6 +111,7 @@ impl Preset {
                 drop_path: 0.1,
                 head_proprio: false,
                 head_track_norm: false,
+                spatial_token_norm: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -143,6 +144,7 @@ impl Preset {
                 drop_path: 0.1,
                 head_proprio: false,
                 head_track_norm: false,
+                spatial_token_norm: false,
             },
         };
         if variant == Variant::Bc {

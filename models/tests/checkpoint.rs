@@ -331,14 +331,16 @@ fn hidden_proprio_groups_are_zeroed_and_the_others_normalised() {
     assert!(err.to_string().contains("hidden_proprio_groups"), "{err}");
 }
 
-/// With `head_proprio` the served step path (the change read from the session's history) and
-/// the training window path (the change read from the window, `prev_proprio` before it) give
-/// the same chunks, and the head does read the change.
+/// With `head_proprio` (and both BatchNorms: the head's tracks, the spatial token) the served
+/// step path (the change read from the session's history) and the training window path (the
+/// change read from the window, `prev_proprio` before it) give the same chunks, and the head
+/// does read the change.
 #[test]
 fn head_proprio_step_path_matches_the_window_path() {
     let mut cfg = tiny_config(Variant::Samtm);
     cfg.policy.head_proprio = true;
     cfg.policy.head_track_norm = true;
+    cfg.policy.spatial_token_norm = true;
     let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
     let cfg = &ck.config;
     let w = cfg.policy.window.min(3);

@@ -102,6 +102,11 @@ struct LoopOpts {
     /// Turn augmentation off.
     #[arg(long)]
     no_augment: bool,
+    /// Random shift of at most N pixels per view (-N..=N; 0: colour jitter only). Default:
+    /// ATM's -3..=4. With a fixed camera a view's absolute position is what says where the
+    /// objects are, and a shift adds noise to it (docs/training.md).
+    #[arg(long)]
+    max_shift: Option<i32>,
 }
 
 impl LoopOpts {
@@ -129,10 +134,14 @@ impl LoopOpts {
 
     fn augment(&self) -> AugmentConfig {
         if self.no_augment {
-            AugmentConfig::off()
-        } else {
-            AugmentConfig::default()
+            return AugmentConfig::off();
         }
+        let mut cfg = AugmentConfig::default();
+        if let Some(n) = self.max_shift {
+            let n = n.abs();
+            (cfg.shift_min, cfg.shift_max) = (-n, n);
+        }
+        cfg
     }
 }
 
@@ -220,6 +229,10 @@ struct PolicyCmd {
     /// coordinates; docs/training.md).
     #[arg(long)]
     head_track_norm: bool,
+    /// A BatchNorm on the spatial token before the temporal transformer (without it a large
+    /// constant offset drowns the images; docs/training.md).
+    #[arg(long)]
+    spatial_token_norm: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -309,6 +322,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_proprio = cmd.head_proprio;
     args.track_samplings = cmd.track_samplings;
     args.head_track_norm = cmd.head_track_norm;
+    args.spatial_token_norm = cmd.spatial_token_norm;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -67,6 +67,9 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_track_norm` (a BatchNorm on the head's track input).
     #[serde(default)]
     pub head_track_norm: bool,
+    /// Sets `PolicyConfig::spatial_token_norm` (a BatchNorm on the spatial token).
+    #[serde(default)]
+    pub spatial_token_norm: bool,
     pub train: LoopConfig,
 }
 
@@ -93,6 +96,7 @@ impl PolicyArgs {
             head_proprio: false,
             track_samplings: 1,
             head_track_norm: false,
+            spatial_token_norm: false,
             train,
         }
     }
@@ -208,6 +212,7 @@ fn resolve_config(
     policy.language_token = args.variant == Variant::Bc;
     policy.head_proprio |= args.head_proprio;
     policy.head_track_norm |= args.head_track_norm;
+    policy.spatial_token_norm |= args.spatial_token_norm;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

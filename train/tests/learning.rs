@@ -107,8 +107,9 @@ fn planner_and_policy_learn_the_synthetic_task() {
         "action MSE {mse} not below half of {base}"
     );
 
-    // The same with the head reading the proprio and its change, and three cached query
-    // samplings per frame (one drawn per step): it learns too, and the checkpoint says so.
+    // The same with the head reading the proprio and its change, both BatchNorms (the head's
+    // tracks, the spatial token) and three cached query samplings per frame (one drawn per
+    // step): it learns too, and the checkpoint says so.
     let hp_dir = tmp.path().join("policy-hp");
     let mut qa = PolicyArgs::new(
         data.clone(),
@@ -123,6 +124,7 @@ fn planner_and_policy_learn_the_synthetic_task() {
     qa.head_proprio = true;
     qa.track_samplings = 3;
     qa.head_track_norm = true;
+    qa.spatial_token_norm = true;
     let report = train_policy(qa, &hp_dir, QUIET).unwrap();
     let (mse_hp, base_hp) = (
         report.val_action_mse.unwrap(),
@@ -136,7 +138,8 @@ fn planner_and_policy_learn_the_synthetic_task() {
         "action MSE {mse_hp} not below half of {base_hp}"
     );
     let hp = Checkpoint::load(&hp_dir, &candle_core::Device::Cpu).unwrap();
-    assert!(hp.config.policy.head_proprio && hp.config.policy.head_track_norm);
+    let p = &hp.config.policy;
+    assert!(p.head_proprio && p.head_track_norm && p.spatial_token_norm);
 
     // The result is a complete checkpoint with the statistics of the training demos.
     let ckpt = Checkpoint::load(&policy_dir, &candle_core::Device::Cpu).unwrap();

@@ -306,6 +306,7 @@ pub fn tiny_policy() -> PolicyConfig {
         drop_path: 0.0,
         head_proprio: false,
         head_track_norm: false,
+        spatial_token_norm: false,
     }
 }
 
