@@ -308,10 +308,10 @@ def main(argv=None) -> int:
     p.add_argument("--head-track-norm", action=argparse.BooleanOptionalAction, default=True,
                    help="a BatchNorm on the policy head's track input (samtm-train --head-track-norm; an MLP on "
                         "unstandardised mask points: 1/20 against 5/20, findings.md, session 9)")
-    p.add_argument("--spatial-token-norm", action=argparse.BooleanOptionalAction, default=True,
-                   help="a BatchNorm on the policies' spatial token (samtm-train --spatial-token-norm; without it a "
-                        "constant offset a thousand times the images' effect made every policy ignore its images, "
-                        "findings.md, session 10)")
+    p.add_argument("--spatial-token-norm", action=argparse.BooleanOptionalAction, default=False,
+                   help="a BatchNorm on the policies' spatial token (samtm-train --spatial-token-norm): it removes the "
+                        "constant offset that drowns the images, but SAMTM-50 and BC-50 still ignored them with it "
+                        "(findings.md, session 10), so off by default")
     p.add_argument("--track-samplings", type=int, default=1,
                    help="query-point samplings per frame whose planner tracks the policy training caches (mask "
                         "sampling; one drawn per step). 1 in the session-9 runs")
