@@ -675,3 +675,78 @@ fn count_error(name: &'static str, expected: usize, found: usize) -> ModelError 
         found: vec![found],
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint::{Checkpoint, CheckpointConfig};
+    use crate::presets::{Preset, Variant};
+
+    /// With `spatial_token_norm` the spatial token of a training batch is standardised per
+    /// feature (the BatchNorm's weight 1 and bias 0 at init): whatever offset the spatial
+    /// transformer adds, the temporal transformer sees only the batch's variation.
+    #[test]
+    fn spatial_token_norm_standardises_the_spatial_token_over_the_batch() {
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+        cfg.policy.spatial_token_norm = true;
+        let ck = Checkpoint::init_with_config(cfg, 3, &Device::Cpu).expect("init");
+        let p = &ck.policy;
+        let c = p.config().clone();
+        let b = 6;
+        let dev = Device::Cpu;
+        let images: Vec<Tensor> = (0..c.num_views)
+            .map(|_| {
+                Tensor::rand(0f32, 255f32, (b, 3, c.image_size, c.image_size), &dev).expect("img")
+            })
+            .collect();
+        let tracks: Vec<Tensor> = (0..c.num_views)
+            .map(|v| {
+                Tensor::rand(0f32, 1f32, (b, c.horizon, c.points_of_view(v), 2), &dev)
+                    .expect("tracks")
+            })
+            .collect();
+        let proprio: Vec<Tensor> = c
+            .proprio_dims
+            .iter()
+            .map(|&d| Tensor::randn(0f32, 1f32, (b, d), &dev).expect("proprio"))
+            .collect();
+        let task = Tensor::zeros((b, c.task_dim), DType::F32, &dev).expect("task");
+        let x = PolicyStepInput {
+            images: &images,
+            tracks: &tracks,
+            proprio: &proprio,
+            task: &task,
+        };
+        let (tokens, _) = p.encode_step(&x, &tracks, true).expect("encode");
+        let spatial = tokens
+            .i((.., p.spatial_token_index(), ..))
+            .expect("spatial");
+        let mean = spatial.mean(0).expect("mean");
+        let var = spatial
+            .broadcast_sub(&mean)
+            .and_then(|d| d.sqr())
+            .and_then(|d| d.mean(0))
+            .expect("var");
+        let max_mean = mean.abs().and_then(|m| m.max(0)).expect("max");
+        let (lo, hi) = (
+            var.min(0).expect("min").to_scalar::<f32>().expect("lo"),
+            var.max(0).expect("max").to_scalar::<f32>().expect("hi"),
+        );
+        assert!(
+            max_mean.to_scalar::<f32>().expect("m") < 1e-4,
+            "batch mean {max_mean}"
+        );
+        assert!(lo > 0.95 && hi < 1.0001, "batch variance in [{lo}, {hi}]");
+        // Inference reads the running statistics the training call updated, not the batch's.
+        let eval = p.step_tokens(&x).expect("eval");
+        let eval_spatial = eval.i((.., p.spatial_token_index(), ..)).expect("spatial");
+        let diff = (&eval_spatial - &spatial)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_keepdim(0))
+            .and_then(|d| d.max(1))
+            .expect("diff")
+            .to_vec1::<f32>()
+            .expect("v")[0];
+        assert!(diff > 1e-3, "eval mode used the batch statistics ({diff})");
+    }
+}
