@@ -166,6 +166,8 @@ class Experiment:
             cmd.append("--head-track-norm")
         if self.a.spatial_token_norm:
             cmd.append("--spatial-token-norm")
+        if not self.a.policy_regularise:
+            cmd.append("--no-augment")
         if self.a.track_samplings > 1:
             cmd += ["--track-samplings", str(self.a.track_samplings)]
         if os.path.exists(os.path.join(out, "training", "latest")):
@@ -175,6 +177,7 @@ class Experiment:
         mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
                         "spatial_token_norm": self.a.spatial_token_norm,
+                        "regularise": self.a.policy_regularise,
                         "last_run_s": round(time.time() - t0)})
 
     def policy_dims(self, planner: str) -> str:
@@ -183,7 +186,12 @@ class Experiment:
         with open(os.path.join(planner, "config.json")) as f:
             dims = json.load(f)["policy"]
         dims["window"] = self.a.policy_window
-        path = os.path.join(self.data, "policies", f"dims-{os.path.basename(planner)}-w{self.a.policy_window}.json")
+        suffix = ""
+        if not self.a.policy_regularise:
+            dims["dropout"], dims["drop_path"] = 0.0, 0.0
+            suffix = "-nodrop"
+        path = os.path.join(self.data, "policies",
+                            f"dims-{os.path.basename(planner)}-w{self.a.policy_window}{suffix}.json")
         os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = path + ".tmp"
         with open(tmp, "w") as f:
@@ -270,7 +278,7 @@ def schedule(stages, jobs: int, until: str | None, only: str | None) -> None:
                 log(f"{name}: finished")
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="bulk data folder (outside the repository)")
     p.add_argument("--results", default=os.path.join(REPO, "docs", "results", "table1"))
@@ -312,6 +320,10 @@ def main(argv=None) -> int:
                    help="a BatchNorm on the policies' spatial token (samtm-train --spatial-token-norm): it removes the "
                         "constant offset that drowns the images, but SAMTM-50 and BC-50 still ignored them with it "
                         "(findings.md, session 10), so off by default")
+    p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,
+                   help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
+                        "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "
+                        "it underfits; findings.md, session 10)")
     p.add_argument("--track-samplings", type=int, default=1,
                    help="query-point samplings per frame whose planner tracks the policy training caches (mask "
                         "sampling; one drawn per step). 1 in the session-9 runs")
@@ -325,6 +337,11 @@ def main(argv=None) -> int:
     p.add_argument("--horizon", type=int, default=150,
                    help="evaluation step cap, the same for every method (<= 2x the mean demo length: scripted "
                         "demos, mean 78 steps; 220 for the motion planner's 126)")
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser()
     args = p.parse_args(argv)
     exp = Experiment(args)
     # One driver per data folder: two would train into the same run folders.

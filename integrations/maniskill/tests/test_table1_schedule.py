@@ -66,3 +66,26 @@ def test_until_and_only_and_done_stages(tmp_path):
     events.clear()
     table1.schedule(stages(events, str(tmp_path)), 1, "bc50", None)
     assert events == [("start", "bc50"), ("end", "bc50")]
+
+
+def test_no_policy_regularise_trains_without_dropout_and_augmentation(tmp_path, monkeypatch):
+    import json
+
+    planner = tmp_path / "planners" / "samtm"
+    planner.mkdir(parents=True)
+    (planner / "config.json").write_text(json.dumps({"policy": {"window": 10, "dropout": 0.1, "drop_path": 0.1}}))
+    calls = []
+    monkeypatch.setattr(table1, "run", lambda cmd, log_path=None, env=None: calls.append(cmd))
+
+    def policy_cmd(*flags):
+        exp = table1.Experiment(table1.parser().parse_args(["--data", str(tmp_path), *flags]))
+        exp.policy("samtm50", "samtm", 50)
+        cmd = calls.pop()
+        with open(cmd[cmd.index("--dims") + 1]) as f:
+            return cmd, json.load(f)
+
+    cmd, dims = policy_cmd()
+    assert "--no-augment" not in cmd and (dims["dropout"], dims["drop_path"]) == (0.1, 0.1)
+    cmd, dims = policy_cmd("--no-policy-regularise")
+    assert "--no-augment" in cmd and (dims["dropout"], dims["drop_path"]) == (0.0, 0.0)
+    assert dims["window"] == table1.parser().parse_args(["--data", "x"]).policy_window
