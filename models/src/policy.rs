@@ -364,7 +364,8 @@ impl TrackPolicy {
     /// The temporal transformer's input tokens of one step in inference mode (B,
     /// tokens_per_step, tw), before the position encoding: the action CLS, the text token
     /// (BC), the spatial token, one per proprio group. For diagnosis (the scale of the spatial
-    /// token against its change with the images: `examples/spatial_token_scale.rs`).
+    /// token against its change with the images: samtm-train's example
+    /// `spatial_token_scale`).
     pub fn step_tokens(&self, x: &PolicyStepInput) -> Result<Tensor> {
         let tracks = self.check_step(x, x.task.dim(0)?)?;
         Ok(self.encode_step(x, &tracks, false)?.0)

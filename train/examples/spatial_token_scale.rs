@@ -5,50 +5,43 @@
 //! feature dims, so a token whose input-independent offset is a hundred times its change with
 //! the images passes about a hundredth of that change on (findings.md, session 10).
 //!
-//! Frames: uniform noise, or with an episode folder real frames spread over its first
-//! episodes (the views in the checkpoint's order); the tracks and the proprio are the same
+//! Frames: uniform noise, or with an episode folder every fifth step of its first episodes,
+//! resized to the network's input (the views in the checkpoint's order); the tracks and the proprio are the same
 //! random values for every frame, so only the images differ.
 //!
-//! `cargo run --release -p samtm-models --example spatial_token_scale -- CHECKPOINT_DIR [FRAMES [EPISODE_DIR]]`
+//! `cargo run --release -p samtm-train --example spatial_token_scale -- CHECKPOINT_DIR [FRAMES [EPISODE_DIR]]`
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use samtm_dataset::Episode;
 use samtm_models::{Checkpoint, PolicyStepInput};
+use samtm_train::episodes::EpisodeSet;
+use samtm_train::image_ops::{push_chw, rgb_to_f32};
 
-/// `frames` frames per view (B, 3, H, W) in 0..255: steps spread evenly over the first
-/// episodes of `dir` (every fifth step of an episode until enough are taken).
+/// `frames` frames per view (B, 3, H, W) in 0..255 at the network's size: every fifth step of
+/// the folder's episodes (in file-name order) until enough are taken.
 fn real_frames(
-    dir: &std::path::Path,
+    dir: &Path,
     frames: usize,
     views: &[String],
+    size: usize,
 ) -> Result<Vec<Tensor>, Box<dyn std::error::Error>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-        .collect();
-    files.sort();
+    let set = EpisodeSet::open_dir(dir, None)?;
     let mut per_view: Vec<Vec<f32>> = vec![Vec::new(); views.len()];
-    let (mut taken, mut size) = (0, 0);
-    'files: for f in &files {
-        let ep = Episode::open(f)?;
+    let (mut taken, mut rgb) = (0, Vec::new());
+    'episodes: for ep in &set.episodes {
         for t in (0..ep.num_steps()).step_by(5) {
             for (v, name) in views.iter().enumerate() {
                 let view = ep
                     .view_by_name(name)
-                    .ok_or(format!("{}: no view {name}", f.display()))?;
-                let rgb = view.rgb(t).ok_or("step out of range")?;
-                size = view.width();
-                // (H, W, 3) -> (3, H, W)
-                let hw = view.width() * view.height();
-                for c in 0..3 {
-                    per_view[v].extend((0..hw).map(|i| f32::from(rgb[3 * i + c])));
-                }
+                    .ok_or(format!("{}: no view {name}", ep.path().display()))?;
+                let src = view.rgb(t).ok_or("step out of range")?;
+                rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
+                push_chw(&rgb, size, size, &mut per_view[v]);
             }
             taken += 1;
             if taken == frames {
-                break 'files;
+                break 'episodes;
             }
         }
     }
@@ -73,7 +66,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Some(ep) => {
             let names: Vec<String> = ck.config.views.iter().map(|v| v.name.clone()).collect();
             (
-                real_frames(ep, frames.max(2), &names)?,
+                real_frames(ep, frames.max(2), &names, cfg.image_size)?,
                 format!("frames of {}", ep.display()),
             )
         }
