@@ -5,10 +5,11 @@
 Stages, in order; each is idempotent and picks up where it stopped (rerun the same command):
   collect     250 successful motion-planner demos (seeds from 0; collect.py, resumable)
   replay      sanity 1: the stored actions, replayed open-loop, succeed (every demo)
-  bc50        sanity 2 (first half): BC trained on the first 50 demos (no planner needed)
+  bc50        sanity 2 (first half): BC trained on the first --sanity-demos demos (no planner
+              needed; the stage is named after the count: bc50, bc245, ...)
   eval-bc50   ... evaluated on --sanity-episodes episodes
   planner-samtm, planner-atm   the track planners on all videos (actions unused)
-  samtm50, eval-samtm50        sanity 2 (second half): SAMTM on 50 demos
+  samtm50, eval-samtm50        sanity 2 (second half): SAMTM on as many demos
   samtm, atm, bc               the three policies on the first 5 demos (the table)
   eval-samtm, eval-atm, eval-bc   40 episodes each on seeds from 100000
   results     docs/results/table1/: results.md, results.json, success plot
@@ -148,13 +149,13 @@ class Experiment:
         run(cmd, self.path("logs", f"planner-{variant}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "last_run_s": round(time.time() - t0)})
 
-    def policy(self, name: str, variant: str, demos: int) -> None:
+    def policy(self, name: str, variant: str, demos: int, steps: int, val_episodes: int) -> None:
         out = self.path("policies", name)
         planner = self.bc_planner_stub() if variant == "bc" else self.path("planners", variant)
         cmd = [self.train_bin, "policy", "--data", self.demos, "--planner", planner, "--out", out,
-               "--variant", variant, "--demos", str(demos), "--val-episodes", "3",
+               "--variant", variant, "--demos", str(demos), "--val-episodes", str(val_episodes),
                "--dims", self.policy_dims(planner),
-               "--steps", str(self.a.policy_steps), "--batch", str(self.a.policy_batch),
+               "--steps", str(steps), "--batch", str(self.a.policy_batch),
                "--window", str(self.a.policy_window), "--lr", str(self.a.policy_lr), "--warmup", "50",
                "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "256", "--quiet"]
         if self.a.hide_proprio_group:
@@ -174,7 +175,7 @@ class Experiment:
             cmd.append("--resume")
         t0 = time.time()
         run(cmd, self.path("logs", f"policy-{name}.log"), env=TRAIN_ENV)
-        mark_done(out, {"variant": variant, "demos": demos, "steps": self.a.policy_steps,
+        mark_done(out, {"variant": variant, "demos": demos, "steps": steps, "val_episodes": val_episodes,
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
                         "spatial_token_norm": self.a.spatial_token_norm,
                         "regularise": self.a.policy_regularise,
@@ -209,27 +210,32 @@ class Experiment:
 
     def results(self) -> None:
         run([sys.executable, os.path.join(HERE, "table1_results.py"), "--data", self.data,
-             "--out", os.path.abspath(self.a.results), "--horizon", str(self.a.horizon)])
+             "--out", os.path.abspath(self.a.results), "--horizon", str(self.a.horizon),
+             "--sanity-demos", str(self.a.sanity_demos)])
 
     # -- order --------------------------------------------------------------------------------
     def stages(self):
         """(name, folder with done.json or None, function, stages it needs), in run order."""
         a = self.a
-        pol = lambda name, variant, demos: lambda: self.policy(name, variant, demos)  # noqa: E731
+        sanity = lambda name, variant: lambda: self.policy(  # noqa: E731
+            name, variant, a.sanity_demos, a.sanity_steps or a.policy_steps, a.sanity_val_episodes)
+        pol = lambda name, variant: lambda: self.policy(  # noqa: E731
+            name, variant, a.policy_demos, a.policy_steps, 3)
+        # The sanity runs are named after their demo count (bc50, samtm245, ...).
+        bc_s, samtm_s = f"bc{a.sanity_demos}", f"samtm{a.sanity_demos}"
         ev = lambda name, episodes: lambda: self.evaluate(name, episodes)  # noqa: E731
         return [
             ("collect", self.path("collect"), self.collect, []),
             ("replay", self.path("replay"), self.replay, ["collect"]),
-            ("bc50", self.path("policies", "bc50"), pol("bc50", "bc", a.sanity_demos), ["collect"]),
-            ("eval-bc50", self.path("eval", "bc50"), ev("bc50", a.sanity_episodes), ["bc50"]),
+            (bc_s, self.path("policies", bc_s), sanity(bc_s, "bc"), ["collect"]),
+            (f"eval-{bc_s}", self.path("eval", bc_s), ev(bc_s, a.sanity_episodes), [bc_s]),
             ("planner-samtm", self.path("planners", "samtm"), lambda: self.planner("samtm"), ["collect"]),
-            ("samtm50", self.path("policies", "samtm50"), pol("samtm50", "samtm", a.sanity_demos),
-             ["planner-samtm"]),
-            ("eval-samtm50", self.path("eval", "samtm50"), ev("samtm50", a.sanity_episodes), ["samtm50"]),
+            (samtm_s, self.path("policies", samtm_s), sanity(samtm_s, "samtm"), ["planner-samtm"]),
+            (f"eval-{samtm_s}", self.path("eval", samtm_s), ev(samtm_s, a.sanity_episodes), [samtm_s]),
             ("planner-atm", self.path("planners", "atm"), lambda: self.planner("atm"), ["collect"]),
-            ("samtm", self.path("policies", "samtm"), pol("samtm", "samtm", a.policy_demos), ["planner-samtm"]),
-            ("atm", self.path("policies", "atm"), pol("atm", "atm", a.policy_demos), ["planner-atm"]),
-            ("bc", self.path("policies", "bc"), pol("bc", "bc", a.policy_demos), ["collect"]),
+            ("samtm", self.path("policies", "samtm"), pol("samtm", "samtm"), ["planner-samtm"]),
+            ("atm", self.path("policies", "atm"), pol("atm", "atm"), ["planner-atm"]),
+            ("bc", self.path("policies", "bc"), pol("bc", "bc"), ["collect"]),
             ("eval-samtm", self.path("eval", "samtm"), ev("samtm", a.episodes), ["samtm"]),
             ("eval-atm", self.path("eval", "atm"), ev("atm", a.episodes), ["atm"]),
             ("eval-bc", self.path("eval", "bc"), ev("bc", a.episodes), ["bc"]),
@@ -331,6 +337,10 @@ def parser() -> argparse.ArgumentParser:
                    help="peak policy learning rate (2e-3: lower training loss than 5e-4 in a 200-step probe on 5 demos; findings.md)")
     p.add_argument("--policy-demos", type=int, default=5)
     p.add_argument("--sanity-demos", type=int, default=50)
+    p.add_argument("--sanity-steps", type=int, default=None,
+                   help="training steps of the sanity policies (default: --policy-steps)")
+    p.add_argument("--sanity-val-episodes", type=int, default=3,
+                   help="demos after the sanity policies' training demos held out for validation")
     p.add_argument("--sanity-episodes", type=int, default=20)
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--eval-seed-start", type=int, default=100_000)

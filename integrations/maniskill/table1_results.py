@@ -21,7 +21,11 @@ from wilson import wilson_interval  # noqa: E402
 
 PAPER = {"bc": 0.225, "atm": 0.550, "samtm": 0.650}
 METHODS = [("bc", "BC (tracks zeroed)"), ("atm", "ATM (grid points)"), ("samtm", "SAMTM (mask points)")]
-SANITY = [("bc50", "BC, 50 demos"), ("samtm50", "SAMTM, 50 demos")]
+
+
+def sanity_runs(demos: int) -> list[tuple[str, str]]:
+    """The sanity-2 stages of table1.py, named after their demo count."""
+    return [(f"bc{demos}", f"BC, {demos} demos"), (f"samtm{demos}", f"SAMTM, {demos} demos")]
 
 
 def episode_meta(path: str) -> dict:
@@ -185,7 +189,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--horizon", type=int, default=150)
+    p.add_argument("--sanity-demos", type=int, default=50, help="table1 --sanity-demos")
     args = p.parse_args(argv)
+    SANITY = sanity_runs(args.sanity_demos)
     data, out = os.path.abspath(args.data), os.path.abspath(args.out)
     os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
 

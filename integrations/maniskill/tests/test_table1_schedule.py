@@ -79,7 +79,7 @@ def test_no_policy_regularise_trains_without_dropout_and_augmentation(tmp_path, 
 
     def policy_cmd(*flags):
         exp = table1.Experiment(table1.parser().parse_args(["--data", str(tmp_path), *flags]))
-        exp.policy("samtm50", "samtm", 50)
+        exp.policy("samtm50", "samtm", 50, 100, 3)
         cmd = calls.pop()
         with open(cmd[cmd.index("--dims") + 1]) as f:
             return cmd, json.load(f)
@@ -89,3 +89,21 @@ def test_no_policy_regularise_trains_without_dropout_and_augmentation(tmp_path, 
     cmd, dims = policy_cmd("--no-policy-regularise")
     assert "--no-augment" in cmd and (dims["dropout"], dims["drop_path"]) == (0.0, 0.0)
     assert dims["window"] == table1.parser().parse_args(["--data", "x"]).policy_window
+
+
+def test_sanity_stages_follow_the_sanity_demo_count_and_steps(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(table1, "run", lambda cmd, log_path=None, env=None: calls.append(cmd))
+    monkeypatch.setattr(table1.Experiment, "policy_dims", lambda self, planner: "dims.json")
+    args = table1.parser().parse_args(["--data", str(tmp_path), "--sanity-demos", "245", "--sanity-steps",
+                                       "6000", "--sanity-val-episodes", "5", "--policy-steps", "3000"])
+    stages = {name: fn for name, _, fn, _ in table1.Experiment(args).stages()}
+    assert {"bc245", "eval-bc245", "samtm245", "eval-samtm245"} <= set(stages) and "bc50" not in stages
+
+    def flags(stage):
+        stages[stage]()
+        cmd = calls.pop()
+        return {k: cmd[cmd.index(k) + 1] for k in ("--demos", "--steps", "--val-episodes")}
+
+    assert flags("bc245") == {"--demos": "245", "--steps": "6000", "--val-episodes": "5"}
+    assert flags("samtm") == {"--demos": "5", "--steps": "3000", "--val-episodes": "3"}
