@@ -169,6 +169,9 @@ class Experiment:
             cmd.append("--spatial-token-norm")
         if not self.a.policy_regularise:
             cmd.append("--no-augment")
+        for flag, value in (("--hue-jitter", self.a.hue_jitter), ("--colour-jitter", self.a.colour_jitter)):
+            if value is not None:
+                cmd += [flag, str(value)]
         if self.a.track_samplings > 1:
             cmd += ["--track-samplings", str(self.a.track_samplings)]
         if os.path.exists(os.path.join(out, "training", "latest")):
@@ -179,6 +182,7 @@ class Experiment:
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
                         "spatial_token_norm": self.a.spatial_token_norm,
                         "regularise": self.a.policy_regularise,
+                        "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
 
     def policy_dims(self, planner: str) -> str:
@@ -330,6 +334,10 @@ def parser() -> argparse.ArgumentParser:
                    help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
                         "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "
                         "it underfits; findings.md, session 10)")
+    p.add_argument("--hue-jitter", type=float, default=None,
+                   help="policy augmentation's hue shift range (samtm-train's default: ATM's 0.3)")
+    p.add_argument("--colour-jitter", type=float, default=None,
+                   help="policy augmentation's brightness/contrast/saturation range (default: ATM's 0.3)")
     p.add_argument("--track-samplings", type=int, default=1,
                    help="query-point samplings per frame whose planner tracks the policy training caches (mask "
                         "sampling; one drawn per step). 1 in the session-9 runs")

@@ -107,6 +107,13 @@ struct LoopOpts {
     /// objects are, and a shift adds noise to it (docs/training.md).
     #[arg(long)]
     max_shift: Option<i32>,
+    /// Colour jitter: brightness, contrast and saturation factors in 1 +- C. Default: ATM's 0.3.
+    #[arg(long)]
+    colour_jitter: Option<f32>,
+    /// Hue shift of at most H of the hue circle. Default: ATM's 0.3 (+-108 degrees: the red
+    /// tool and the blue cube of PullCubeTool change colour from sample to sample).
+    #[arg(long)]
+    hue_jitter: Option<f32>,
 }
 
 impl LoopOpts {
@@ -141,6 +148,8 @@ impl LoopOpts {
             let n = n.abs();
             (cfg.shift_min, cfg.shift_max) = (-n, n);
         }
+        cfg.colour = self.colour_jitter.unwrap_or(cfg.colour).abs();
+        cfg.hue = self.hue_jitter.unwrap_or(cfg.hue).abs();
         cfg
     }
 }
