@@ -106,6 +106,19 @@ def eval_of(data: str, name: str) -> dict | None:
     }
 
 
+def run_settings(args: dict) -> str:
+    """The arguments of a policy run that differ between configurations, in one line."""
+    if "window" not in args or "augment" not in args:
+        return ""
+    dims = args.get("policy") or {}
+    train = args.get("train", {})
+    parts = [f"{args.get('demos')} demos", f"batch {args['batch']} x window {args['window']}",
+             f"lr {train.get('lr')}", f"augment p {args['augment'].get('probability')}",
+             f"dropout {dims.get('dropout', 'preset')}", f"drop_path {dims.get('drop_path', 'preset')}"]
+    parts += [k for k in ("head_proprio", "head_track_norm", "spatial_token_norm", "oracle_tracks") if args.get(k)]
+    return ", ".join(parts)
+
+
 def training_of(folder: str) -> dict | None:
     try:  # `training/latest` names the newest snapshot folder
         with open(os.path.join(folder, "training", "latest")) as f:
@@ -121,6 +134,7 @@ def training_of(folder: str) -> dict | None:
     last_val = val[-1] if val else None
     sps = [p["samples_per_s"] for p in train if p.get("samples_per_s")]
     return {
+        "settings": run_settings(state.get("args", {})),
         "step": state.get("step"), "seconds": round(state.get("elapsed_s", 0.0)),
         "samples_per_s_median": round(float(np.median(sps)), 1) if sps else None,
         "final_val": {"step": last_val["step"], "loss": last_val["loss"], **dict(last_val["parts"])} if last_val else None,
@@ -278,14 +292,15 @@ def main(argv=None) -> int:
                f"{lengths['within_100']} of {lengths['episodes']} within the registered 100 steps. "
                f"Horizon for every method: {args.horizon} steps (<= 2 x the mean length).", "",
                "![demo lengths](demo_lengths.png)"]
-    md += ["", "## Training", "", "| run | steps | seconds | samples/s (median) | final validation |", "|---|---|---|---|---|"]
+    md += ["", "## Training", "", "| run | steps | seconds | samples/s (median) | settings | final validation |",
+           "|---|---|---|---|---|---|"]
     for name, t in [(f"planner {k}", v) for k, v in planners.items()] + [(f"policy {k}", v) for k, v in train.items()]:
         if t is None:
             continue
         fv = t["final_val"] or {}
         # The per-dimension figures stay in results.json; the table keeps the summary ones.
         parts = ", ".join(f"{k} {v:.4g}" for k, v in fv.items() if k != "step" and "_dim" not in k)
-        md.append(f"| {name} | {t['step']} | {t['seconds']} | {t['samples_per_s_median']} | {parts} |")
+        md.append(f"| {name} | {t['step']} | {t['seconds']} | {t['samples_per_s_median']} | {t.get('settings', '')} | {parts} |")
     if os.path.exists(os.path.join(out, "success.png")):
         md += ["", "![success per method](success.png)"]
     for key, _ in METHODS + SANITY:

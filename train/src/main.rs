@@ -234,6 +234,10 @@ struct PolicyCmd {
     /// per training step, as serving samples afresh every step).
     #[arg(long, default_value_t = 1)]
     track_samplings: usize,
+    /// Diagnosis only: train and validate on the query points' ground-truth tracks (a perfect
+    /// planner) instead of the planner's; the served checkpoint still runs its planner.
+    #[arg(long)]
+    oracle_tracks: bool,
     /// A BatchNorm on the head's track input (the tracks' spread is small in 0..1 image
     /// coordinates; docs/training.md).
     #[arg(long)]
@@ -330,6 +334,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.hidden_proprio_groups = cmd.hide_proprio_group;
     args.head_proprio = cmd.head_proprio;
     args.track_samplings = cmd.track_samplings;
+    args.oracle_tracks = cmd.oracle_tracks;
     args.head_track_norm = cmd.head_track_norm;
     args.spatial_token_norm = cmd.spatial_token_norm;
     args.min_action_std = cmd.min_action_std;

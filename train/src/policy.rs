@@ -70,6 +70,11 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::spatial_token_norm` (a BatchNorm on the spatial token).
     #[serde(default)]
     pub spatial_token_norm: bool,
+    /// Diagnosis only: train and validate on the ground-truth tracks of the query points
+    /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
+    /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
+    #[serde(default)]
+    pub oracle_tracks: bool,
     pub train: LoopConfig,
 }
 
@@ -97,6 +102,7 @@ impl PolicyArgs {
             track_samplings: 1,
             head_track_norm: false,
             spatial_token_norm: false,
+            oracle_tracks: false,
             train,
         }
     }
@@ -355,6 +361,7 @@ impl PolicyTask {
                     &mut queries,
                     args.train.seed,
                     samplings,
+                    args.oracle_tracks,
                     &device,
                 )?
             };
@@ -603,7 +610,8 @@ fn one_sampling() -> usize {
 }
 
 /// Runs the frozen planner on every step and view of episode `e` (batched, no grad), for
-/// `samplings` query-point samplings per frame: per view, sampling-major.
+/// `samplings` query-point samplings per frame: per view, sampling-major. With `oracle` the
+/// same query points get their ground-truth tracks instead.
 #[allow(clippy::too_many_arguments)]
 fn planner_tracks(
     set: &EpisodeSet,
@@ -613,6 +621,7 @@ fn planner_tracks(
     queries: &mut QueryBuilder,
     seed: u64,
     samplings: usize,
+    oracle: bool,
     device: &Device,
 ) -> Result<Vec<Vec<f32>>, TrainError> {
     let _span = tracing::debug_span!("planner_tracks", episode = e).entered();
@@ -623,6 +632,7 @@ fn planner_tracks(
     let mut out = Vec::with_capacity(ep.num_views());
     let mut rgb = Vec::new();
     let mut q = Queries::default();
+    let mut weights = Vec::new();
     const CHUNK: usize = 64;
     for v in 0..ep.num_views() {
         let view = ep
@@ -642,7 +652,14 @@ fn planner_tracks(
                 rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
                 push_chw(&rgb, size, size, &mut images);
                 queries.sample(&view, t, query_seed(seed, e, t, v, s as u32), &mut q)?;
+                if oracle {
+                    queries.ground_truth(&view, t, &q, pc.horizon, &mut all, &mut weights)?;
+                    continue;
+                }
                 points.extend_from_slice(&q.xy);
+            }
+            if oracle {
+                continue;
             }
             let b = chunk.len();
             let image = Tensor::from_vec(images, (b, 3, size, size), device)?;
