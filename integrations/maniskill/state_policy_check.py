@@ -51,8 +51,15 @@ def scene_state_z(env) -> float:
 def features(proprio: np.ndarray, prev: np.ndarray, state0: np.ndarray, t: int, extra: set) -> np.ndarray:
     """TCP pose + scene at reset; with `velocity` the TCP pose's change since the last step, with
     `time` the step index / 100 (the demos are time-parameterised; a pose alone does not say
-    whether the arm is speeding up or slowing down)."""
-    parts = [proprio[:7], state0]
+    whether the arm is speeding up or slowing down). With `relative` the tool's and the cube's
+    reset positions enter as offsets from the TCP, and the TCP's own x, y are left out: the
+    inputs no longer say where on the table the scene is, only where it is from the gripper
+    (the translation invariance a track policy could get from point motion)."""
+    if "relative" in extra:
+        tcp = proprio[:2]
+        parts = [proprio[2:7], (state0[0:2] - tcp) * 10, state0[2:4], (state0[4:6] - tcp) * 10]
+    else:
+        parts = [proprio[:7], state0]
     if "velocity" in extra:
         parts.append((proprio[:7] - prev[:7]) * 10)
     if "fingers" in extra:
@@ -162,7 +169,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=4000, help="training steps")
     ap.add_argument("--batch", type=int, default=256, help="frames per training step")
     ap.add_argument("--target", choices=["delta", "absolute"], default="delta")
-    ap.add_argument("--extra", nargs="*", default=[], choices=["velocity", "time", "fingers"],
+    ap.add_argument("--extra", nargs="*", default=[], choices=["velocity", "time", "fingers", "relative"],
                     help="inputs beyond pose and scene (see features())")
     ap.add_argument("--chunk", type=int, default=1, help="actions predicted per step (k)")
     ap.add_argument("--decay", type=float, default=0.01, help="temporal ensembling w_i = exp(-m i), i = 0 oldest")
