@@ -214,8 +214,7 @@ class Experiment:
 
     def results(self) -> None:
         run([sys.executable, os.path.join(HERE, "table1_results.py"), "--data", self.data,
-             "--out", os.path.abspath(self.a.results), "--horizon", str(self.a.horizon),
-             "--sanity-demos", str(self.a.sanity_demos)])
+             "--out", os.path.abspath(self.a.results), "--horizon", str(self.a.horizon)])
 
     # -- order --------------------------------------------------------------------------------
     def stages(self):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import struct
 import sys
@@ -23,9 +24,24 @@ PAPER = {"bc": 0.225, "atm": 0.550, "samtm": 0.650}
 METHODS = [("bc", "BC (tracks zeroed)"), ("atm", "ATM (grid points)"), ("samtm", "SAMTM (mask points)")]
 
 
-def sanity_runs(demos: int) -> list[tuple[str, str]]:
-    """The sanity-2 stages of table1.py, named after their demo count."""
-    return [(f"bc{demos}", f"BC, {demos} demos"), (f"samtm{demos}", f"SAMTM, {demos} demos")]
+def sanity_runs(data: str) -> list[tuple[str, str]]:
+    """Every policy run named after its method and demo count (table1's sanity stages: bc50,
+    samtm245, ...), by demo count then method."""
+    found = []
+    folder = os.path.join(data, "policies")
+    for name in os.listdir(folder) if os.path.isdir(folder) else []:
+        m = re.fullmatch(r"(bc|atm|samtm)(\d+)", name)
+        if m:
+            found.append((int(m.group(2)), [k for k, _ in METHODS].index(m.group(1)), name))
+    labels = dict(METHODS)
+    return [(name, f"{labels[name.rstrip('0123456789')].split(' (')[0]}, {n} demos")
+            for n, _, name in sorted(found)]
+
+
+def demos_of(name: str) -> int:
+    """The demo count in a run's name; the table's own runs (bc, atm, samtm) use 5."""
+    digits = name.lstrip("abcdefghijklmnopqrstuvwxyz")
+    return int(digits) if digits else 5
 
 
 def episode_meta(path: str) -> dict:
@@ -170,6 +186,40 @@ def plot_success(path: str, rows: list) -> None:
     os.replace(tmp, path)
 
 
+def plot_efficiency(path: str, runs: list) -> None:
+    """Success against the number of action-labelled demos, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4), dpi=110)
+    for i, (method, label) in enumerate(METHODS):
+        pts = sorted((demos_of(k), r) for k, r in runs if k.rstrip("0123456789") == method)
+        if not pts:
+            continue
+        x = np.array([d for d, _ in pts], float) * (1 + 0.03 * (i - 1))  # side by side
+        y = np.array([r["success_rate"] for _, r in pts])
+        err = np.array([[r["success_rate"] - r["wilson95"][0], r["wilson95"][1] - r["success_rate"]] for _, r in pts]).T
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label)
+    for i, (method, _) in enumerate(METHODS):
+        ax.plot([5], [PAPER[method]], marker="*", ms=9, ls="none", color=f"C{i}",
+                label="paper, 5 demos" if i == 0 else None)
+    ax.set_xscale("log")
+    ticks = sorted({demos_of(k) for k, _ in runs})
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.minorticks_off()
+    ax.set_xlabel("action-labelled demos (planners: all 250 videos)")
+    ax.set_ylabel("success rate (Wilson 95 %)")
+    ax.set_ylim(0, 1)
+    ax.set_title("PullCubeTool-v1: success against demos (stars: the paper)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp)
+    os.replace(tmp, path)
+
+
 def plot_lengths(path: str, steps: list) -> None:
     import matplotlib
 
@@ -203,10 +253,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--horizon", type=int, default=150)
-    p.add_argument("--sanity-demos", type=int, default=50, help="table1 --sanity-demos")
     args = p.parse_args(argv)
-    SANITY = sanity_runs(args.sanity_demos)
     data, out = os.path.abspath(args.data), os.path.abspath(args.out)
+    SANITY = sanity_runs(data)
     os.makedirs(os.path.join(out, "episodes"), exist_ok=True)
 
     lengths = demo_lengths(os.path.join(data, "demos"))
@@ -235,6 +284,9 @@ def main(argv=None) -> int:
     rows = [(k, label, evals[k]) for k, label in METHODS]
     if any(r[2] for r in rows):
         plot_success(os.path.join(out, "success.png"), rows)
+    curve = [(k, evals[k]) for k, _ in METHODS + SANITY if evals[k]]
+    if len({demos_of(k) for k, _ in curve}) > 1:
+        plot_efficiency(os.path.join(out, "success_vs_demos.png"), curve)
 
     summary = {
         "demos": {k: v for k, v in (lengths or {}).items() if not k.startswith("_")} or None,
@@ -303,6 +355,9 @@ def main(argv=None) -> int:
         md.append(f"| {name} | {t['step']} | {t['seconds']} | {t['samples_per_s_median']} | {t.get('settings', '')} | {parts} |")
     if os.path.exists(os.path.join(out, "success.png")):
         md += ["", "![success per method](success.png)"]
+    if os.path.exists(os.path.join(out, "success_vs_demos.png")):
+        md += ["", "Success against the number of action-labelled demos (the sanity runs and the table; "
+               "their training steps are in the table above):", "", "![success against demos](success_vs_demos.png)"]
     for key, _ in METHODS + SANITY:
         for kind in ("success", "failure"):
             f = f"rollout_{key}_{kind}.png"

@@ -119,3 +119,14 @@ def test_results_name_the_settings_of_a_policy_run():
     assert line.startswith("5 demos, batch 16 x window 2, lr 0.002, augment p 0.0, dropout 0.0")
     assert "head_proprio" in line and "oracle_tracks" in line and "head_track_norm" not in line
     assert table1_results.run_settings({"batch": 32}) == ""  # a planner run
+
+
+def test_results_report_every_run_named_after_its_demo_count(tmp_path):
+    import table1_results
+
+    for name in ("samtm245", "bc50", "samtm", "bc245", "samtm245nd", "atm10"):
+        (tmp_path / "policies" / name).mkdir(parents=True)
+    runs = table1_results.sanity_runs(str(tmp_path))
+    assert [n for n, _ in runs] == ["atm10", "bc50", "bc245", "samtm245"]
+    assert dict(runs)["samtm245"] == "SAMTM, 245 demos"
+    assert [table1_results.demos_of(n) for n in ("bc", "samtm245")] == [5, 245]
