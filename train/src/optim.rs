@@ -4,6 +4,10 @@
 //! this one stores the first and second moments per named variable and the step count.
 //! Weight decay is decoupled (Loshchilov & Hutter, PyTorch's `AdamW`) and applied to
 //! variables of rank >= 2 only: biases, norm gains and scalars are not decayed.
+//!
+//! The step is one loop per variable over plain buffers (the moments live in `Vec<f32>`s, not
+//! tensors): written with tensor ops it was about fourteen ops per variable, each allocating
+//! and filling a buffer of the variable's size (docs/performance.md).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -40,8 +44,9 @@ impl Default for AdamWConfig {
 struct Slot {
     name: String,
     var: Var,
-    m: Var,
-    v: Var,
+    /// First and second moments, row-major like `var`.
+    m: Vec<f32>,
+    v: Vec<f32>,
     decay: bool,
 }
 
@@ -68,11 +73,17 @@ impl AdamW {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let mut slots = Vec::with_capacity(vars.len());
         for (name, var) in vars {
-            let zeros = || Var::zeros(var.shape(), DType::F32, var.device());
+            if var.dtype() != DType::F32 {
+                return Err(TrainError::Config(format!(
+                    "AdamW: variable {name} is {:?}, only f32 is trained",
+                    var.dtype()
+                )));
+            }
             let decay = var.rank() >= 2;
+            let n = var.elem_count();
             slots.push(Slot {
-                m: zeros()?,
-                v: zeros()?,
+                m: vec![0.0; n],
+                v: vec![0.0; n],
                 name,
                 var,
                 decay,
@@ -95,21 +106,30 @@ impl AdamW {
         self.slots.iter().map(|s| s.var.elem_count()).sum()
     }
 
+    /// The gradients of this optimiser's variables, flattened (None: unused in the forward).
+    fn flat_grads(&self, grads: &GradStore) -> Result<Vec<Option<Vec<f32>>>, TrainError> {
+        self.slots
+            .iter()
+            .map(|slot| {
+                grads
+                    .get(slot.var.as_tensor())
+                    .map(|g| g.flatten_all()?.to_vec1::<f32>())
+                    .transpose()
+                    .map_err(TrainError::from)
+            })
+            .collect()
+    }
+
     /// Global L2 norm of the gradients of this optimiser's variables.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64, TrainError> {
-        let mut total = 0f64;
-        for slot in &self.slots {
-            if let Some(g) = grads.get(slot.var.as_tensor()) {
-                total += f64::from(g.sqr()?.sum_all()?.to_scalar::<f32>()?);
-            }
-        }
-        Ok(total.sqrt())
+        Ok(global_norm(&self.flat_grads(grads)?))
     }
 
     /// One AdamW step at learning rate `lr`, after clipping the gradients to the global norm.
     /// Variables without a gradient (unused in this forward pass) are left untouched.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepReport, TrainError> {
-        let grad_norm = self.grad_norm(grads)?;
+        let flat = self.flat_grads(grads)?;
+        let grad_norm = global_norm(&flat);
         if !grad_norm.is_finite() {
             return Err(TrainError::NonFiniteGradient { step: self.step });
         }
@@ -120,30 +140,30 @@ impl AdamW {
         self.step += 1;
         let t = self.step as i32;
         let c = self.cfg;
-        let bias1 = 1.0 - c.beta1.powi(t);
-        let bias2 = 1.0 - c.beta2.powi(t);
-        for slot in &self.slots {
-            let Some(g) = grads.get(slot.var.as_tensor()) else {
+        let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
+        let inv_bias1 = (1.0 / (1.0 - c.beta1.powi(t))) as f32;
+        let inv_bias2 = (1.0 / (1.0 - c.beta2.powi(t))) as f32;
+        let (eps, lr32, clip) = (c.eps as f32, lr as f32, clip_scale as f32);
+        for (slot, g) in self.slots.iter_mut().zip(flat) {
+            let Some(g) = g else {
                 continue;
             };
-            let g = if clip_scale < 1.0 {
-                (g * clip_scale)?
+            let mut w = slot.var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let keep = if slot.decay && c.weight_decay > 0.0 {
+                (1.0 - lr * c.weight_decay) as f32
             } else {
-                g.clone()
+                1.0
             };
-            let m = ((slot.m.as_tensor() * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
-            let v = ((slot.v.as_tensor() * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
-            let m_hat = (&m / bias1)?;
-            let v_hat = (&v / bias2)?;
-            let update = (m_hat / (v_hat.sqrt()? + c.eps)?)?;
-            let decayed = if slot.decay && c.weight_decay > 0.0 {
-                (slot.var.as_tensor() * (1.0 - lr * c.weight_decay))?
-            } else {
-                slot.var.as_tensor().clone()
-            };
-            slot.var.set(&(decayed - (update * lr)?)?)?;
-            slot.m.set(&m)?;
-            slot.v.set(&v)?;
+            for (((w, m), v), &g) in w.iter_mut().zip(&mut slot.m).zip(&mut slot.v).zip(&g) {
+                let g = g * clip;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                let update = (*m * inv_bias1) / ((*v * inv_bias2).sqrt() + eps);
+                *w = *w * keep - lr32 * update;
+            }
+            let device = slot.var.device().clone();
+            slot.var
+                .set(&Tensor::from_vec(w, slot.var.shape(), &device)?)?;
         }
         Ok(StepReport {
             grad_norm,
@@ -152,18 +172,21 @@ impl AdamW {
     }
 
     /// The moments as named tensors (`m.<name>`, `v.<name>`) for the state file.
-    pub fn state_tensors(&self) -> HashMap<String, Tensor> {
+    pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>, TrainError> {
         let mut out = HashMap::with_capacity(self.slots.len() * 2);
         for slot in &self.slots {
-            out.insert(format!("m.{}", slot.name), slot.m.as_tensor().clone());
-            out.insert(format!("v.{}", slot.name), slot.v.as_tensor().clone());
+            let device = slot.var.device();
+            for (prefix, moment) in [("m", &slot.m), ("v", &slot.v)] {
+                let t = Tensor::from_slice(moment, slot.var.shape(), device)?;
+                out.insert(format!("{prefix}.{}", slot.name), t);
+            }
         }
-        out
+        Ok(out)
     }
 
     /// Writes the moments to a safetensors file (atomically).
     pub fn save(&self, path: &Path) -> Result<(), TrainError> {
-        let tensors = self.state_tensors();
+        let tensors = self.state_tensors()?;
         crate::atomic::write_with(path, |tmp| {
             candle_core::safetensors::save(&tensors, tmp).map_err(TrainError::from)
         })
@@ -177,8 +200,9 @@ impl AdamW {
             .map(|s| s.var.device().clone())
             .unwrap_or(candle_core::Device::Cpu);
         let tensors = candle_core::safetensors::load(path, &device)?;
-        for slot in &self.slots {
-            for (prefix, var) in [("m", &slot.m), ("v", &slot.v)] {
+        for slot in &mut self.slots {
+            let dims = slot.var.dims().to_vec();
+            for (prefix, moment) in [("m", &mut slot.m), ("v", &mut slot.v)] {
                 let key = format!("{prefix}.{}", slot.name);
                 let t = tensors
                     .get(&key)
@@ -186,22 +210,32 @@ impl AdamW {
                         path: path.to_path_buf(),
                         detail: format!("missing tensor {key}"),
                     })?;
-                if t.dims() != var.dims() {
+                if t.dims() != dims.as_slice() {
                     return Err(TrainError::OptimizerState {
                         path: path.to_path_buf(),
                         detail: format!(
                             "{key} has shape {:?}, the model expects {:?}",
                             t.dims(),
-                            var.dims()
+                            dims
                         ),
                     });
                 }
-                var.set(t)?;
+                *moment = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
             }
         }
         self.step = step;
         Ok(())
     }
+}
+
+/// The L2 norm over all buffers (accumulated in f64).
+fn global_norm(flat: &[Option<Vec<f32>>]) -> f64 {
+    flat.iter()
+        .flatten()
+        .flat_map(|g| g.iter())
+        .map(|&x| f64::from(x) * f64::from(x))
+        .sum::<f64>()
+        .sqrt()
 }
 
 #[cfg(test)]
