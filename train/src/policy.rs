@@ -649,13 +649,15 @@ fn planner_tracks(
                 let src = view.rgb(t).ok_or_else(|| {
                     TrainError::Config(format!("{}: no step {t}", ep.path().display()))
                 })?;
-                rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
-                push_chw(&rgb, size, size, &mut images);
                 queries.sample(&view, t, query_seed(seed, e, t, v, s as u32), &mut q)?;
                 if oracle {
+                    // No planner pass, so no image input either.
+                    weights.clear();
                     queries.ground_truth(&view, t, &q, pc.horizon, &mut all, &mut weights)?;
                     continue;
                 }
+                rgb_to_f32(src, view.height(), view.width(), size, size, &mut rgb);
+                push_chw(&rgb, size, size, &mut images);
                 points.extend_from_slice(&q.xy);
             }
             if oracle {
