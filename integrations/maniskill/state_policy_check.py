@@ -82,14 +82,34 @@ def load_demos(paths, env, extra: set):
     return xs, ys
 
 
-def scripted_demos(env, n: int, lift: float, extra: set):
-    """`n` successful scripted demos (scripted.py) from seed 0 up, recorded in memory."""
+def noisy_actions(env, sigma: float, seed: int):
+    """`env` with Gaussian noise of std `sigma` (in action units) added to the position part of
+    every executed action; a StepLog above it still records the controller's clean action. The
+    demos then visit states off the controller's own path, labelled with how it recovers from
+    them (DART, Laskey et al. 2017): what 5 demos of one path each cannot show a cloned policy."""
+    import gymnasium as gym
+
+    rng = np.random.default_rng(seed)
+
+    class _Noisy(gym.Wrapper):
+        def step(inner, action):
+            a = np.array(action.cpu().numpy() if hasattr(action, "cpu") else action, np.float32).reshape(-1)
+            a[:3] = np.clip(a[:3] + rng.normal(0.0, sigma, 3), -1, 1)
+            return inner.env.step(a)
+
+    return _Noisy(env)
+
+
+def scripted_demos(env, n: int, lift: float, extra: set, noise: float = 0.0):
+    """`n` successful scripted demos (scripted.py) from seed 0 up, recorded in memory; with
+    `noise` > 0 the executed actions are perturbed (noisy_actions) and the clean ones recorded."""
     import collect
     import scripted
 
     xs, ys, seed = [], [], 0
     while len(xs) < n:
-        rec = collect.StepLog(env, 5, states=True)
+        inner = noisy_actions(env, noise, seed) if noise > 0 else env
+        rec = collect.StepLog(inner, 5, states=True)
         try:
             scripted.solve(rec.env, seed, lift=lift)
         except collect.Solved:
@@ -161,6 +181,9 @@ def main(argv=None) -> int:
     ap.add_argument("--demos", default=None, help="folder of action-labelled episode files")
     ap.add_argument("--scripted-lift", type=float, default=None,
                     help="instead of --demos: scripted demos (scripted.py) with this lift, made in memory")
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="with --scripted-lift: std of the noise added to the executed position actions "
+                         "while recording (the clean controller actions are the labels; DART)")
     ap.add_argument("--train", type=int, default=50, help="first N demos (seed order) to train on")
     ap.add_argument("--val", type=int, default=3, help="the next N demos, held out")
     ap.add_argument("--episodes", type=int, default=20)
@@ -184,7 +207,7 @@ def main(argv=None) -> int:
     env = scene.make_env(TASK, "pd_ee_delta_pose", render=False)
     extra = set(a.extra)
     if a.scripted_lift is not None:
-        xs, ys = scripted_demos(env, a.train + a.val, a.scripted_lift, extra)
+        xs, ys = scripted_demos(env, a.train + a.val, a.scripted_lift, extra, a.noise)
     else:
         files = sorted(glob.glob(os.path.join(a.demos or ".", "*.safetensors")))
         if len(files) < a.train + a.val:
@@ -240,7 +263,7 @@ def main(argv=None) -> int:
         print(f"seed {seed}: {'success at step ' + str(success_step) if success_step else 'failure'}, "
               f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
     n_ok = sum(r["success"] for r in results)
-    summary = {"demos": a.train, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
+    summary = {"demos": a.train, "noise": a.noise, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}
     print(f"state policy ({a.target} targets, extra inputs {sorted(extra)}, chunk {a.chunk}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
     if a.json:

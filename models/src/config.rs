@@ -224,6 +224,14 @@ impl PolicyConfig {
         };
         self.temporal_width + self.total_points() * self.horizon * 2 + proprio
     }
+    /// How many frames before a query step that step's answer depends on: the window's
+    /// earlier steps (consecutive frames, as training builds its windows), and with
+    /// `head_proprio` at least the frame before (its proprio gives the change).
+    pub fn history_lookback(&self) -> usize {
+        self.window
+            .saturating_sub(1)
+            .max(usize::from(self.head_proprio))
+    }
     /// Proprio values over all groups.
     pub fn proprio_dim(&self) -> usize {
         self.proprio_dims.iter().sum()

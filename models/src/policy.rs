@@ -445,27 +445,8 @@ impl TrackPolicy {
         let tracks = self.check_step(x, b)?;
         let (tokens, tracks_flat) = self.encode_step(x, &tracks, false)?;
         // (B, P) proprio now, for the head and the next step's change.
-        let proprio_now = if self.cfg.head_proprio {
-            Some(Tensor::cat(x.proprio, 1)?)
-        } else {
-            None
-        };
-        let per = self.cfg.tokens_per_step();
-        let tw = self.cfg.temporal_width;
-        let mut updated: Vec<PolicyHistory> = Vec::with_capacity(b);
-        for (i, h) in histories.iter().enumerate() {
-            if let Some(shape) = h.token_shape() {
-                if shape != [per, tw] {
-                    return Err(ModelError::BadInput {
-                        name: "policy history",
-                        expected: format!("steps of shape [{per}, {tw}]"),
-                        found: shape.to_vec(),
-                    });
-                }
-            }
-            let now = proprio_now.as_ref().map(|p| p.i(i)).transpose()?;
-            updated.push(h.pushed(tokens.i(i)?, now, self.cfg.window));
-        }
+        let proprio_now = self.proprio_now(x)?;
+        let updated = self.pushed_histories(histories, &tokens, proprio_now.as_ref())?;
         let proprio_features = match &proprio_now {
             // A session's first step has no change: its previous proprio is itself.
             Some(now) => {
@@ -508,6 +489,61 @@ impl TrackPolicy {
             *h = u;
         }
         Ok(actions)
+    }
+
+    /// Adds this step's frame to every session's history without the temporal part or the
+    /// head, for a step between queries whose frame a later query's window holds: serving
+    /// then feeds the policy consecutive frames, as training does, whatever the query period.
+    /// `histories` are updated only when the call succeeds.
+    pub fn observe(&self, x: &PolicyStepInput, histories: &mut [PolicyHistory]) -> Result<()> {
+        let b = x.task.dim(0)?;
+        if histories.len() != b {
+            return Err(count_error("policy histories", b, histories.len()));
+        }
+        let tracks = self.check_step(x, b)?;
+        let (tokens, _) = self.encode_step(x, &tracks, false)?;
+        let proprio_now = self.proprio_now(x)?;
+        let updated = self.pushed_histories(histories, &tokens, proprio_now.as_ref())?;
+        for (h, u) in histories.iter_mut().zip(updated) {
+            *h = u;
+        }
+        Ok(())
+    }
+
+    /// (B, P) prepared proprio of this step, kept for the head's change (`head_proprio` only).
+    fn proprio_now(&self, x: &PolicyStepInput) -> Result<Option<Tensor>> {
+        if self.cfg.head_proprio {
+            Ok(Some(Tensor::cat(x.proprio, 1)?))
+        } else {
+            Ok(None)
+        }
+    }
+
+    /// Every session's history with this step's tokens (B, per, tw) appended, truncated to
+    /// the window; the inputs are left as they were.
+    fn pushed_histories(
+        &self,
+        histories: &[PolicyHistory],
+        tokens: &Tensor,
+        proprio_now: Option<&Tensor>,
+    ) -> Result<Vec<PolicyHistory>> {
+        let per = self.cfg.tokens_per_step();
+        let tw = self.cfg.temporal_width;
+        let mut updated: Vec<PolicyHistory> = Vec::with_capacity(histories.len());
+        for (i, h) in histories.iter().enumerate() {
+            if let Some(shape) = h.token_shape() {
+                if shape != [per, tw] {
+                    return Err(ModelError::BadInput {
+                        name: "policy history",
+                        expected: format!("steps of shape [{per}, {tw}]"),
+                        found: shape.to_vec(),
+                    });
+                }
+            }
+            let now = proprio_now.map(|p| p.i(i)).transpose()?;
+            updated.push(h.pushed(tokens.i(i)?, now, self.cfg.window));
+        }
+        Ok(updated)
     }
 
     /// Training-style forward over W steps at once with the block-causal mask. Returns the

@@ -435,3 +435,58 @@ fn head_proprio_step_path_matches_the_window_path() {
         .expect_err("no prev_proprio");
     assert!(err.to_string().contains("prev_proprio"), "{err}");
 }
+
+/// A frame added with `observe` (no temporal part, no head) leaves the history exactly as a
+/// full `step` on it does: a query after it gets the chunk of a rollout that ran the model at
+/// every step, and skipping the frame gives another chunk (so the check can fail).
+#[test]
+fn observe_adds_a_frame_as_step_does() {
+    let mut cfg = tiny_config(Variant::Samtm);
+    cfg.policy.head_proprio = true;
+    let ck = Checkpoint::init_with_config(cfg, 7, &Device::Cpu).expect("init");
+    assert!(ck.config.policy.window >= 2);
+    let observe = |seed: f64, histories: &mut [PolicyHistory]| {
+        let cfg = &ck.config;
+        let (images, proprio, task) = step_inputs(cfg, 1, seed);
+        let pts = points(cfg, 1);
+        let tracks: Vec<Tensor> = images
+            .iter()
+            .map(|img| {
+                ck.planner
+                    .forward(img, &pts, &task, false, false)
+                    .expect("planner")
+                    .tracks
+            })
+            .collect();
+        let input = PolicyStepInput {
+            images: &images,
+            tracks: &tracks,
+            proprio: &proprio,
+            task: &task,
+        };
+        ck.policy.observe(&input, histories).expect("observe");
+    };
+    let mut every = vec![PolicyHistory::new()];
+    run_step(&ck, 0.0, 1, &mut every);
+    run_step(&ck, 2.0, 1, &mut every);
+    let want = run_step(&ck, 4.0, 1, &mut every);
+
+    let mut observed = vec![PolicyHistory::new()];
+    run_step(&ck, 0.0, 1, &mut observed);
+    observe(2.0, &mut observed);
+    let got = run_step(&ck, 4.0, 1, &mut observed);
+    let diff = common::max_abs_diff(&got, &want);
+    assert!(
+        diff < 1e-5,
+        "observed frame differs from a stepped one by {diff}"
+    );
+
+    let mut skipped = vec![PolicyHistory::new()];
+    run_step(&ck, 0.0, 1, &mut skipped);
+    let other = run_step(&ck, 4.0, 1, &mut skipped);
+    let gap = common::max_abs_diff(&other, &want);
+    assert!(
+        gap > 1e-3,
+        "skipping the frame changes nothing ({gap}): the test cannot fail"
+    );
+}

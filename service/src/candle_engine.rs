@@ -75,6 +75,7 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
         } else {
             config.planner.horizon
         },
+        lookback: policy.history_lookback(),
         sampling: if zero_tracks {
             None
         } else {
@@ -196,26 +197,28 @@ impl CandleEngine {
     }
 }
 
-impl Engine for CandleEngine {
-    type State = PolicyHistory;
+/// A batch's network inputs: every view of every session, the planner's tracks, proprio
+/// groups and task embeddings.
+struct Prepared {
+    images: Vec<Tensor>,
+    tracks: Vec<Tensor>,
+    proprio: Vec<Tensor>,
+    task: Tensor,
+}
 
-    fn spec(&self) -> &EngineSpec {
-        &self.spec
-    }
-
-    fn run(
+impl CandleEngine {
+    /// Fills the input buffers, builds the tensors and runs the planner (all views of all
+    /// sessions in one pass). Returns the inputs of the policy and the time spent before the
+    /// planner.
+    fn prepare_and_plan(
         &mut self,
         inputs: &[EngineInput<'_>],
-        states: &mut [PolicyHistory],
-        out: &mut BatchOutput,
-    ) -> Result<EngineTimings, EngineError> {
-        let t0 = Instant::now();
+    ) -> Result<(Prepared, Instant), EngineError> {
         let _pre = tracing::trace_span!("preprocess").entered();
         self.fill_inputs(inputs)?;
         let cfg = &self.checkpoint.config;
         let (b, v, side) = (inputs.len(), self.spec.views.len(), cfg.image_size);
-        let (p, t_len) = (self.spec.points_per_view, self.spec.track_len);
-        let plane = 3 * side * side;
+        let p = self.spec.points_per_view;
         let images_all = Tensor::from_slice(&self.images, (v * b, 3, side, side), &self.device)
             .map_err(model_err)?;
         let task = Tensor::from_slice(&self.task, (b, cfg.policy.task_dim), &self.device)
@@ -230,10 +233,9 @@ impl Engine for CandleEngine {
             start += g;
         }
         drop(_pre);
-        let t1 = Instant::now();
+        let planned_at = Instant::now();
 
-        // Planner: all views of all sessions in one pass.
-        let mut tracks_per_view = Vec::new();
+        let mut tracks = Vec::new();
         if !cfg.policy.zero_tracks {
             let _span = tracing::trace_span!("planner", batch = b * v).entered();
             let points =
@@ -245,21 +247,49 @@ impl Engine for CandleEngine {
                 .forward(&images_all, &points, &task_rep, false, false)
                 .map_err(model_err)?;
             for vi in 0..v {
-                tracks_per_view.push(planned.tracks.narrow(0, vi * b, b).map_err(model_err)?);
+                tracks.push(planned.tracks.narrow(0, vi * b, b).map_err(model_err)?);
             }
         }
-        let t2 = Instant::now();
-
-        let _span = tracing::trace_span!("policy", batch = b).entered();
         let mut images = Vec::with_capacity(v);
         for vi in 0..v {
             images.push(images_all.narrow(0, vi * b, b).map_err(model_err)?);
         }
+        let prepared = Prepared {
+            images,
+            tracks,
+            proprio,
+            task,
+        };
+        Ok((prepared, planned_at))
+    }
+}
+
+impl Engine for CandleEngine {
+    type State = PolicyHistory;
+
+    fn spec(&self) -> &EngineSpec {
+        &self.spec
+    }
+
+    fn run(
+        &mut self,
+        inputs: &[EngineInput<'_>],
+        states: &mut [PolicyHistory],
+        out: &mut BatchOutput,
+    ) -> Result<EngineTimings, EngineError> {
+        let t0 = Instant::now();
+        let (x, t1) = self.prepare_and_plan(inputs)?;
+        let t2 = Instant::now();
+        let cfg = &self.checkpoint.config;
+        let (b, v) = (inputs.len(), self.spec.views.len());
+        let (p, t_len) = (self.spec.points_per_view, self.spec.track_len);
+
+        let _span = tracing::trace_span!("policy", batch = b).entered();
         let step = samtm_models::PolicyStepInput {
-            images: &images,
-            tracks: &tracks_per_view,
-            proprio: &proprio,
-            task: &task,
+            images: &x.images,
+            tracks: &x.tracks,
+            proprio: &x.proprio,
+            task: &x.task,
         };
         let chunks = self
             .checkpoint
@@ -286,9 +316,9 @@ impl Engine for CandleEngine {
         for row in dst.chunks_exact_mut(a) {
             cfg.finish_action(row);
         }
-        if !tracks_per_view.is_empty() {
+        if !x.tracks.is_empty() {
             let per = v * p * t_len * 2;
-            for (vi, tracks) in tracks_per_view.iter().enumerate() {
+            for (vi, tracks) in x.tracks.iter().enumerate() {
                 // (B, T, N, 2) -> per session, view vi: points x T x 2
                 let t = tracks
                     .permute((0, 2, 1, 3))
@@ -305,13 +335,39 @@ impl Engine for CandleEngine {
                 }
             }
         }
-        let _ = plane;
-        let t3 = Instant::now();
-        let us = |d: std::time::Duration| d.as_micros().min(u32::MAX as u128) as u32;
-        Ok(EngineTimings {
-            preprocess_us: us(t1 - t0),
-            planner_us: us(t2 - t1),
-            policy_us: us(t3 - t2),
-        })
+        Ok(timings(t0, t1, t2, Instant::now()))
+    }
+
+    fn observe(
+        &mut self,
+        inputs: &[EngineInput<'_>],
+        states: &mut [PolicyHistory],
+    ) -> Result<EngineTimings, EngineError> {
+        let t0 = Instant::now();
+        let (x, t1) = self.prepare_and_plan(inputs)?;
+        let t2 = Instant::now();
+        let _span = tracing::trace_span!("policy_observe", batch = inputs.len()).entered();
+        let step = samtm_models::PolicyStepInput {
+            images: &x.images,
+            tracks: &x.tracks,
+            proprio: &x.proprio,
+            task: &x.task,
+        };
+        self.checkpoint
+            .policy
+            .observe(&step, states)
+            .map_err(model_err)?;
+        Ok(timings(t0, t1, t2, Instant::now()))
+    }
+}
+
+/// Per-stage microseconds from the instants a batch started, finished preprocessing, finished
+/// the planner and finished the policy.
+fn timings(t0: Instant, t1: Instant, t2: Instant, t3: Instant) -> EngineTimings {
+    let us = |d: std::time::Duration| d.as_micros().min(u32::MAX as u128) as u32;
+    EngineTimings {
+        preprocess_us: us(t1 - t0),
+        planner_us: us(t2 - t1),
+        policy_us: us(t3 - t2),
     }
 }

@@ -26,6 +26,12 @@ pub struct EngineSpec {
     pub points_per_view: usize,
     /// Time steps per predicted track.
     pub track_len: usize,
+    /// Frames before a query step that its answer depends on (the policy's window less one,
+    /// at least one with the head's proprio change): the service runs
+    /// [`Engine::observe`] on the steps between queries that are this close to the next one,
+    /// so the policy sees consecutive frames as in training, whatever the query period.
+    /// 0 for a model without history.
+    pub lookback: usize,
     /// Query-point sampling (None when the model takes no points).
     pub sampling: Option<SamplingConfig>,
     /// Human-readable description (preset, variant).
@@ -101,6 +107,18 @@ pub trait Engine {
         states: &mut [Self::State],
         out: &mut BatchOutput,
     ) -> Result<EngineTimings, EngineError>;
+
+    /// Adds a batch of steps between queries to their sessions' histories without producing
+    /// chunks (called only when `spec().lookback > 0`). A model without history has nothing
+    /// to do.
+    fn observe(
+        &mut self,
+        inputs: &[EngineInput<'_>],
+        states: &mut [Self::State],
+    ) -> Result<EngineTimings, EngineError> {
+        let _ = (inputs, states);
+        Ok(EngineTimings::default())
+    }
 }
 
 /// A model that does nothing: chunk row j = proprio (first A values, zero-padded) + j.
@@ -128,6 +146,7 @@ impl NoopEngine {
             task_dim: 0,
             points_per_view: 0,
             track_len: 0,
+            lookback: 0,
             sampling: None,
             description: "no-op engine".to_owned(),
         }

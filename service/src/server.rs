@@ -49,6 +49,9 @@ struct Pending {
     received: Instant,
     queued: Instant,
     timings: [u32; NUM_STAGES],
+    /// A step between queries whose frame only enters the history (answered from the
+    /// session's chunks once it has).
+    observe_only: bool,
 }
 
 /// When a batch started and when its query points were sampled (for the per-stage timings).
@@ -235,7 +238,8 @@ impl<E: Engine> Server<E> {
     /// cannot grow the batch.
     fn nobody_else_due(&self) -> bool {
         let pending = &self.pending;
-        self.sessions.due_excluding(|id| {
+        let lookback = self.engine.spec().lookback;
+        self.sessions.due_excluding(lookback, |id| {
             pending
                 .iter()
                 .any(|p| p.request.user_header().session_id == id)
@@ -397,12 +401,14 @@ impl<E: Engine> Server<E> {
             };
         let query =
             session.is_query_step(header.step_index) || session.ensembler.latest().is_none();
+        let observe =
+            !query && session.needs_observe(header.step_index, self.engine.spec().lookback);
         session.last_step = Some(header.step_index);
         drop(guard);
         let now = Instant::now();
         timings[Stage::Session as usize] = us(now - after_validate);
 
-        if query {
+        if query || observe {
             if self.pending.is_empty() {
                 self.batch_started = Some(now);
             }
@@ -411,6 +417,7 @@ impl<E: Engine> Server<E> {
                 received,
                 queued: now,
                 timings,
+                observe_only: observe,
             });
         } else {
             self.reply_from_chunks(request, &header, received, timings);
@@ -569,11 +576,18 @@ impl<E: Engine> Server<E> {
         self.send(request, &mut resp, layout.total_len, received);
     }
 
-    /// Runs the first `size` queued model steps in one forward pass and answers them.
+    /// Runs up to `size` queued model steps from the front of the queue, all queries or all
+    /// frames to observe, in one forward pass and answers them.
     fn run_batch(&mut self, size: usize) {
         let mut pending = std::mem::take(&mut self.batch);
         pending.clear();
-        let n = size.min(self.pending.len());
+        let observe_only = self.pending.first().is_some_and(|p| p.observe_only);
+        let n = self
+            .pending
+            .iter()
+            .take(size)
+            .take_while(|p| p.observe_only == observe_only)
+            .count();
         pending.extend(self.pending.drain(..n));
         if self.pending.is_empty() {
             self.batch_started = None;
@@ -590,7 +604,7 @@ impl<E: Engine> Server<E> {
         self.sample_batch_queries(&mut pending);
         let sampled = Instant::now();
         let mut states = std::mem::take(&mut self.states);
-        let (result, before) = self.run_model(&pending, &mut states);
+        let (result, before) = self.run_model(&pending, &mut states, observe_only);
         let ran = Instant::now();
         self.metrics.add(Metric::ModelRuns, 1);
         self.metrics.add(Metric::ModelSteps, pending.len() as u64);
@@ -599,7 +613,11 @@ impl<E: Engine> Server<E> {
             sampled,
         };
         for (b, (p, state)) in pending.drain(..).zip(states.drain(..)).enumerate() {
-            self.answer_model_step(b, p, state, &before[b], &result, stages);
+            if observe_only {
+                self.answer_observed_step(p, state, &result, stages);
+            } else {
+                self.answer_model_step(b, p, state, &before[b], &result, stages);
+            }
         }
         debug!(size = n, us = us(ran - batch_start), "batch done");
         self.batch = pending;
@@ -656,6 +674,7 @@ impl<E: Engine> Server<E> {
         &mut self,
         pending: &[Pending],
         states: &mut Vec<E::State>,
+        observe_only: bool,
     ) -> (Result<EngineTimings, EngineError>, Vec<E::State>) {
         let spec = self.engine.spec();
         let qp_len = spec.views.len() * spec.points_per_view * 2;
@@ -684,14 +703,58 @@ impl<E: Engine> Server<E> {
         // The states before the run: a step whose output is refused (non-finite) leaves its
         // session's history as it was, so the same step can be sent again.
         let before: Vec<E::State> = states.clone();
-        let result = if inputs.len() == pending.len() && !inputs.is_empty() {
-            self.engine.run(&inputs, states, &mut self.out)
-        } else {
+        let result = if inputs.len() != pending.len() || inputs.is_empty() {
             Err(crate::engine::EngineError::Input(
                 "request changed while queued".into(),
             ))
+        } else if observe_only {
+            self.engine.observe(&inputs, states)
+        } else {
+            self.engine.run(&inputs, states, &mut self.out)
         };
         (result, before)
+    }
+
+    /// Answers a step whose frame was added to its session's history: from the session's
+    /// chunks, as any step between queries, or with an error that leaves the session as
+    /// before the step.
+    fn answer_observed_step(
+        &mut self,
+        p: Pending,
+        state: E::State,
+        result: &Result<EngineTimings, EngineError>,
+        clock: BatchClock,
+    ) {
+        let header = *p.request.user_header();
+        let Some(session) = self.sessions.get_mut(header.session_id) else {
+            return self.reply_error(
+                p.request,
+                &header,
+                Refusal::UnknownSession("session released while queued".into()),
+            );
+        };
+        // On failure `state` is the history from before the run.
+        session.state = state;
+        match result {
+            Ok(t) => {
+                let mut timings = p.timings;
+                timings[Stage::BatchWait as usize] = us(clock.start - p.queued);
+                timings[Stage::Preprocess as usize] =
+                    us(clock.sampled - clock.start) + t.preprocess_us;
+                timings[Stage::Planner as usize] = t.planner_us;
+                timings[Stage::Policy as usize] = t.policy_us;
+                self.reply_from_chunks(p.request, &header, p.received, timings);
+            }
+            Err(e) => {
+                warn!(error = %e, "observing a frame failed");
+                session.unrecord(header.step_index);
+                self.reply_error(
+                    p.request,
+                    &header,
+                    Refusal::Internal(format!("step not recorded, send it again: {e}")),
+                );
+            }
+        }
     }
 
     /// Answers batch member `b` from the model's output: ensembled action, chunk and (when

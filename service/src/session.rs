@@ -47,6 +47,20 @@ impl<S> Session<S> {
     pub fn is_query_step(&self, step: u64) -> bool {
         (step - self.first_step).is_multiple_of(self.ensembler.params().period as u64)
     }
+
+    /// Whether `step`, between queries, is at most `lookback` steps before the next query:
+    /// its frame then belongs to that query's window and must enter the history (training
+    /// windows are consecutive frames, whatever the serving period).
+    pub fn needs_observe(&self, step: u64, lookback: usize) -> bool {
+        let period = self.ensembler.params().period as u64;
+        let into = (step - self.first_step) % period;
+        into != 0 && period - into <= lookback as u64
+    }
+
+    /// Whether `step` runs the model: a query, or a frame the next query's window holds.
+    pub fn needs_model(&self, step: u64, lookback: usize) -> bool {
+        self.is_query_step(step) || self.needs_observe(step, lookback)
+    }
 }
 
 /// Why a session operation failed.
@@ -157,13 +171,16 @@ impl<S: Default> SessionTable<S> {
         Ok(session)
     }
 
-    /// Sessions not in `queued` whose next step runs the model: the ones a batch may still
-    /// wait for.
-    pub fn due_excluding(&self, queued: impl Fn(u64) -> bool) -> usize {
+    /// Sessions not in `queued` whose next step runs the model (`lookback` as in
+    /// [`Session::needs_observe`]): the ones a batch may still wait for.
+    pub fn due_excluding(&self, lookback: usize, queued: impl Fn(u64) -> bool) -> usize {
         self.sessions
             .values()
             .filter(|s| !queued(s.id))
-            .filter(|s| s.is_query_step(s.last_step.map_or(s.first_step, |t| t.saturating_add(1))))
+            .filter(|s| {
+                let next = s.last_step.map_or(s.first_step, |t| t.saturating_add(1));
+                s.needs_model(next, lookback)
+            })
             .count()
     }
 
@@ -252,6 +269,23 @@ mod tests {
             e.contains("expected 5") && e.contains("restart the episode"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_frames_just_before_a_query_are_observed() {
+        let mut t = SessionTable::<()>::new(1);
+        let mut p = params();
+        p.period = 4;
+        p.chunk = 4;
+        let s = t.start(1, 0, 7, 10, 0, p, Instant::now()).unwrap();
+        // Queries at 10, 14; with a lookback of 1 only 13 is observed, with 2 also 12.
+        let observed =
+            |lookback| -> Vec<u64> { (10..16).filter(|&i| s.needs_observe(i, lookback)).collect() };
+        assert_eq!(observed(0), Vec::<u64>::new());
+        assert_eq!(observed(1), vec![13]);
+        assert_eq!(observed(2), vec![12, 13]);
+        assert_eq!(observed(9), vec![11, 12, 13, 15]);
+        assert!(s.needs_model(14, 0) && !s.needs_model(13, 0) && s.needs_model(13, 1));
     }
 
     #[test]

@@ -211,6 +211,36 @@ impl SyntheticEpisode {
         [mk(0, ViewRole::External), mk(1, ViewRole::Wrist)]
     }
 
+    /// The wire image of the current observation as the client writes it: (header with the
+    /// layout and `step_index` filled in, slice). For running the service's own engine
+    /// in-process on the frames a test also serves.
+    pub fn request(&self, step_index: u64) -> (samtm_shm_schemas::RequestHeader, Vec<u8>) {
+        use samtm_shm_schemas::payload::{RequestLayout, TaskSpec};
+        let views = self.views();
+        let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
+        let layout = RequestLayout::plan(&specs, self.proprio.len(), TaskSpec::None)
+            .expect("the synthetic views fit the protocol");
+        let mut header = samtm_shm_schemas::RequestHeader {
+            step_index,
+            ..Default::default()
+        };
+        layout.fill_header(&mut header);
+        let mut slice = vec![0u8; layout.total_len];
+        for (v, d) in views.iter().zip(&layout.views) {
+            let at = d.image_offset as usize;
+            slice[at..at + v.rgb.len()].copy_from_slice(v.rgb);
+            if let Some(seg) = v.segmentation {
+                let at = d.seg_offset as usize;
+                slice[at..at + seg.len()].copy_from_slice(seg);
+            }
+        }
+        for (i, x) in self.proprio.iter().enumerate() {
+            let at = layout.proprio_offset + 4 * i;
+            slice[at..at + 4].copy_from_slice(&x.to_le_bytes());
+        }
+        (header, slice)
+    }
+
     /// The current observation.
     pub fn observation<'a>(&'a self, views: &'a [View<'a>], want_tracks: bool) -> Observation<'a> {
         Observation {
