@@ -149,17 +149,17 @@ def write_json(path: str, obj) -> None:
     os.replace(path + ".tmp", path)
 
 
-def fit_mlp(X, Y, Xv, Yv, steps: int, batch: int):
-    """The checks' MLP (3 x 256, GELU), AdamW 1e-3 with a cosine schedule, on standardised
+def fit_mlp(X, Y, Xv, Yv, steps: int, batch: int, hidden: int = 256, weight_decay: float = 1e-4):
+    """The checks' MLP (3 x `hidden`, GELU), AdamW 1e-3 with a cosine schedule, on standardised
     tensors. Returns (net in eval mode, validation MSE, the mean action's MSE, last training
     loss, seconds)."""
     import torch
 
     net = torch.nn.Sequential(
-        torch.nn.Linear(X.shape[1], 256), torch.nn.GELU(), torch.nn.Linear(256, 256), torch.nn.GELU(),
-        torch.nn.Linear(256, 256), torch.nn.GELU(), torch.nn.Linear(256, Y.shape[1]),
+        torch.nn.Linear(X.shape[1], hidden), torch.nn.GELU(), torch.nn.Linear(hidden, hidden), torch.nn.GELU(),
+        torch.nn.Linear(hidden, hidden), torch.nn.GELU(), torch.nn.Linear(hidden, Y.shape[1]),
     )
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     t0 = time.time()
     for _ in range(steps):
@@ -196,6 +196,8 @@ def main(argv=None) -> int:
                     help="inputs beyond pose and scene (see features())")
     ap.add_argument("--chunk", type=int, default=1, help="actions predicted per step (k)")
     ap.add_argument("--decay", type=float, default=0.01, help="temporal ensembling w_i = exp(-m i), i = 0 oldest")
+    ap.add_argument("--hidden", type=int, default=256, help="MLP width")
+    ap.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
     ap.add_argument("--min-std", type=float, default=0.1, help="action std floor (as samtm-train)")
     ap.add_argument("--json", default=None, help="write the summary here")
     a = ap.parse_args(argv)
@@ -226,7 +228,7 @@ def main(argv=None) -> int:
     norm_x = lambda v: torch.tensor((v - xm) / xsd)  # noqa: E731
     X, Y = norm_x(x_tr), torch.tensor((y_tr - ym) / ysd)
     Xv, Yv = norm_x(x_va), torch.tensor((y_va - ym) / ysd)
-    net, val, mean_val, loss, secs = fit_mlp(X, Y, Xv, Yv, a.steps, a.batch)
+    net, val, mean_val, loss, secs = fit_mlp(X, Y, Xv, Yv, a.steps, a.batch, a.hidden, a.weight_decay)
     print(f"trained {a.steps} steps in {secs:.0f} s on {len(X)} frames: train loss {loss:.4f}, "
           f"validation MSE {val:.4f} (mean action {mean_val:.4f})", flush=True)
 
@@ -263,7 +265,8 @@ def main(argv=None) -> int:
         print(f"seed {seed}: {'success at step ' + str(success_step) if success_step else 'failure'}, "
               f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
     n_ok = sum(r["success"] for r in results)
-    summary = {"demos": a.train, "noise": a.noise, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
+    summary = {"demos": a.train, "noise": a.noise, "steps": a.steps, "hidden": a.hidden,
+               "weight_decay": a.weight_decay, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}
     print(f"state policy ({a.target} targets, extra inputs {sorted(extra)}, chunk {a.chunk}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
     if a.json:

@@ -62,6 +62,10 @@ pub struct ServeArgs {
     /// co-located simulator; more threads pay off for batches and the atm preset.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Run the model on the serving loop's thread (overrides the config file): saves a thread
+    /// hand-off per model step, but every other request then waits while a batch runs.
+    #[arg(long)]
+    pub inline_model: bool,
 }
 
 /// Commands.
@@ -110,6 +114,9 @@ pub fn service_config(args: &ServeArgs) -> anyhow::Result<ServiceConfig> {
     }
     if args.no_batching {
         config.batching.enabled = false;
+    }
+    if args.inline_model {
+        config.model_thread = false;
     }
     if let Some(t) = args.idle_timeout_s {
         config.idle_timeout_s = t;

@@ -62,6 +62,10 @@ pub struct ServiceConfig {
     /// (microseconds; 0 = sleep at once). A request that follows that fast is taken without a
     /// wake-up, which costs tens of microseconds on a VM; the spin costs nothing when idle.
     pub spin_before_sleep_us: u64,
+    /// Run the model on a thread of its own, so the loop keeps answering steps between
+    /// queries, health and end-session requests while a batch runs (on by default; off runs
+    /// it on the loop's thread and saves a thread hand-off per model step).
+    pub model_thread: bool,
 }
 
 impl Default for ServiceConfig {
@@ -76,6 +80,7 @@ impl Default for ServiceConfig {
             housekeeping_ms: 50,
             warmup_runs: 2,
             spin_before_sleep_us: 50,
+            model_thread: true,
         }
     }
 }

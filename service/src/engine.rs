@@ -57,6 +57,14 @@ pub struct BatchOutput {
 }
 
 impl BatchOutput {
+    /// No room (a placeholder while the buffers are out with the model thread).
+    pub fn empty() -> Self {
+        Self {
+            chunks: Vec::new(),
+            tracks: Vec::new(),
+        }
+    }
+
     /// Pre-allocates room for `max_batch` elements.
     pub fn with_capacity(spec: &EngineSpec, max_batch: usize) -> Self {
         let per_chunk = spec.chunk * spec.action_dim;
@@ -90,8 +98,9 @@ pub enum EngineError {
     Model(String),
 }
 
-/// A model that turns a batch of steps into chunks (and tracks).
-pub trait Engine {
+/// A model that turns a batch of steps into chunks (and tracks). `Send`, because the service
+/// runs it on a thread of its own (`ServiceConfig::model_thread`).
+pub trait Engine: Send + 'static {
     /// Per-session model state (e.g. the policy's temporal history). Cloned before each
     /// batch so a step whose output is refused leaves the session as it was.
     type State: Default + Send + Clone;

@@ -13,6 +13,7 @@ pub mod engine;
 pub mod ensembler;
 pub mod episode_file;
 pub mod metrics;
+mod model_worker;
 pub mod query_points;
 pub mod refusal;
 pub mod server;

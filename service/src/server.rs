@@ -1,7 +1,8 @@
 //! The serving loop: receive, validate, look up the session, answer steps between queries from
-//! the session's chunks, batch the query steps, run the engine, ensemble and answer. One thread,
-//! no allocation proportional to a request's payload: images are read where the client wrote
-//! them, in shared memory.
+//! the session's chunks, batch the query steps, hand the batch to the engine (on the model
+//! thread, `model_worker`, so the loop keeps answering everything else meanwhile), ensemble and
+//! answer. No allocation proportional to a request's payload: images are read where the client
+//! wrote them, in shared memory.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -22,13 +23,14 @@ use samtm_shm_schemas::{
 use tracing::{debug, debug_span, info, trace_span, warn};
 
 use crate::config::{ServiceConfig, WaitMode};
-use crate::engine::{BatchOutput, Engine, EngineError, EngineInput, EngineTimings};
+use crate::engine::{BatchOutput, Engine, EngineError, EngineSpec, EngineTimings};
 use crate::ensembler::EnsembleParams;
 use crate::metrics::Metrics;
+use crate::model_worker::{Executor, Job, SharedPayload};
 use crate::query_points;
 use crate::refusal::Refusal;
-use crate::session::SessionTable;
-use crate::transport::{Request, Signal, Transport, TransportError};
+use crate::session::{Session, SessionTable};
+use crate::transport::{Request, Signal, Transport, TransportError, Waker};
 
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -42,6 +44,9 @@ pub enum ServerError {
     /// The checkpoint's sampling config is invalid.
     #[error("sampling config: {0}")]
     Sampling(#[from] samtm_sampler::ConfigError),
+    /// The model thread could not be started.
+    #[error("starting the model thread: {0}")]
+    Thread(#[from] std::io::Error),
 }
 
 struct Pending {
@@ -52,6 +57,8 @@ struct Pending {
     /// A step between queries whose frame only enters the history (answered from the
     /// session's chunks once it has).
     observe_only: bool,
+    /// The session's generation when queued: a session restarted meanwhile is another one.
+    generation: u64,
 }
 
 /// When a batch started and when its query points were sampled (for the per-stage timings).
@@ -74,8 +81,11 @@ const QUEUE_CAPACITY: usize = 64;
 
 /// A running service around an engine.
 pub struct Server<E: Engine> {
+    /// First field, so it is dropped first: a worker still reading a batch's payloads is
+    /// joined before the requests that hold them (`batch`) are released.
+    executor: Executor<E>,
+    spec: EngineSpec,
     config: ServiceConfig,
-    engine: E,
     transport: Transport,
     sessions: SessionTable<E::State>,
     metrics: Metrics,
@@ -83,8 +93,19 @@ pub struct Server<E: Engine> {
     scratch: Scratch,
     /// Model steps received and not yet run, in the order received.
     pending: Vec<Pending>,
-    /// The batch being run (taken from the front of `pending`; kept for its capacity).
+    /// The batch being run (taken from the front of `pending`; kept for its capacity). Its
+    /// requests stay here, alive, while the model reads their payloads.
     batch: Vec<Pending>,
+    /// The batch runs `Engine::observe` (all members are frames to observe).
+    batch_observe: bool,
+    /// When the batch started and was sampled.
+    batch_clock: BatchClock,
+    /// The batch members' states from before the run.
+    batch_before: Vec<E::State>,
+    /// The job's input list, kept for its capacity.
+    job_inputs: Vec<(RequestHeader, SharedPayload)>,
+    /// A cleanup after dead processes waits for the batch out on the model thread.
+    reap_due: bool,
     batch_started: Option<Instant>,
     out: BatchOutput,
     query_points: Vec<f32>,
@@ -115,24 +136,47 @@ impl<E: Engine> Server<E> {
         config.validate()?;
         let domain_name = domain::resolve(config.domain.as_deref());
         let transport = Transport::open(&domain_name, &config.name)?;
-        let spec = engine.spec();
+        let spec = engine.spec().clone();
         let sampler = match &spec.sampling {
             Some(s) if spec.points_per_view > 0 => Some(Sampler::new(s.clone())?),
             _ => None,
         };
         let max_batch = config.batching.max_batch;
         let per_view_points = spec.views.len() * spec.points_per_view;
-        let out = BatchOutput::with_capacity(spec, max_batch);
+        let out = BatchOutput::with_capacity(&spec, max_batch);
         let action = vec![0.0; spec.action_dim];
         info!(name = %config.name, domain = %domain_name, engine = %spec.description,
-              wait_mode = ?config.wait_mode, batching = ?config.batching, "service ports open");
+              wait_mode = ?config.wait_mode, batching = ?config.batching,
+              model_thread = config.model_thread, "service ports open");
+        let executor = if config.model_thread {
+            let (domain, name) = (domain_name.clone(), config.name.clone());
+            Executor::thread(engine, move || match Waker::open(&domain, &name) {
+                Ok(w) => Some(w),
+                Err(e) => {
+                    warn!(error = %e, "the model thread cannot wake the loop; it polls");
+                    None
+                }
+            })?
+        } else {
+            Executor::inline(engine)
+        };
         Ok(Self {
+            executor,
+            spec,
             sessions: SessionTable::new(config.max_sessions),
             metrics: Metrics::new(),
             sampler,
             scratch: Scratch::new(),
             pending: Vec::with_capacity(QUEUE_CAPACITY.max(max_batch)),
             batch: Vec::with_capacity(max_batch),
+            batch_observe: false,
+            batch_clock: BatchClock {
+                start: Instant::now(),
+                sampled: Instant::now(),
+            },
+            batch_before: Vec::with_capacity(max_batch),
+            job_inputs: Vec::with_capacity(max_batch),
+            reap_due: false,
             batch_started: None,
             out,
             query_points: vec![0.0; max_batch * per_view_points * 2],
@@ -147,7 +191,6 @@ impl<E: Engine> Server<E> {
             last_reap: Instant::now(),
             stop: Arc::new(AtomicBool::new(false)),
             transport,
-            engine,
             config,
         })
     }
@@ -155,11 +198,6 @@ impl<E: Engine> Server<E> {
     /// A flag that stops `serve` when set (for in-process use; signals also stop it).
     pub fn stop_flag(&self) -> Arc<AtomicBool> {
         self.stop.clone()
-    }
-
-    /// The engine.
-    pub fn engine_mut(&mut self) -> &mut E {
-        &mut self.engine
     }
 
     /// Serves until SIGTERM/SIGINT or the stop flag.
@@ -191,16 +229,20 @@ impl<E: Engine> Server<E> {
                 received = true;
                 self.handle(request, Instant::now());
             }
+            if let Some(job) = self.executor.finished(false) {
+                self.finish_batch(job);
+                last_activity = Instant::now();
+            }
             // Everything received so far is queued before any of it runs: a client that sends
             // again at once must not overtake the others (iceoryx2 hands out requests by
             // connection order, so running mid-drain starved the later clients).
-            if let Some(started) = self.batch_started {
+            if let (Some(started), false) = (self.batch_started, self.executor.busy()) {
                 if !self.config.batching.enabled
                     || self.pending.len() >= self.config.batching.max_batch
                     || started.elapsed() >= max_wait
                     || self.nobody_else_due()
                 {
-                    self.run_pending();
+                    self.start_batch();
                     last_activity = Instant::now();
                     continue;
                 }
@@ -214,7 +256,7 @@ impl<E: Engine> Server<E> {
                 WaitMode::Blocking if last_activity.elapsed() < spin => std::hint::spin_loop(),
                 WaitMode::Blocking => {
                     let mut timeout = housekeeping.saturating_sub(self.last_housekeeping.elapsed());
-                    if let Some(started) = self.batch_started {
+                    if let (Some(started), false) = (self.batch_started, self.executor.busy()) {
                         timeout = timeout.min(max_wait.saturating_sub(started.elapsed()));
                     }
                     if let Err(e) = self
@@ -237,11 +279,11 @@ impl<E: Engine> Server<E> {
     /// True when no open session outside the batch is due for a model step, so waiting longer
     /// cannot grow the batch.
     fn nobody_else_due(&self) -> bool {
-        let pending = &self.pending;
-        let lookback = self.engine.spec().lookback;
-        self.sessions.due_excluding(lookback, |id| {
+        let (pending, running) = (&self.pending, &self.batch);
+        self.sessions.due_excluding(self.spec.lookback, |id| {
             pending
                 .iter()
+                .chain(running.iter())
                 .any(|p| p.request.user_header().session_id == id)
         }) == 0
     }
@@ -290,6 +332,13 @@ impl<E: Engine> Server<E> {
     /// removed at once. samtm clients never clean up dead nodes themselves
     /// (`domain::client_config`), so this is the only place it happens while serving.
     fn reap_dead_processes(&mut self) {
+        // A batch out on the model thread reads its members' payloads in their clients'
+        // segments: nothing is removed until it is back (`finish_batch` calls this again).
+        if self.executor.busy() {
+            self.reap_due = true;
+            return;
+        }
+        self.reap_due = false;
         self.dead_nodes.clear();
         self.transport.dead_nodes(&mut self.dead_nodes);
         if self.dead_nodes.is_empty() {
@@ -320,16 +369,19 @@ impl<E: Engine> Server<E> {
         );
     }
 
-    /// Runs every queued model step, in the order received: in batches of up to `max_batch`,
-    /// or one at a time with batching off.
+    /// Runs every queued model step, in the order received, and waits for the last batch
+    /// (at shutdown).
     fn run_pending(&mut self) {
-        let size = if self.config.batching.enabled {
-            self.config.batching.max_batch
-        } else {
-            1
-        };
-        while !self.pending.is_empty() {
-            self.run_batch(size);
+        loop {
+            if let Some(job) = self.executor.finished(true) {
+                self.finish_batch(job);
+            }
+            if self.pending.is_empty() && !self.executor.busy() {
+                return;
+            }
+            if !self.executor.busy() {
+                self.start_batch();
+            }
         }
     }
 
@@ -401,8 +453,8 @@ impl<E: Engine> Server<E> {
             };
         let query =
             session.is_query_step(header.step_index) || session.ensembler.latest().is_none();
-        let observe =
-            !query && session.needs_observe(header.step_index, self.engine.spec().lookback);
+        let observe = !query && session.needs_observe(header.step_index, self.spec.lookback);
+        let generation = session.generation;
         session.last_step = Some(header.step_index);
         drop(guard);
         let now = Instant::now();
@@ -418,6 +470,7 @@ impl<E: Engine> Server<E> {
                 queued: now,
                 timings,
                 observe_only: observe,
+                generation,
             });
         } else {
             self.reply_from_chunks(request, &header, received, timings);
@@ -425,7 +478,7 @@ impl<E: Engine> Server<E> {
     }
 
     fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), Refusal> {
-        let spec = self.engine.spec();
+        let spec = &self.spec;
         if step.num_views != spec.views.len() {
             return Err(Refusal::InvalidInput(format!(
                 "{} views sent, the model takes {}",
@@ -479,7 +532,7 @@ impl<E: Engine> Server<E> {
         header: &RequestHeader,
         now: Instant,
     ) -> Result<(), Refusal> {
-        let spec = self.engine.spec();
+        let spec = &self.spec;
         let chunk = if header.override_chunk == 0 {
             spec.chunk
         } else {
@@ -576,9 +629,15 @@ impl<E: Engine> Server<E> {
         self.send(request, &mut resp, layout.total_len, received);
     }
 
-    /// Runs up to `size` queued model steps from the front of the queue, all queries or all
-    /// frames to observe, in one forward pass and answers them.
-    fn run_batch(&mut self, size: usize) {
+    /// Starts the next batch: up to `max_batch` (1 with batching off) queued model steps from
+    /// the front of the queue, all queries or all frames to observe. The model runs inline or
+    /// on its thread; `finish_batch` answers the members.
+    fn start_batch(&mut self) {
+        let size = if self.config.batching.enabled {
+            self.config.batching.max_batch
+        } else {
+            1
+        };
         let mut pending = std::mem::take(&mut self.batch);
         pending.clear();
         let observe_only = self.pending.first().is_some_and(|p| p.observe_only);
@@ -592,43 +651,72 @@ impl<E: Engine> Server<E> {
         if self.pending.is_empty() {
             self.batch_started = None;
         }
-        if pending.is_empty() {
-            self.batch = pending;
+        let _span = debug_span!("batch_start", size = n).entered();
+        let batch_start = Instant::now();
+        self.sample_batch_queries(&mut pending);
+        self.batch_clock = BatchClock {
+            start: batch_start,
+            sampled: Instant::now(),
+        };
+        self.batch_observe = observe_only;
+        self.batch = pending;
+        if self.batch.is_empty() {
             return;
         }
-        // DEBUG, not INFO: one span per batch is per request at batch size 1.
-        let span = debug_span!("batch", size = n);
-        let _guard = span.enter();
-        let batch_start = Instant::now();
+        let job = self.build_job(observe_only);
+        self.executor.start(job);
+        if let Some(job) = self.executor.finished(false) {
+            self.finish_batch(job);
+        }
+    }
 
-        self.sample_batch_queries(&mut pending);
-        let sampled = Instant::now();
-        let mut states = std::mem::take(&mut self.states);
-        let (result, before) = self.run_model(&pending, &mut states, observe_only);
+    /// Answers every member of the batch that `job` ran, and takes its buffers back.
+    fn finish_batch(&mut self, mut job: Job<E::State>) {
+        // DEBUG, not INFO: one span per batch is per request at batch size 1.
+        let _span = debug_span!("batch", size = self.batch.len()).entered();
+        // The metrics count passes that produce chunks; frames only observed (between
+        // queries) are not model steps in the protocol's sense.
+        if !self.batch_observe {
+            self.metrics.add(Metric::ModelRuns, 1);
+            self.metrics
+                .add(Metric::ModelSteps, self.batch.len() as u64);
+        }
         let ran = Instant::now();
-        self.metrics.add(Metric::ModelRuns, 1);
-        self.metrics.add(Metric::ModelSteps, pending.len() as u64);
-        let stages = BatchClock {
-            start: batch_start,
-            sampled,
-        };
-        for (b, (p, state)) in pending.drain(..).zip(states.drain(..)).enumerate() {
-            if observe_only {
-                self.answer_observed_step(p, state, &result, stages);
+        let result = std::mem::replace(&mut job.result, Ok(EngineTimings::default()));
+        let mut states = std::mem::take(&mut job.states);
+        let mut before = std::mem::take(&mut self.batch_before);
+        let mut pending = std::mem::take(&mut self.batch);
+        self.out = std::mem::replace(&mut job.out, BatchOutput::empty());
+        self.query_points = std::mem::take(&mut job.query_points);
+        let clock = self.batch_clock;
+        for (b, ((p, state), old)) in pending
+            .drain(..)
+            .zip(states.drain(..))
+            .zip(before.drain(..))
+            .enumerate()
+        {
+            if self.batch_observe {
+                self.answer_observed_step(p, state, old, &result, clock);
             } else {
-                self.answer_model_step(b, p, state, &before[b], &result, stages);
+                self.answer_model_step(b, p, state, &old, &result, clock);
             }
         }
-        debug!(size = n, us = us(ran - batch_start), "batch done");
+        debug!(us = us(ran - clock.start), "batch done");
         self.batch = pending;
         self.states = states;
+        self.batch_before = before;
+        job.inputs.clear();
+        self.job_inputs = job.inputs;
+        if self.reap_due {
+            self.reap_dead_processes();
+        }
     }
 
     /// Samples every batch member's query points; a request that no longer validates (its
     /// memory was changed after sending) or cannot be sampled is answered with an error and
     /// leaves the batch.
     fn sample_batch_queries(&mut self, pending: &mut Vec<Pending>) {
-        let spec = self.engine.spec();
+        let spec = &self.spec;
         let (views, points) = (spec.views.len(), spec.points_per_view);
         let qp_len = views * points * 2;
         let mut i = 0;
@@ -668,18 +756,17 @@ impl<E: Engine> Server<E> {
         }
     }
 
-    /// One forward pass over the batch. Returns the engine's result and every session's state
-    /// from before the run (a step whose output is refused keeps its session's history).
-    fn run_model(
-        &mut self,
-        pending: &[Pending],
-        states: &mut Vec<E::State>,
-        observe_only: bool,
-    ) -> (Result<EngineTimings, EngineError>, Vec<E::State>) {
-        let spec = self.engine.spec();
-        let qp_len = spec.views.len() * spec.points_per_view * 2;
+    /// The job for the batch: every member's header and payload, the query points, the
+    /// sessions' states (taken out of the sessions; `batch_before` keeps a copy, so a step
+    /// whose output is refused leaves its session's history as it was) and the output buffers.
+    fn build_job(&mut self, observe_only: bool) -> Job<E::State> {
+        let spec = &self.spec;
+        let points_per_member = spec.views.len() * spec.points_per_view * 2;
+        let mut states = std::mem::take(&mut self.states);
         states.clear();
-        for p in pending {
+        let mut inputs = std::mem::take(&mut self.job_inputs);
+        inputs.clear();
+        for p in &self.batch {
             let id = p.request.user_header().session_id;
             states.push(
                 self.sessions
@@ -687,32 +774,22 @@ impl<E: Engine> Server<E> {
                     .map(|s| std::mem::take(&mut s.state))
                     .unwrap_or_default(),
             );
+            inputs.push((
+                *p.request.user_header(),
+                SharedPayload::new(p.request.payload()),
+            ));
         }
-        let inputs: Vec<EngineInput<'_>> = pending
-            .iter()
-            .enumerate()
-            .filter_map(|(b, p)| {
-                validate::step(p.request.user_header(), p.request.payload())
-                    .ok()
-                    .map(|step| EngineInput {
-                        step,
-                        query_points: &self.query_points[b * qp_len..(b + 1) * qp_len],
-                    })
-            })
-            .collect();
-        // The states before the run: a step whose output is refused (non-finite) leaves its
-        // session's history as it was, so the same step can be sent again.
-        let before: Vec<E::State> = states.clone();
-        let result = if inputs.len() != pending.len() || inputs.is_empty() {
-            Err(crate::engine::EngineError::Input(
-                "request changed while queued".into(),
-            ))
-        } else if observe_only {
-            self.engine.observe(&inputs, states)
-        } else {
-            self.engine.run(&inputs, states, &mut self.out)
-        };
-        (result, before)
+        self.batch_before.clear();
+        self.batch_before.extend(states.iter().cloned());
+        Job {
+            inputs,
+            query_points: std::mem::take(&mut self.query_points),
+            points_per_member,
+            states,
+            observe_only,
+            out: std::mem::replace(&mut self.out, BatchOutput::empty()),
+            result: Ok(EngineTimings::default()),
+        }
     }
 
     /// Answers a step whose frame was added to its session's history: from the session's
@@ -722,19 +799,16 @@ impl<E: Engine> Server<E> {
         &mut self,
         p: Pending,
         state: E::State,
+        before: E::State,
         result: &Result<EngineTimings, EngineError>,
         clock: BatchClock,
     ) {
         let header = *p.request.user_header();
-        let Some(session) = self.sessions.get_mut(header.session_id) else {
-            return self.reply_error(
-                p.request,
-                &header,
-                Refusal::UnknownSession("session released while queued".into()),
-            );
+        let session = match member_session(&mut self.sessions, &p) {
+            Ok(s) => s,
+            Err(refusal) => return self.reply_error(p.request, &header, refusal),
         };
-        // On failure `state` is the history from before the run.
-        session.state = state;
+        session.state = if result.is_ok() { state } else { before };
         match result {
             Ok(t) => {
                 let mut timings = p.timings;
@@ -769,7 +843,7 @@ impl<E: Engine> Server<E> {
         clock: BatchClock,
     ) {
         let (batch_start, sampled) = (clock.start, clock.sampled);
-        let spec = self.engine.spec();
+        let spec = &self.spec;
         let (k_model, a) = (spec.chunk, spec.action_dim);
         let (views, points, track_len) = (spec.views.len(), spec.points_per_view, spec.track_len);
         let qp_len = views * points * 2;
@@ -787,8 +861,8 @@ impl<E: Engine> Server<E> {
             Err(e) => {
                 warn!(error = %e, "batch failed");
                 // the session keeps its history: a failed batch must not reset the episode
-                if let Some(session) = self.sessions.get_mut(header.session_id) {
-                    session.state = state;
+                if let Ok(session) = member_session(&mut self.sessions, &p) {
+                    session.state = before.clone();
                     session.unrecord(header.step_index);
                 }
                 self.reply_error(
@@ -799,13 +873,9 @@ impl<E: Engine> Server<E> {
                 return;
             }
         };
-        let Some(session) = self.sessions.get_mut(header.session_id) else {
-            self.reply_error(
-                p.request,
-                &header,
-                Refusal::UnknownSession("session released while queued".into()),
-            );
-            return;
+        let session = match member_session(&mut self.sessions, &p) {
+            Ok(s) => s,
+            Err(refusal) => return self.reply_error(p.request, &header, refusal),
         };
         let ens_start = Instant::now();
         let params = *session.ensembler.params();
@@ -905,6 +975,23 @@ impl<E: Engine> Server<E> {
         if flags & FLAG_NOTIFY != 0 {
             self.transport.notify(listener);
         }
+    }
+}
+
+/// The session of a queued or running step, unless it was released or restarted since (a
+/// client that gave up on the step and started over owns another session now).
+fn member_session<'a, S: Default>(
+    sessions: &'a mut SessionTable<S>,
+    p: &Pending,
+) -> Result<&'a mut Session<S>, Refusal> {
+    match sessions.get_mut(p.request.user_header().session_id) {
+        Some(s) if s.generation == p.generation => Ok(s),
+        Some(_) => Err(Refusal::UnknownSession(
+            "the session was restarted while this step ran".into(),
+        )),
+        None => Err(Refusal::UnknownSession(
+            "session released while queued".into(),
+        )),
     }
 }
 

@@ -28,6 +28,9 @@ pub struct Session<S> {
     pub state: S,
     /// Last request time.
     pub last_active: Instant,
+    /// Distinguishes this start of the session from earlier ones under the same id (a step
+    /// still running for an earlier start must not touch this one).
+    pub generation: u64,
 }
 
 impl<S> Session<S> {
@@ -93,6 +96,7 @@ pub struct SessionTable<S> {
     sessions: HashMap<u64, Session<S>>,
     max: usize,
     alive_scratch: Vec<u128>,
+    starts: u64,
 }
 
 impl<S: Default> SessionTable<S> {
@@ -102,6 +106,7 @@ impl<S: Default> SessionTable<S> {
             sessions: HashMap::with_capacity(max),
             max,
             alive_scratch: Vec::with_capacity(64),
+            starts: 0,
         }
     }
 
@@ -131,6 +136,7 @@ impl<S: Default> SessionTable<S> {
             return Err(SessionError::Full(self.max));
         }
         let ensembler = Ensembler::new(params)?;
+        self.starts += 1;
         let session = Session {
             id,
             episode_id,
@@ -141,6 +147,7 @@ impl<S: Default> SessionTable<S> {
             ensembler,
             state: S::default(),
             last_active: now,
+            generation: self.starts,
         };
         self.sessions.insert(id, session);
         self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))

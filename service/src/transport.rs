@@ -42,6 +42,45 @@ pub enum TransportError {
     Wait(iceoryx2::port::listener::ListenerWaitError),
 }
 
+/// Wakes the serving loop from another thread: a node and a `request-ready` notifier of its
+/// own (iceoryx2 ports stay on the thread that made them), for the model thread to say that a
+/// batch is done while the loop sleeps in `wait_for_requests`.
+#[derive(Debug)]
+pub struct Waker {
+    _node: Node<ipc::Service>,
+    _service: EventService,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl Waker {
+    /// Opens the waker of instance `name` in `domain` (call on the thread that will use it).
+    pub fn open(domain_name: &str, name: &str) -> Result<Self, TransportError> {
+        let config = domain::config(domain_name)?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .create::<ipc::Service>()
+            .map_err(TransportError::Node)?;
+        let service = ports::open_request_ready(&node, name)?;
+        let notifier = service
+            .notifier_builder()
+            .default_event_id(ports::request_ready_id())
+            .create()
+            .map_err(|e| TransportError::Port("model-thread notifier", format!("{e:?}")))?;
+        Ok(Self {
+            _node: node,
+            _service: service,
+            notifier,
+        })
+    }
+
+    /// Wakes the loop (a lost wake-up only delays it to its next housekeeping tick).
+    pub fn wake(&self) {
+        if let Err(e) = self.notifier.notify() {
+            tracing::debug!(?e, "waking the serving loop failed");
+        }
+    }
+}
+
 /// What the signal check found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Signal {
