@@ -80,13 +80,6 @@ pub struct Decoder {
     labels: Vec<u8>,
 }
 
-fn sampler_role(r: ViewRole) -> samtm_sampler::ViewRole {
-    match r {
-        ViewRole::External => samtm_sampler::ViewRole::External,
-        ViewRole::Wrist => samtm_sampler::ViewRole::Wrist,
-    }
-}
-
 impl Decoder {
     /// The shape of the `samtm-small` test checkpoint: external + wrist view, 9 proprio values,
     /// PullCubeTool quotas (labels 1, 2, 3), grid on the wrist view.
@@ -155,7 +148,7 @@ impl Decoder {
         let config = self.sampler.config();
         if config.mode == SamplingMode::Masks {
             for (i, view) in step.views().enumerate() {
-                if !config.uses_grid(sampler_role(view.role)) && view.segmentation.is_none() {
+                if !config.uses_grid(view.role) && view.segmentation.is_none() {
                     return Err(Refusal::MasksRequired(i));
                 }
             }
@@ -173,7 +166,7 @@ impl Decoder {
             let map = LabelMap::new(data, w, h).map_err(|e| Refusal::Sample(i, e))?;
             self.sampler
                 .sample_view(
-                    sampler_role(view.role),
+                    view.role,
                     &map,
                     i as u64,
                     &mut self.scratch,

@@ -15,15 +15,8 @@ pub enum SamplingMode {
     Grid,
 }
 
-/// The role of a camera view.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ViewRole {
-    /// A camera fixed in the scene.
-    External,
-    /// A camera mounted on the robot's hand.
-    Wrist,
-}
+/// The role of a camera view (the wire type, so serving needs no conversion).
+pub use samtm_shm_schemas::ViewRole;
 
 /// What to do with the quota of a class whose mask is empty in a view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -8,7 +8,6 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use samtm_models::{Checkpoint, CheckpointConfig, PolicyHistory};
 use samtm_shm_schemas::validate::TaskRef;
-use samtm_shm_schemas::ViewRole;
 
 use crate::engine::{BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings};
 use crate::tensor_io::resize_rgb_chw;
@@ -40,13 +39,6 @@ fn model_err(e: impl std::fmt::Display) -> EngineError {
     EngineError::Model(e.to_string())
 }
 
-fn role(r: samtm_sampler::ViewRole) -> ViewRole {
-    match r {
-        samtm_sampler::ViewRole::External => ViewRole::External,
-        samtm_sampler::ViewRole::Wrist => ViewRole::Wrist,
-    }
-}
-
 fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
     let policy = &config.policy;
     let zero_tracks = policy.zero_tracks;
@@ -66,7 +58,7 @@ fn spec_of(config: &CheckpointConfig) -> Result<EngineSpec, LoadError> {
         chunk: config.chunk,
         period: config.ensembling.period.clamp(1, config.chunk.max(1)),
         decay: config.ensembling.decay as f32,
-        views: config.views.iter().map(|v| role(v.role)).collect(),
+        views: config.views.iter().map(|v| v.role).collect(),
         proprio_dim: policy.proprio_dims.iter().sum(),
         task_dim: policy.task_dim,
         points_per_view: points,

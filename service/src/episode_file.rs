@@ -35,13 +35,6 @@ pub struct EpisodeData {
     actions: Option<(Vec<f32>, usize)>,
 }
 
-fn role_of(r: samtm_sampler::ViewRole) -> ViewRole {
-    match r {
-        samtm_sampler::ViewRole::External => ViewRole::External,
-        samtm_sampler::ViewRole::Wrist => ViewRole::Wrist,
-    }
-}
-
 impl std::fmt::Debug for EpisodeData {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("EpisodeData")
@@ -91,7 +84,7 @@ impl EpisodeData {
             })?;
             let (w, h) = (view.width(), view.height());
             views.push(ViewData {
-                role: role_of(spec.role),
+                role: spec.role,
                 width: w as u32,
                 height: h as u32,
                 rgb: view.rgb_all()[..steps * h * w * 3].to_vec(),
@@ -148,7 +141,7 @@ impl EpisodeData {
                 }
             }
             views.push(ViewData {
-                role: role_of(spec.role),
+                role: spec.role,
                 width: w as u32,
                 height: h as u32,
                 rgb,

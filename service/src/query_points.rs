@@ -5,7 +5,6 @@
 
 use samtm_sampler::{LabelMap, Sampler, SamplingMode, Scratch};
 use samtm_shm_schemas::validate::StepRef;
-use samtm_shm_schemas::ViewRole;
 
 /// Why no query points could be produced.
 #[derive(Debug, thiserror::Error)]
@@ -18,20 +17,13 @@ pub enum QueryPointError {
     Sample(usize, samtm_sampler::SampleError),
 }
 
-fn role(r: ViewRole) -> samtm_sampler::ViewRole {
-    match r {
-        ViewRole::External => samtm_sampler::ViewRole::External,
-        ViewRole::Wrist => samtm_sampler::ViewRole::Wrist,
-    }
-}
-
 /// Checks that every view that samples in masks brought one (before the step is queued).
 pub fn check_masks(sampler: &Sampler, step: &StepRef<'_>) -> Result<(), QueryPointError> {
     if sampler.config().mode != SamplingMode::Masks {
         return Ok(());
     }
     for (i, view) in step.views().enumerate() {
-        if !sampler.config().uses_grid(role(view.role)) && view.segmentation.is_none() {
+        if !sampler.config().uses_grid(view.role) && view.segmentation.is_none() {
             return Err(QueryPointError::MasksRequired(i));
         }
     }
@@ -74,7 +66,7 @@ pub fn sample(
         let map = LabelMap::new(map_data, w, h).map_err(|e| QueryPointError::Sample(i, e))?;
         let view_seed = view_seed(seed, step.header.step_index, i);
         sampler
-            .sample_view(role(view.role), &map, view_seed, scratch, xy, labels)
+            .sample_view(view.role, &map, view_seed, scratch, xy, labels)
             .map_err(|e| QueryPointError::Sample(i, e))?;
     }
     Ok(())

@@ -29,9 +29,15 @@ impl RequestKind {
     }
 }
 
-/// Role of a camera view.
+/// Role of a camera view: the one definition, on the wire (`u32`) and in the checkpoint and
+/// sampling configs (JSON `"external"` / `"wrist"`, with the `serde` feature).
 #[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(
+    feature = "serde",
+    derive(serde::Serialize, serde::Deserialize),
+    serde(rename_all = "lowercase")
+)]
 pub enum ViewRole {
     /// Fixed third-person camera: query points from the masks.
     External = 0,
