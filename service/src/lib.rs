@@ -2,15 +2,20 @@
 //!
 //! Layers, one way: `transport` (iceoryx2 ports) -> `server` (the loop: validation, sessions,
 //! batching, ensembling) -> `engine` (the model behind a small trait; `candle_engine` is the
-//! real one, `engine::NoopEngine` the no-op used by the IPC benchmark). `cli` holds the
-//! `serve`, `demo` and `layout` commands of the binary.
+//! real one, `engine::NoopEngine` the no-op used by the IPC benchmark). The `cli` feature (on
+//! by default, needed by the binary) adds `cli` (the `serve`, `demo`, `layout` and
+//! `init-checkpoint` commands), `demo` and `episode_file`, with clap and anyhow; the serving
+//! library itself uses neither.
 
 pub mod candle_engine;
+#[cfg(feature = "cli")]
 pub mod cli;
 pub mod config;
+#[cfg(feature = "cli")]
 pub mod demo;
 pub mod engine;
 pub mod ensembler;
+#[cfg(feature = "cli")]
 pub mod episode_file;
 pub mod metrics;
 mod model_worker;
