@@ -5,10 +5,12 @@
 //! in the client's shared memory; the loop keeps the request alive until the job is back),
 //! the sampled query points, the sessions' model states and the output buffers. The worker
 //! gives the same job back with the result, so nothing is allocated per step for the buffers.
-//! With `model_thread` off the engine runs inline, as before (the loop waits for it).
+//! With `model_thread` off, or while only one session is open, the loop runs the batch itself
+//! (nobody could be kept waiting, and the hand-off costs tens of microseconds on a VM).
 
 use std::panic::AssertUnwindSafe;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
 use samtm_shm_schemas::{validate, RequestHeader};
@@ -101,46 +103,62 @@ fn run_job<E: Engine>(engine: &mut E, job: &mut Job<E::State>) {
     });
 }
 
-/// Where the engine runs: on the loop's thread, or on its own.
+/// Where the engine runs. The engine sits behind a mutex that only one batch at a time takes:
+/// the loop runs a batch itself when asked to (`start(.., inline: true)`: with the model
+/// thread off, or while a single session is open and nobody could be kept waiting, which saves
+/// the thread hand-off of tens of microseconds), else the model thread runs it.
 #[derive(Debug)]
-pub(crate) enum Executor<E: Engine> {
-    /// The loop waits for every batch.
-    Inline {
-        engine: E,
-        done: Option<Job<E::State>>,
-    },
-    /// A worker thread; `busy` while a job is out. `refused` holds a job the worker could not
-    /// take (it stopped), answered with an error.
-    Thread {
-        jobs: Option<SyncSender<Job<E::State>>>,
-        done: Receiver<Job<E::State>>,
-        worker: Option<JoinHandle<()>>,
-        busy: bool,
-        refused: Option<Job<E::State>>,
-    },
+pub(crate) struct Executor<E: Engine> {
+    engine: Arc<Mutex<E>>,
+    /// The model thread, if any.
+    worker: Option<Worker<E::State>>,
+    /// A job run inline (or refused by a stopped worker), returned by the next `finished`.
+    done_here: Option<Job<E::State>>,
+}
+
+#[derive(Debug)]
+struct Worker<S> {
+    jobs: Option<SyncSender<Job<S>>>,
+    done: Receiver<Job<S>>,
+    handle: Option<JoinHandle<()>>,
+    /// A job is out on the thread.
+    busy: bool,
+}
+
+fn lock<E>(engine: &Mutex<E>) -> MutexGuard<'_, E> {
+    // run_job catches panics inside the lock, so the mutex is not poisoned in practice; if it
+    // were, the engine is still the one to use.
+    engine
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 impl<E: Engine> Executor<E> {
-    /// Runs the engine inline.
+    /// Every batch runs on the loop's thread.
     pub(crate) fn inline(engine: E) -> Self {
-        Self::Inline { engine, done: None }
+        Self {
+            engine: Arc::new(Mutex::new(engine)),
+            worker: None,
+            done_here: None,
+        }
     }
 
-    /// Moves the engine to a worker thread, which wakes the loop through `waker` (opened in
-    /// the worker: iceoryx2 ports stay on the thread that made them) when a job is done.
+    /// With a model thread, which wakes the loop through `waker` (opened on that thread:
+    /// iceoryx2 ports stay on the thread that made them) when a job is done.
     pub(crate) fn thread(
         engine: E,
         waker: impl FnOnce() -> Option<Waker> + Send + 'static,
     ) -> std::io::Result<Self> {
+        let engine = Arc::new(Mutex::new(engine));
         let (jobs_tx, jobs_rx) = sync_channel::<Job<E::State>>(1);
         let (done_tx, done_rx) = sync_channel::<Job<E::State>>(1);
-        let worker = std::thread::Builder::new()
+        let shared = engine.clone();
+        let handle = std::thread::Builder::new()
             .name("samtm-model".into())
             .spawn(move || {
-                let mut engine = engine;
                 let waker = waker();
                 while let Ok(mut job) = jobs_rx.recv() {
-                    run_job(&mut engine, &mut job);
+                    run_job(&mut *lock(&shared), &mut job);
                     if done_tx.send(job).is_err() {
                         break;
                     }
@@ -149,89 +167,70 @@ impl<E: Engine> Executor<E> {
                     }
                 }
             })?;
-        Ok(Self::Thread {
-            jobs: Some(jobs_tx),
-            done: done_rx,
-            worker: Some(worker),
-            busy: false,
-            refused: None,
+        Ok(Self {
+            engine,
+            worker: Some(Worker {
+                jobs: Some(jobs_tx),
+                done: done_rx,
+                handle: Some(handle),
+                busy: false,
+            }),
+            done_here: None,
         })
     }
 
-    /// True while a job is out (a thread executor only).
+    /// True while a job is out or not yet collected.
     pub(crate) fn busy(&self) -> bool {
-        match self {
-            Self::Inline { done, .. } => done.is_some(),
-            Self::Thread { busy, refused, .. } => *busy || refused.is_some(),
-        }
+        self.done_here.is_some() || self.worker.as_ref().is_some_and(|w| w.busy)
     }
 
-    /// Starts `job` (inline: runs it now). Call only when not busy.
-    pub(crate) fn start(&mut self, mut job: Job<E::State>) {
-        match self {
-            Self::Inline { engine, done } => {
-                run_job(engine, &mut job);
-                *done = Some(job);
-            }
-            Self::Thread {
-                jobs,
-                busy,
-                refused,
-                ..
-            } => {
-                let sent = match jobs.as_ref() {
-                    Some(tx) => tx.send(job).map_err(|e| e.0),
-                    None => Err(job),
-                };
-                match sent {
-                    Ok(()) => *busy = true,
-                    Err(mut job) => {
-                        // The worker is gone (run_job catches panics, so only at shutdown).
-                        warn!("model thread stopped");
-                        job.result = Err(EngineError::Model("model thread stopped".into()));
-                        *refused = Some(job);
-                    }
-                }
+    /// Starts `job`: on the loop's thread when `inline` (or without a model thread), which
+    /// runs it now, else on the model thread. Call only when not busy.
+    pub(crate) fn start(&mut self, mut job: Job<E::State>, inline: bool) {
+        let Some(worker) = self.worker.as_mut().filter(|_| !inline) else {
+            run_job(&mut *lock(&self.engine), &mut job);
+            self.done_here = Some(job);
+            return;
+        };
+        let sent = match worker.jobs.as_ref() {
+            Some(tx) => tx.send(job).map_err(|e| e.0),
+            None => Err(job),
+        };
+        match sent {
+            Ok(()) => worker.busy = true,
+            Err(mut job) => {
+                // The thread is gone (run_job catches panics, so only at shutdown).
+                warn!("model thread stopped");
+                job.result = Err(EngineError::Model("model thread stopped".into()));
+                self.done_here = Some(job);
             }
         }
     }
 
     /// The finished job, if there is one; with `wait`, blocks until the job out is back.
     pub(crate) fn finished(&mut self, wait: bool) -> Option<Job<E::State>> {
-        match self {
-            Self::Inline { done, .. } => done.take(),
-            Self::Thread {
-                done,
-                busy,
-                refused,
-                ..
-            } => {
-                if let Some(job) = refused.take() {
-                    return Some(job);
-                }
-                if !*busy {
-                    return None;
-                }
-                let job = if wait {
-                    done.recv().ok()
-                } else {
-                    done.try_recv().ok()
-                };
-                if job.is_some() {
-                    *busy = false;
-                }
-                job
-            }
+        if let Some(job) = self.done_here.take() {
+            return Some(job);
         }
+        let worker = self.worker.as_mut().filter(|w| w.busy)?;
+        let job = if wait {
+            worker.done.recv().ok()
+        } else {
+            worker.done.try_recv().ok()
+        };
+        if job.is_some() {
+            worker.busy = false;
+        }
+        job
     }
 }
 
 impl<E: Engine> Drop for Executor<E> {
     fn drop(&mut self) {
-        if let Self::Thread { jobs, worker, .. } = self {
-            // Closing the channel ends the worker's loop.
-            jobs.take();
-            if let Some(handle) = worker.take() {
+        if let Some(worker) = self.worker.as_mut() {
+            // Closing the channel ends the thread's loop.
+            worker.jobs.take();
+            if let Some(handle) = worker.handle.take() {
                 let _ = handle.join();
             }
         }

@@ -664,7 +664,9 @@ impl<E: Engine> Server<E> {
             return;
         }
         let job = self.build_job(observe_only);
-        self.executor.start(job);
+        // Alone, the session has nobody to keep waiting: the loop runs its batch itself.
+        let inline = self.sessions.len() <= 1;
+        self.executor.start(job, inline);
         if let Some(job) = self.executor.finished(false) {
             self.finish_batch(job);
         }
