@@ -71,30 +71,49 @@ fn points(cfg: &CheckpointConfig, b: usize) -> Tensor {
         .expect("repeat")
 }
 
+/// A step's images, proprio, task and the planner's tracks on the grid points.
+struct StepData {
+    images: Vec<Tensor>,
+    tracks: Vec<Tensor>,
+    proprio: Vec<Tensor>,
+    task: Tensor,
+}
+
+impl StepData {
+    fn new(ck: &Checkpoint, seed: f64, b: usize) -> Self {
+        let cfg = &ck.config;
+        let (images, proprio, task) = step_inputs(cfg, b, seed);
+        let pts = points(cfg, b);
+        let tracks: Vec<Tensor> = images
+            .iter()
+            .map(|img| {
+                ck.planner
+                    .forward(img, &pts, &task, false, false)
+                    .expect("planner")
+                    .tracks
+            })
+            .collect();
+        Self {
+            images,
+            tracks,
+            proprio,
+            task,
+        }
+    }
+
+    fn input(&self) -> PolicyStepInput<'_> {
+        PolicyStepInput {
+            images: &self.images,
+            tracks: &self.tracks,
+            proprio: &self.proprio,
+            task: &self.task,
+        }
+    }
+}
+
 fn run_step(ck: &Checkpoint, seed: f64, b: usize, histories: &mut [PolicyHistory]) -> Tensor {
-    let cfg = &ck.config;
-    let (images, proprio, task) = step_inputs(cfg, b, seed);
-    let pts = points(cfg, b);
-    let tracks: Vec<Tensor> = images
-        .iter()
-        .map(|img| {
-            ck.planner
-                .forward(img, &pts, &task, false, false)
-                .expect("planner")
-                .tracks
-        })
-        .collect();
-    ck.policy
-        .step(
-            &PolicyStepInput {
-                images: &images,
-                tracks: &tracks,
-                proprio: &proprio,
-                task: &task,
-            },
-            histories,
-        )
-        .expect("step")
+    let data = StepData::new(ck, seed, b);
+    ck.policy.step(&data.input(), histories).expect("step")
 }
 
 #[test]
@@ -446,25 +465,10 @@ fn observe_adds_a_frame_as_step_does() {
     let ck = Checkpoint::init_with_config(cfg, 7, &Device::Cpu).expect("init");
     assert!(ck.config.policy.window >= 2);
     let observe = |seed: f64, histories: &mut [PolicyHistory]| {
-        let cfg = &ck.config;
-        let (images, proprio, task) = step_inputs(cfg, 1, seed);
-        let pts = points(cfg, 1);
-        let tracks: Vec<Tensor> = images
-            .iter()
-            .map(|img| {
-                ck.planner
-                    .forward(img, &pts, &task, false, false)
-                    .expect("planner")
-                    .tracks
-            })
-            .collect();
-        let input = PolicyStepInput {
-            images: &images,
-            tracks: &tracks,
-            proprio: &proprio,
-            task: &task,
-        };
-        ck.policy.observe(&input, histories).expect("observe");
+        let data = StepData::new(&ck, seed, 1);
+        ck.policy
+            .observe(&data.input(), histories)
+            .expect("observe");
     };
     let mut every = vec![PolicyHistory::new()];
     run_step(&ck, 0.0, 1, &mut every);

@@ -344,31 +344,13 @@ impl RawClient {
 }
 
 /// The wire image of a synthetic observation of the test checkpoint's shape (external + wrist
-/// view 128x128 with masks, proprio): (header with the layout filled in, slice).
+/// view 128x128 with masks, proprio 0.1 everywhere): (header with the layout filled in, slice).
 pub fn synthetic_request(
     ep: &samtm_tests::SyntheticEpisode,
 ) -> (samtm_shm_schemas::RequestHeader, Vec<u8>) {
-    use samtm_shm_schemas::payload::{RequestLayout, TaskSpec};
-    let views = ep.views();
-    let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
-    let proprio = samtm_tests::proprio_dim();
-    let layout = RequestLayout::plan(&specs, proprio, TaskSpec::None).unwrap();
-    let mut header = samtm_shm_schemas::RequestHeader::default();
-    layout.fill_header(&mut header);
-    let mut slice = vec![0u8; layout.total_len];
-    for (v, d) in views.iter().zip(&layout.views) {
-        let at = d.image_offset as usize;
-        slice[at..at + v.rgb.len()].copy_from_slice(v.rgb);
-        if let Some(seg) = v.segmentation {
-            let at = d.seg_offset as usize;
-            slice[at..at + seg.len()].copy_from_slice(seg);
-        }
-    }
-    for i in 0..proprio {
-        let at = layout.proprio_offset + 4 * i;
-        slice[at..at + 4].copy_from_slice(&0.1f32.to_le_bytes());
-    }
-    (header, slice)
+    let mut ep = ep.clone();
+    ep.proprio_mut().fill(0.1);
+    ep.request(0)
 }
 
 /// Resident KiB of `pid`'s mappings of `/dev/shm` files that were already removed (segments of
