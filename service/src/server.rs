@@ -30,7 +30,7 @@ use crate::model_worker::{Executor, Job, SharedPayload};
 use crate::query_points;
 use crate::refusal::Refusal;
 use crate::session::{Session, SessionTable};
-use crate::transport::{Request, Signal, Transport, TransportError, Waker};
+use crate::transport::{DeadNodeWatch, Request, Signal, Transport, TransportError, Waker};
 
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -86,6 +86,8 @@ pub struct Server<E: Engine> {
     executor: Executor<E>,
     spec: EngineSpec,
     config: ServiceConfig,
+    /// Lists the nodes off the loop; the loop cleans up only after it saw a dead one.
+    dead_node_watch: DeadNodeWatch,
     transport: Transport,
     sessions: SessionTable<E::State>,
     metrics: Metrics,
@@ -160,9 +162,11 @@ impl<E: Engine> Server<E> {
         } else {
             Executor::inline(engine)
         };
+        let dead_node_watch = transport.watch_dead_nodes(REAP_INTERVAL)?;
         Ok(Self {
             executor,
             spec,
+            dead_node_watch,
             sessions: SessionTable::new(config.max_sessions),
             metrics: Metrics::new(),
             sampler,
@@ -297,10 +301,13 @@ impl<E: Engine> Server<E> {
         if self.config.wait_mode == WaitMode::Poll {
             self.transport.drain_notifications();
         }
-        // Listing the nodes reads a directory and one file per node: not every tick.
+        // Listing the nodes reads a directory and one file per node: the watch thread does it
+        // and the loop lists them itself only when one is dead (or a cleanup is still due).
         if now.duration_since(self.last_reap) >= REAP_INTERVAL {
             self.last_reap = now;
-            self.reap_dead_processes();
+            if self.dead_node_watch.take_seen() || self.reap_due {
+                self.reap_dead_processes();
+            }
         }
         if !self.sessions.is_empty() {
             let mut alive = std::mem::take(&mut self.alive);

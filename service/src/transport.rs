@@ -2,6 +2,8 @@
 //! notifier, plus the listener-key cache that lets one notifier wake exactly one client.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use iceoryx2::active_request::ActiveRequest;
@@ -77,6 +79,30 @@ impl Waker {
     pub fn wake(&self) {
         if let Err(e) = self.notifier.notify() {
             tracing::debug!(?e, "waking the serving loop failed");
+        }
+    }
+}
+
+/// The dead-node watch thread (`Transport::watch_dead_nodes`); stopped and joined on drop.
+#[derive(Debug)]
+pub struct DeadNodeWatch {
+    seen: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl DeadNodeWatch {
+    /// Whether a dead node was seen since the last call (the flag is cleared).
+    pub fn take_seen(&self) -> bool {
+        self.seen.swap(false, Ordering::Relaxed)
+    }
+}
+
+impl Drop for DeadNodeWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
         }
     }
 }
@@ -189,6 +215,39 @@ impl Transport {
         if let Err(e) = listed {
             tracing::debug!(?e, "listing nodes failed");
         }
+    }
+
+    /// Starts a thread that lists this domain's nodes every `interval` and raises a flag when
+    /// one of them is dead. Listing reads a directory and a file per node (11 ms with 800
+    /// stale nodes on this VM): on the loop it stalled every request in flight each time.
+    pub fn watch_dead_nodes(&self, interval: Duration) -> std::io::Result<DeadNodeWatch> {
+        let config = self.config.clone();
+        let seen = Arc::new(AtomicBool::new(false));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (flag, quit) = (seen.clone(), stop.clone());
+        let handle = std::thread::Builder::new()
+            .name("samtm-reaper".into())
+            .spawn(move || {
+                while !quit.load(Ordering::Relaxed) {
+                    let mut dead = false;
+                    let listed = Node::<ipc::Service>::list(&config, |state| {
+                        if let NodeState::Dead(_) = state {
+                            dead = true;
+                            return CallbackProgression::Stop;
+                        }
+                        CallbackProgression::Continue
+                    });
+                    if dead || listed.is_err() {
+                        flag.store(true, Ordering::Relaxed);
+                    }
+                    std::thread::sleep(interval);
+                }
+            })?;
+        Ok(DeadNodeWatch {
+            seen,
+            stop,
+            handle: Some(handle),
+        })
     }
 
     /// The client ports, still registered with the step service, that belong to `nodes`.

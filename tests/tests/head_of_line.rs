@@ -19,7 +19,7 @@ const SERVICE: &str = env!("CARGO_BIN_EXE_samtm-service-under-test");
 /// B's query period and chunk: 7 of every 8 steps are answered from the chunks.
 const B_PERIOD: u32 = 8;
 const B_PERIODS: usize = 3;
-const HEALTH_REQUESTS: usize = 30;
+const HEALTH_REQUESTS: usize = 100;
 
 /// The atm preset (ATM variant: grid points) with an 8-action chunk and a one-step window,
 /// so B's steps between queries have no frame to observe and are pure chunk replies.
