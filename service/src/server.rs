@@ -98,8 +98,6 @@ pub struct Server<E: Engine> {
     /// The batch being run (taken from the front of `pending`; kept for its capacity). Its
     /// requests stay here, alive, while the model reads their payloads.
     batch: Vec<Pending>,
-    /// The batch runs `Engine::observe` (all members are frames to observe).
-    batch_observe: bool,
     /// When the batch started and was sampled.
     batch_clock: BatchClock,
     /// The batch members' states from before the run.
@@ -173,7 +171,6 @@ impl<E: Engine> Server<E> {
             scratch: Scratch::new(),
             pending: Vec::with_capacity(QUEUE_CAPACITY.max(max_batch)),
             batch: Vec::with_capacity(max_batch),
-            batch_observe: false,
             batch_clock: BatchClock {
                 start: Instant::now(),
                 sampled: Instant::now(),
@@ -665,7 +662,6 @@ impl<E: Engine> Server<E> {
             start: batch_start,
             sampled: Instant::now(),
         };
-        self.batch_observe = observe_only;
         self.batch = pending;
         if self.batch.is_empty() {
             return;
@@ -685,7 +681,7 @@ impl<E: Engine> Server<E> {
         let _span = debug_span!("batch", size = self.batch.len()).entered();
         // The metrics count passes that produce chunks; frames only observed (between
         // queries) are not model steps in the protocol's sense.
-        if !self.batch_observe {
+        if !job.observe_only {
             self.metrics.add(Metric::ModelRuns, 1);
             self.metrics
                 .add(Metric::ModelSteps, self.batch.len() as u64);
@@ -704,7 +700,7 @@ impl<E: Engine> Server<E> {
             .zip(before.drain(..))
             .enumerate()
         {
-            if self.batch_observe {
+            if job.observe_only {
                 self.answer_observed_step(p, state, old, &result, clock);
             } else {
                 self.answer_model_step(b, p, state, &old, &result, clock);
