@@ -813,27 +813,31 @@ impl<E: Engine> Server<E> {
             Ok(s) => s,
             Err(refusal) => return self.reply_error(p.request, &header, refusal),
         };
-        session.state = if result.is_ok() { state } else { before };
         match result {
             Ok(t) => {
-                let mut timings = p.timings;
-                timings[Stage::BatchWait as usize] = us(clock.start - p.queued);
-                timings[Stage::Preprocess as usize] =
-                    us(clock.sampled - clock.start) + t.preprocess_us;
-                timings[Stage::Planner as usize] = t.planner_us;
-                timings[Stage::Policy as usize] = t.policy_us;
+                session.state = state;
+                let timings = model_timings(&p, t, clock);
                 self.reply_from_chunks(p.request, &header, p.received, timings);
             }
-            Err(e) => {
-                warn!(error = %e, "observing a frame failed");
-                session.unrecord(header.step_index);
-                self.reply_error(
-                    p.request,
-                    &header,
-                    Refusal::Internal(format!("step not recorded, send it again: {e}")),
-                );
-            }
+            Err(e) => self.refuse_failed_step(p, &before, e),
         }
+    }
+
+    /// Answers a member of a failed batch: its session keeps the history from before the
+    /// step (a failed batch must not reset the episode) and forgets the step, so the client
+    /// can send it again.
+    fn refuse_failed_step(&mut self, p: Pending, before: &E::State, e: &EngineError) {
+        warn!(error = %e, "batch failed");
+        let header = *p.request.user_header();
+        if let Ok(session) = member_session(&mut self.sessions, &p) {
+            session.state = before.clone();
+            session.unrecord(header.step_index);
+        }
+        self.reply_error(
+            p.request,
+            &header,
+            Refusal::Internal(format!("step not recorded, send it again: {e}")),
+        );
     }
 
     /// Answers batch member `b` from the model's output: ensembled action, chunk and (when
@@ -847,7 +851,6 @@ impl<E: Engine> Server<E> {
         result: &Result<EngineTimings, EngineError>,
         clock: BatchClock,
     ) {
-        let (batch_start, sampled) = (clock.start, clock.sampled);
         let spec = &self.spec;
         let (k_model, a) = (spec.chunk, spec.action_dim);
         let (views, points, track_len) = (spec.views.len(), spec.points_per_view, spec.track_len);
@@ -855,28 +858,8 @@ impl<E: Engine> Server<E> {
         let tracks_len = views * points * track_len * 2;
         let header = *p.request.user_header();
         let timings = match &result {
-            Ok(t) => {
-                let mut timings = p.timings;
-                timings[Stage::BatchWait as usize] = us(batch_start - p.queued);
-                timings[Stage::Preprocess as usize] = us(sampled - batch_start) + t.preprocess_us;
-                timings[Stage::Planner as usize] = t.planner_us;
-                timings[Stage::Policy as usize] = t.policy_us;
-                timings
-            }
-            Err(e) => {
-                warn!(error = %e, "batch failed");
-                // the session keeps its history: a failed batch must not reset the episode
-                if let Ok(session) = member_session(&mut self.sessions, &p) {
-                    session.state = before.clone();
-                    session.unrecord(header.step_index);
-                }
-                self.reply_error(
-                    p.request,
-                    &header,
-                    Refusal::Internal(format!("step not recorded, send it again: {e}")),
-                );
-                return;
-            }
+            Ok(t) => model_timings(&p, t, clock),
+            Err(e) => return self.refuse_failed_step(p, before, e),
         };
         let session = match member_session(&mut self.sessions, &p) {
             Ok(s) => s,
@@ -981,6 +964,17 @@ impl<E: Engine> Server<E> {
             self.transport.notify(listener);
         }
     }
+}
+
+/// A model step's per-stage timings: the request's own so far, then the batch's wait,
+/// preprocessing (sampling included), planner and policy.
+fn model_timings(p: &Pending, t: &EngineTimings, clock: BatchClock) -> [u32; NUM_STAGES] {
+    let mut timings = p.timings;
+    timings[Stage::BatchWait as usize] = us(clock.start - p.queued);
+    timings[Stage::Preprocess as usize] = us(clock.sampled - clock.start) + t.preprocess_us;
+    timings[Stage::Planner as usize] = t.planner_us;
+    timings[Stage::Policy as usize] = t.policy_us;
+    timings
 }
 
 /// The session of a queued or running step, unless it was released or restarted since (a
