@@ -20,7 +20,9 @@ use samtm_shm_schemas::client_to_service::{
 };
 use samtm_shm_schemas::payload::{read_f32s, RequestLayout};
 use samtm_shm_schemas::ports::{self, EventService, StepService};
-use samtm_shm_schemas::service_to_client::{RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN};
+use samtm_shm_schemas::service_to_client::{
+    RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN, RESP_FLAG_REPLAYED,
+};
 use samtm_shm_schemas::{
     domain, names, RequestHeader, RequestKind, ResponseHeader, Status, NUM_METRICS,
     PROTOCOL_VERSION,
@@ -278,6 +280,12 @@ impl Client {
     /// This client's session id.
     pub fn session_id(&self) -> u64 {
         self.session_id
+    }
+
+    /// Changes how long a step waits for its response from now on (a resend after a
+    /// `Timeout` may want longer).
+    pub fn set_request_timeout(&mut self, timeout: Duration) {
+        self.config.request_timeout = timeout;
     }
 
     /// The next step index.
@@ -573,6 +581,8 @@ fn check_status(h: &ResponseHeader) -> Result<(), StepError> {
         Some(Status::MasksRequired) => Err(StepError::MasksRequired(h.message())),
         Some(Status::Rejected) => Err(StepError::Rejected(h.message())),
         Some(Status::Internal) => Err(StepError::Internal(h.message())),
+        Some(Status::OutOfOrder) => Err(StepError::OutOfOrder(h.message())),
+        Some(Status::StepRunning) => Err(StepError::StepRunning(h.message())),
         None => Err(StepError::Protocol(format!("unknown status {}", h.status))),
     }
 }
@@ -590,6 +600,7 @@ fn decode_step(response: &Resp, out: &mut StepResult) -> Result<(), StepError> {
     out.chunk_row = h.chunk_row as usize;
     out.period = h.period as usize;
     out.model_ran = h.flags & RESP_FLAG_MODEL_RAN != 0;
+    out.replayed = h.flags & RESP_FLAG_REPLAYED != 0;
     out.timings_us = h.timings_us;
     out.tracks = if h.flags & RESP_FLAG_HAS_TRACKS != 0 {
         let (v, p, t) = (

@@ -35,7 +35,9 @@ pub enum ConnectError {
 /// Why a step (or health query) failed.
 #[derive(Debug, thiserror::Error)]
 pub enum StepError {
-    /// No response within the request timeout while the service is still registered.
+    /// No response within the request timeout while the service is still registered. The
+    /// step counter did not move: calling `step` again resends the same step, and the service
+    /// answers it once (`StepResult::replayed` when it had answered it already).
     #[error("no response within {0:?}")]
     Timeout(Duration),
     /// The service is gone (crashed, stopped or restarted); call `Client::reconnect`.
@@ -61,9 +63,18 @@ pub enum StepError {
     /// The service refused (full, shutting down).
     #[error("rejected: {0}")]
     Rejected(String),
-    /// The model failed on the service side.
+    /// The model failed on the service side. The session is kept and, when the message says
+    /// so ("send it again"), the step was not recorded: `step` again resends it.
     #[error("service error: {0}")]
     Internal(String),
+    /// The step index is not the one the service expects (the message names it), or a resent
+    /// step's answer is gone: restart the episode (`Client::start_episode`).
+    #[error("out of order: {0}")]
+    OutOfOrder(String),
+    /// A resent step (after `Timeout`) is still queued or running: send it again later (call
+    /// `step` with the same observation) to get its answer.
+    #[error("step still running: {0}")]
+    StepRunning(String),
     /// The response did not match the protocol.
     #[error("malformed response: {0}")]
     Protocol(String),

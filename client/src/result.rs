@@ -36,6 +36,9 @@ pub struct StepResult {
     pub period: usize,
     /// The model ran for this step.
     pub model_ran: bool,
+    /// A resend of a step the service had answered already (after a `Timeout`): this is a
+    /// copy of that answer; nothing ran again.
+    pub replayed: bool,
     /// Tracks, when asked for and the model ran.
     pub tracks: Option<Tracks>,
     /// Service-side microseconds per `samtm_shm_schemas::Stage`.

@@ -28,6 +28,12 @@ pub enum Refusal {
     /// The model or the service failed on this step; the session is kept.
     #[error("{0}")]
     Internal(String),
+    /// The step index is not the session's next one.
+    #[error("{0}")]
+    OutOfOrder(String),
+    /// A resend of a step that is still queued or running.
+    #[error("{0}")]
+    StepRunning(String),
 }
 
 impl Refusal {
@@ -40,6 +46,8 @@ impl Refusal {
             Self::UnknownSession(_) => Status::UnknownSession,
             Self::Rejected(_) => Status::Rejected,
             Self::Internal(_) => Status::Internal,
+            Self::OutOfOrder(_) => Status::OutOfOrder,
+            Self::StepRunning(_) => Status::StepRunning,
         }
     }
 }
@@ -58,8 +66,9 @@ impl From<SessionError> for Refusal {
         match e {
             SessionError::Unknown(_) => Self::UnknownSession(e.to_string()),
             SessionError::Full(_) => Self::Rejected(e.to_string()),
-            SessionError::Params(_) | SessionError::OutOfOrder { .. } => {
-                Self::InvalidInput(e.to_string())
+            SessionError::Params(_) => Self::InvalidInput(e.to_string()),
+            SessionError::OutOfOrder { .. } | SessionError::Resent(_) => {
+                Self::OutOfOrder(e.to_string())
             }
         }
     }
@@ -94,7 +103,7 @@ mod tests {
                 expected: 4
             })
             .status(),
-            Status::InvalidInput
+            Status::OutOfOrder
         );
         assert_eq!(
             Refusal::from(QueryPointError::MasksRequired(0)).status(),

@@ -14,7 +14,9 @@ use iceoryx2::prelude::ipc;
 use samtm_sampler::{Sampler, Scratch};
 use samtm_shm_schemas::client_to_service::{FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS};
 use samtm_shm_schemas::payload::{write_f32s, ResponseLayout};
-use samtm_shm_schemas::service_to_client::{RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN};
+use samtm_shm_schemas::service_to_client::{
+    RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN, RESP_FLAG_REPLAYED,
+};
 use samtm_shm_schemas::validate::{self, StepRef, TaskRef};
 use samtm_shm_schemas::{
     domain, Metric, RequestHeader, RequestKind, ResponseHeader, Stage, Status, MAX_RESPONSE_BYTES,
@@ -29,7 +31,7 @@ use crate::metrics::Metrics;
 use crate::model_worker::{Executor, Job, SharedPayload};
 use crate::query_points;
 use crate::refusal::Refusal;
-use crate::session::{Session, SessionTable};
+use crate::session::{Session, SessionError, SessionTable};
 use crate::transport::{DeadNodeWatch, Request, Signal, Transport, TransportError, Waker};
 
 /// Why the server stopped with an error.
@@ -450,6 +452,10 @@ impl<E: Engine> Server<E> {
                 .get_for_step(header.session_id, header.step_index, after_validate)
             {
                 Ok(s) => s,
+                Err(SessionError::Resent(step)) => {
+                    drop(guard);
+                    return self.answer_resent_step(request, &header, step, received);
+                }
                 Err(e) => {
                     drop(guard);
                     return self.reply_error(request, &header, e.into());
@@ -479,6 +485,54 @@ impl<E: Engine> Server<E> {
         } else {
             self.reply_from_chunks(request, &header, received, timings);
         }
+    }
+
+    /// Answers a step received before (the client's timeout fired first, so it sent the step
+    /// again): with the copy of its reply if it was answered, with `StepRunning` while it is
+    /// queued or on the model. Nothing runs and the session does not change.
+    fn answer_resent_step(
+        &mut self,
+        request: Request,
+        header: &RequestHeader,
+        step: u64,
+        received: Instant,
+    ) {
+        let id = header.session_id;
+        let running = self
+            .pending
+            .iter()
+            .chain(self.batch.iter())
+            .any(|p| p.request.user_header().session_id == id);
+        if running {
+            return self.reply_error(
+                request,
+                header,
+                Refusal::StepRunning(format!(
+                    "step {step} is still running; send it again later to get its answer"
+                )),
+            );
+        }
+        let copy = self.sessions.get_mut(id).and_then(|s| {
+            (s.episode_id == header.episode_id)
+                .then(|| s.last_reply.of(step))
+                .flatten()
+        });
+        let Some((first, body)) = copy else {
+            return self.reply_error(
+                request,
+                header,
+                Refusal::OutOfOrder(format!(
+                    "step {step} was received before and its answer is gone; restart the episode"
+                )),
+            );
+        };
+        let mut resp = *first;
+        let len = body.len().min(self.staging.len());
+        self.staging[..len].copy_from_slice(&body[..len]);
+        resp.flags |= RESP_FLAG_REPLAYED;
+        resp.timings_us = [0; NUM_STAGES];
+        self.metrics.add(Metric::Replays, 1);
+        self.send(request, &mut resp, len, received);
     }
 
     fn check_fits_model(&self, step: &StepRef<'_>) -> Result<(), Refusal> {
@@ -958,6 +1012,11 @@ impl<E: Engine> Server<E> {
         if resp.kind == RequestKind::Step as u32 && resp.status == Status::Ok as u32 {
             self.metrics
                 .record_latency(received.elapsed().as_nanos() as u64);
+            if resp.flags & RESP_FLAG_REPLAYED == 0 {
+                if let Some(session) = self.sessions.get_mut(resp.session_id) {
+                    session.last_reply.store(resp, body);
+                }
+            }
         }
         drop(request);
         if flags & FLAG_NOTIFY != 0 {

@@ -5,7 +5,36 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
+use samtm_shm_schemas::ResponseHeader;
+
 use crate::ensembler::{EnsembleError, EnsembleParams, Ensembler};
+
+/// A copy of the last step a session answered with an action: a client whose timeout fired
+/// before the answer came sends the same step again and gets this, unchanged.
+#[derive(Debug, Default)]
+pub struct LastReply {
+    /// The step it answered (None before the first answer).
+    pub step: Option<u64>,
+    /// The reply's header.
+    pub header: ResponseHeader,
+    /// The reply's slice (action, chunk, tracks); its capacity is kept from step to step.
+    pub body: Vec<u8>,
+}
+
+impl LastReply {
+    /// Keeps a copy of the reply to `header.step_index`.
+    pub fn store(&mut self, header: &ResponseHeader, body: &[u8]) {
+        self.step = Some(header.step_index);
+        self.header = *header;
+        self.body.clear();
+        self.body.extend_from_slice(body);
+    }
+
+    /// The copy, if it answered `step`.
+    pub fn of(&self, step: u64) -> Option<(&ResponseHeader, &[u8])> {
+        (self.step == Some(step)).then_some((&self.header, self.body.as_slice()))
+    }
+}
 
 /// One session.
 #[derive(Debug)]
@@ -31,6 +60,8 @@ pub struct Session<S> {
     /// Distinguishes this start of the session from earlier ones under the same id (a step
     /// still running for an earlier start must not touch this one).
     pub generation: u64,
+    /// The last answer, for a resend of its step.
+    pub last_reply: LastReply,
 }
 
 impl<S> Session<S> {
@@ -78,7 +109,8 @@ pub enum SessionError {
     /// Bad overrides.
     #[error(transparent)]
     Params(#[from] EnsembleError),
-    /// The step is not the one after the last.
+    /// The step is not the one after the last (a resend of the last one is
+    /// [`SessionError::Resent`]).
     #[error(
         "step {got} out of order: expected {expected} (continue from it, or restart the episode)"
     )]
@@ -88,6 +120,10 @@ pub enum SessionError {
         /// Expected.
         expected: u64,
     },
+    /// The step is the last one received again: a resend (its answer may have come after the
+    /// client's timeout, or it may still be running).
+    #[error("step {0} was received before")]
+    Resent(u64),
 }
 
 /// All sessions.
@@ -148,6 +184,7 @@ impl<S: Default> SessionTable<S> {
             state: S::default(),
             last_active: now,
             generation: self.starts,
+            last_reply: LastReply::default(),
         };
         self.sessions.insert(id, session);
         self.sessions.get_mut(&id).ok_or(SessionError::Unknown(id))
@@ -168,6 +205,9 @@ impl<S: Default> SessionTable<S> {
         let expected = session
             .last_step
             .map_or(session.first_step, |s| s.saturating_add(1));
+        if session.last_step == Some(step) {
+            return Err(SessionError::Resent(step));
+        }
         if step != expected {
             return Err(SessionError::OutOfOrder {
                 got: step,
@@ -276,6 +316,35 @@ mod tests {
             e.contains("expected 5") && e.contains("restart the episode"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_resent_step_is_told_apart_and_its_reply_kept() {
+        let mut t = SessionTable::<()>::new(1);
+        let now = Instant::now();
+        t.start(1, 0, 7, 0, 0, params(), now).unwrap();
+        t.get_mut(1).unwrap().last_step = Some(3);
+        assert!(matches!(
+            t.get_for_step(1, 3, now),
+            Err(SessionError::Resent(3))
+        ));
+        assert!(matches!(
+            t.get_for_step(1, 2, now),
+            Err(SessionError::OutOfOrder { expected: 4, .. })
+        ));
+        let reply = &mut t.get_mut(1).unwrap().last_reply;
+        assert!(reply.of(3).is_none());
+        let header = ResponseHeader {
+            step_index: 3,
+            ..ResponseHeader::default()
+        };
+        reply.store(&header, &[1, 2, 3]);
+        reply.store(&header, &[4, 5]);
+        assert_eq!(
+            reply.of(3).map(|(h, b)| (h.step_index, b)),
+            Some((3, &[4u8, 5][..]))
+        );
+        assert!(reply.of(2).is_none());
     }
 
     #[test]

@@ -22,4 +22,4 @@ pub use limits::*;
 pub use service_to_client::{Metric, ResponseHeader, Stage, Status};
 
 /// Protocol version; carried in every header. Peers with another version are rejected.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;

@@ -31,4 +31,4 @@ pub const MESSAGE_LEN: usize = 120;
 /// Number of per-stage timings in a response header.
 pub const NUM_STAGES: usize = 8;
 /// Number of u64 metrics in a health response.
-pub const NUM_METRICS: usize = 12;
+pub const NUM_METRICS: usize = 13;

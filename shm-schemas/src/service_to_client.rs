@@ -24,6 +24,11 @@ pub enum Status {
     Rejected = 5,
     /// The model failed; the session is kept.
     Internal = 6,
+    /// The step index is not the session's next one (the message names the expected index).
+    OutOfOrder = 7,
+    /// The step is already queued or running for this session (a resend after a timeout that
+    /// came too early): send it again later to get its answer.
+    StepRunning = 8,
 }
 
 impl Status {
@@ -37,6 +42,8 @@ impl Status {
             4 => Self::MasksRequired,
             5 => Self::Rejected,
             6 => Self::Internal,
+            7 => Self::OutOfOrder,
+            8 => Self::StepRunning,
             _ => return None,
         })
     }
@@ -92,12 +99,17 @@ pub enum Metric {
     SessionsReleasedIdle = 10,
     /// Milliseconds since the service started serving.
     UptimeMs = 11,
+    /// Resent steps answered again from the session's copy of their reply.
+    Replays = 12,
 }
 
 /// Response flag: the model ran for this step (otherwise served from the session's chunks).
 pub const RESP_FLAG_MODEL_RAN: u32 = 1;
 /// Response flag: tracks and query points are present.
 pub const RESP_FLAG_HAS_TRACKS: u32 = 1 << 1;
+/// Response flag: a resent step, answered again from the session's copy of its first reply
+/// (nothing ran, the session did not change; `MODEL_RAN` is as in the first reply).
+pub const RESP_FLAG_REPLAYED: u32 = 1 << 2;
 
 /// The response's user header.
 #[repr(C)]

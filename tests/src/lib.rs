@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::OnceLock;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use samtm_client::{Client, ClientConfig, ClientWait, ConnectError, Observation, View};
 use samtm_shm_schemas::ViewRole;
@@ -104,6 +104,25 @@ impl ServiceProcess {
         unsafe {
             libc::kill(self.child.id() as libc::pid_t, sig);
         }
+    }
+
+    /// Stops the process (SIGSTOP) and waits until the kernel reports it stopped, so that
+    /// nothing sent afterwards is read before `SIGCONT`.
+    pub fn pause(&self) {
+        self.signal(libc::SIGSTOP);
+        let stat = format!("/proc/{}/stat", self.pid());
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            // The state is the field after the parenthesised command name.
+            let state = std::fs::read_to_string(&stat)
+                .ok()
+                .and_then(|s| s.rsplit_once(") ").map(|(_, rest)| rest.starts_with('T')));
+            if state == Some(true) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        panic!("the service did not stop within 10 s");
     }
 
     /// Waits for the exit (up to `timeout`); its status code if it exited.

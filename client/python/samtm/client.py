@@ -49,6 +49,7 @@ class StepResult:
     episode_id: int
     step_index: int
     latency_us: float  # client-side round trip, loan to parsed response
+    replayed: bool = False  # a resend (after Timeout) of a step the service had answered: its copy
 
     def copy(self) -> "StepResult":
         """A copy whose arrays own their memory (survives the next step)."""
@@ -56,7 +57,7 @@ class StepResult:
         return StepResult(
             self.action.copy(), self.chunk.copy(), self.chunk_row, self.model_ran, self.period,
             c(self.tracks), c(self.query_points), dict(self.timings_us), self.episode_id,
-            self.step_index, self.latency_us,
+            self.step_index, self.latency_us, self.replayed,
         )
 
 
@@ -157,7 +158,7 @@ class Client:
         images: view name or role -> HxWx3 uint8 RGB (any C-contiguous array, torch CPU tensors
             included). segmentation: same keys -> HxW class labels (u8; 0 = background).
         proprio: up to 64 floats. episode_start: first step of an episode (also needed after
-            any ServiceGone/Timeout). seed: the query-point sampler's seed for the episode
+            ServiceGone; after Timeout/StepRunning the same call resends the step). seed: the query-point sampler's seed for the episode
             (default: the episode id). chunk/period/decay: per-episode overrides (0/None:
             checkpoint defaults). task: instruction text or an f32 embedding.
         """
@@ -216,15 +217,24 @@ class Client:
         h.override_chunk, h.override_period = int(chunk), int(period)
         h.override_decay = 0.0 if decay is None else float(decay)
 
-        # From here on a failure leaves the session's state unknown: a new episode must start.
+        # From here on most failures leave the session's state unknown: a new episode must
+        # start. A timeout, a step still running and a model failure leave the step uncounted
+        # instead: the same call again resends it (an episode start resends the start).
+        resendable = self._in_episode and not episode_start
         self._in_episode = False
-        response = self._round_trip(ports, request)
+        try:
+            response = self._round_trip(ports, request)
+        except errors.Timeout:
+            self._in_episode = resendable
+            raise
         try:
             rh = response.user_header().contents
             self._check_status(rh)
             result = self._parse_step(response, rh, (time.perf_counter() - t0) * 1e6)
-        except errors.SamtmError:
+        except errors.SamtmError as e:
             response.delete()  # a traceback would otherwise hold the slot
+            if isinstance(e, (errors.StepRunning, errors.InternalError)):
+                self._in_episode = resendable
             raise
         self._response = response
         self.episode_id, self._next_step, self._in_episode = episode_id, step_index + 1, True
@@ -370,6 +380,8 @@ class Client:
             "MasksRequired": errors.MasksRequired,
             "Rejected": errors.Rejected,
             "Internal": errors.InternalError,
+            "OutOfOrder": errors.OutOfOrder,
+            "StepRunning": errors.StepRunning,
         }.get(name or "", errors.ProtocolError)
         raise cls(f"service: {name or f'status {rh.status}'}: {msg}")
 
@@ -404,6 +416,7 @@ class Client:
             episode_id=int(rh.episode_id),
             step_index=int(rh.step_index),
             latency_us=latency_us,
+            replayed=bool(rh.flags & self._resp_flags["REPLAYED"]),
         )
 
 

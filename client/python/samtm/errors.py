@@ -24,7 +24,11 @@ class ServiceGone(SamtmError):
 
 
 class Timeout(SamtmError):
-    """No response within the step timeout (the service is alive but did not answer)."""
+    """No response within the step timeout (the service is alive but did not answer).
+
+    The step was not counted: calling `step` again with the same arguments resends it, and the
+    service answers it once (`StepResult.replayed` when it had answered it already).
+    """
 
 
 class VersionMismatch(SamtmError):
@@ -48,7 +52,21 @@ class MasksRequired(InvalidInput):
 
 
 class InternalError(SamtmError):
-    """The service's model failed on this step; the session is kept."""
+    """The service's model failed on this step; the session is kept.
+
+    When the message says "send it again" the step was not recorded: calling `step` again with
+    the same arguments resends it.
+    """
+
+
+class OutOfOrder(InvalidInput):
+    """The step index is not the one the service expects, or a resent step's answer is gone:
+    start a new episode (`episode_start=True`)."""
+
+
+class StepRunning(SamtmError):
+    """A resent step (after `Timeout`) is still queued or running in the service: call `step`
+    again with the same arguments later to get its answer."""
 
 
 class ProtocolError(SamtmError):

@@ -14,11 +14,11 @@ from typing import Any
 
 from .errors import LayoutMismatch
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MAX_VIEWS = 4
 NUM_STAGES = 8
 MESSAGE_LEN = 120
-NUM_METRICS = 12
+NUM_METRICS = 13
 
 
 class ViewDesc(ctypes.Structure):

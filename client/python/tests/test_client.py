@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -166,6 +167,53 @@ def test_stalled_service_times_out(make_service, checkpoint_config):
             os.kill(svc.proc.pid, signal.SIGCONT)
         c.timeout = 10.0
         assert c.step(images, seg, proprio, episode_start=True).action.size
+
+
+def _pause(pid: int) -> None:
+    """SIGSTOP, then wait until the kernel reports the process stopped."""
+    os.kill(pid, signal.SIGSTOP)
+    deadline = time.monotonic() + 10
+    while open(f"/proc/{pid}/stat").read().rsplit(") ", 1)[1][0] != "T":
+        assert time.monotonic() < deadline, "the service did not stop"
+        time.sleep(0.001)
+
+
+def test_a_timed_out_step_is_resent_and_answered_once(make_service, checkpoint_config):
+    svc = make_service()
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(svc) as ref:  # the same episode, never interrupted
+        want = [ref.step(images, seg, proprio, episode_start=True, seed=7, period=1).copy()]
+        want += [ref.step(images, seg, proprio).copy() for _ in range(2)]
+        ref.end_episode()
+    with connect(svc) as c:
+        c.step(images, seg, proprio, episode_start=True, seed=7, period=1)
+        c.timeout = 0.3
+        _pause(svc.proc.pid)
+        try:
+            with pytest.raises(samtm.Timeout):
+                c.step(images, seg, proprio)
+            # The resend joins the first copy in the stopped service's queue: StepRunning.
+            c.timeout = 30.0
+            waker = threading.Timer(0.3, os.kill, (svc.proc.pid, signal.SIGCONT))
+            waker.start()
+            with pytest.raises(samtm.StepRunning, match="send it again"):
+                c.step(images, seg, proprio)
+        finally:
+            os.kill(svc.proc.pid, signal.SIGCONT)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                r = c.step(images, seg, proprio)
+                break
+            except samtm.StepRunning:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+        assert r.replayed and r.model_ran and r.step_index == 1
+        np.testing.assert_allclose(r.chunk, want[1].chunk, atol=1e-5)
+        r = c.step(images, seg, proprio)
+        assert not r.replayed and r.step_index == 2
+        np.testing.assert_allclose(r.chunk, want[2].chunk, atol=1e-5)
+        assert c.health()["Replays"] >= 1
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])

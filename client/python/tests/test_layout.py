@@ -42,7 +42,7 @@ def test_mirror_matches_the_rust_crate():
     lambda l: l["types"]["RequestHeader"].__setitem__("size", 200),
     lambda l: l["types"]["ResponseHeader"]["fields"][3].__setitem__("offset", 16),
     lambda l: l["types"]["ViewDesc"].__setitem__("type_name", "samtm::ViewDescV2"),
-    lambda l: l.__setitem__("protocol_version", 2),
+    lambda l: l.__setitem__("protocol_version", 99),
     lambda l: l["types"]["RequestHeader"]["fields"].pop(),
 ])
 def test_a_drifted_layout_is_a_clear_error(edit, tmp_path):
