@@ -31,13 +31,20 @@ impl PixelBuckets {
         }
         self.order.clear();
         self.order.resize(labels.len(), 0);
-        // `start[l]` doubles as the write cursor of bucket l; restored below.
+        let background = self.start[1];
+        // `start[l]` doubles as the write cursor of bucket l; restored below. The background
+        // (label 0, most of a real frame) is never sampled from: its bucket stays unfilled.
         for (i, &l) in labels.iter().enumerate() {
+            if l == 0 {
+                continue;
+            }
             let cursor = &mut self.start[usize::from(l)];
             self.order[*cursor as usize] = i as u32;
             *cursor += 1;
         }
-        // Cursors now point at each bucket's end = next bucket's start; shift back.
+        // Cursors now point at each bucket's end = next bucket's start (bucket 0's did not
+        // move: set it to its end); shift back.
+        self.start[0] = background;
         for l in (1..257).rev() {
             self.start[l] = self.start[l - 1];
         }
@@ -49,6 +56,8 @@ impl PixelBuckets {
         self.start[l + 1] - self.start[l]
     }
 
+    /// The pixels of class `label` in scan order (`label` >= 1: the background's bucket is
+    /// counted but not filled).
     pub(crate) fn bucket_mut(&mut self, label: u8) -> &mut [u32] {
         let l = usize::from(label);
         let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
@@ -129,7 +138,7 @@ mod tests {
         assert_eq!(b.len(2), 3);
         assert_eq!(b.len(3), 0);
         assert_eq!(b.bucket_mut(2), &[1, 3, 5]);
-        assert_eq!(b.bucket_mut(0), &[0, 4]);
+        assert_eq!(b.bucket_mut(1), &[2]);
     }
 
     #[test]

@@ -29,6 +29,6 @@ pub mod warmup;
 
 pub use config::{BatchingConfig, ServiceConfig, WaitMode};
 pub use engine::{
-    BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoopEngine,
+    BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoState, NoopEngine,
 };
 pub use server::{Server, ServerError};

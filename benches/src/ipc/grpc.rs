@@ -1,12 +1,15 @@
 //! Baseline: gRPC (tonic + prost) unary calls carrying the payload as protobuf `bytes`, with a
-//! minimal echo service written by hand (no protoc, no build script).
+//! minimal service written by hand (no protoc, no build script) that sums the payload
+//! ([`checksum`]) and answers a samtm-sized response with the sum in its first bytes. Both
+//! sides sleep (tokio waits in epoll); there is no polling variant.
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use tonic::codegen::{http, Body, BoxFuture, Context, Poll, Service, StdError};
 
-use super::{Figures, Payload, RESPONSE_BYTES};
+use super::samtm::ObsBuffers;
+use super::{checksum, Figures, Mode, Payload, RESPONSE_BYTES};
 
 /// `message Blob { bytes data = 1; }`
 #[derive(Clone, PartialEq, prost::Message)]
@@ -28,12 +31,10 @@ impl tonic::server::UnaryService<Blob> for EchoMethod {
     type Response = Blob;
     type Future = BoxFuture<tonic::Response<Blob>, tonic::Status>;
     fn call(&mut self, request: tonic::Request<Blob>) -> Self::Future {
-        let _ = request.into_inner();
-        Box::pin(async move {
-            Ok(tonic::Response::new(Blob {
-                data: vec![7u8; RESPONSE_BYTES],
-            }))
-        })
+        let sum = checksum(&request.into_inner().data);
+        let mut data = vec![7u8; RESPONSE_BYTES];
+        data[..4].copy_from_slice(&sum.to_le_bytes());
+        Box::pin(async move { Ok(tonic::Response::new(Blob { data })) })
     }
 }
 
@@ -76,7 +77,13 @@ impl tonic::server::NamedService for EchoServer {
 }
 
 /// gRPC unary round trips over TCP loopback (server and client on their own runtimes).
-pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Result<Figures> {
+pub fn latency(
+    payload: Payload,
+    mode: Mode,
+    warmup: usize,
+    iterations: usize,
+) -> anyhow::Result<Figures> {
+    anyhow::ensure!(mode == Mode::Sleep, "gRPC: tokio only sleeps");
     let server_rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -108,7 +115,8 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
         let mut grpc = tonic::client::Grpc::new(channel)
             .max_encoding_message_size(64 << 20)
             .max_decoding_message_size(64 << 20);
-        let request_data = vec![3u8; payload.bytes()];
+        let request_data = ObsBuffers::new(payload).concatenated();
+        let expected = checksum(&request_data).to_le_bytes();
         let mut samples: Vec<Duration> = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
             let t = Instant::now();
@@ -127,9 +135,10 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
                     tonic_prost::ProstCodec::<Blob, Blob>::default(),
                 )
                 .await?;
+            let data = &response.get_ref().data;
             anyhow::ensure!(
-                response.get_ref().data.len() == RESPONSE_BYTES,
-                "short gRPC response"
+                data.len() == RESPONSE_BYTES && data[..4] == expected,
+                "short gRPC response, or its checksum is not the payload's"
             );
             if i >= warmup {
                 samples.push(t.elapsed());
@@ -147,7 +156,7 @@ pub fn latency(payload: Payload, warmup: usize, iterations: usize) -> anyhow::Re
     let mut samples = samples?;
     Ok(Figures::from_samples(
         "grpc",
-        "blocking",
+        mode.name(),
         payload.name(),
         &mut samples,
     ))

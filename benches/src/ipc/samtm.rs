@@ -1,4 +1,5 @@
-//! The samtm service path over iceoryx2: `Server<NoopEngine>` in a thread, the real client.
+//! The samtm service path over iceoryx2: `Server<ChecksumEngine>` in a thread (the real
+//! serving loop, query-point sampling included), the real client.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -8,18 +9,49 @@ use samtm_client::{
     Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, StepShape, TaskSpec,
     View,
 };
-use samtm_service::{NoopEngine, Server, ServiceConfig, WaitMode};
+use samtm_sampler::SamplingConfig;
+use samtm_service::{
+    BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoState, NoopEngine,
+    Server, ServiceConfig, WaitMode,
+};
 use samtm_shm_schemas::ViewRole;
 
-use super::{Figures, Payload, PROPRIO};
+use super::{checksum, checksum_f32, Figures, Mode, Payload, PROPRIO};
 
-/// Client and service wait mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
-    /// Both spin.
-    Poll,
-    /// Both sleep on events.
-    Blocking,
+/// The bench's model: the no-op engine's chunk, whose first value is replaced by the checksum
+/// of every byte of the request (each view's image and labels, then the proprio), so the
+/// service reads the whole payload as a model would, and the client can check it did.
+struct ChecksumEngine {
+    inner: NoopEngine,
+}
+
+impl Engine for ChecksumEngine {
+    type State = NoState;
+
+    fn spec(&self) -> &EngineSpec {
+        self.inner.spec()
+    }
+
+    fn run(
+        &mut self,
+        inputs: &[EngineInput<'_>],
+        states: &mut [NoState],
+        out: &mut BatchOutput,
+    ) -> Result<EngineTimings, EngineError> {
+        let timings = self.inner.run(inputs, states, out)?;
+        let per_chunk = self.inner.spec().chunk * self.inner.spec().action_dim;
+        for (b, input) in inputs.iter().enumerate() {
+            let mut sum = checksum(input.step.proprio);
+            for view in input.step.views() {
+                sum = sum.wrapping_add(checksum(view.rgb));
+                sum = sum.wrapping_add(view.segmentation.map_or(0, checksum));
+            }
+            if let Some(v) = out.chunks.get_mut(b * per_chunk) {
+                *v = checksum_f32(sum);
+            }
+        }
+        Ok(timings)
+    }
 }
 
 /// Observation buffers of a payload.
@@ -62,6 +94,20 @@ impl ObsBuffers {
         }
     }
 
+    /// Every byte a request carries, in one buffer (what the socket and gRPC clients send):
+    /// each view's image and labels, then the proprio.
+    pub fn concatenated(&self) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        for (rgb, seg) in self.rgb.iter().zip(&self.seg) {
+            bytes.extend_from_slice(rgb);
+            bytes.extend_from_slice(seg.as_deref().unwrap_or_default());
+        }
+        for p in &self.proprio {
+            bytes.extend_from_slice(&p.to_le_bytes());
+        }
+        bytes
+    }
+
     /// The views.
     pub fn views(&self) -> Vec<View<'_>> {
         self.rgb
@@ -84,13 +130,15 @@ impl ObsBuffers {
     }
 }
 
-/// Starts `Server<NoopEngine>` shaped for `payload` in a thread; returns its stop flag and handle.
-pub fn start_noop_server(
+/// Starts `Server<ChecksumEngine>` shaped for `payload` in a thread; with `sampling` it samples
+/// 32 query points per view as the real checkpoints do (in the label maps for (a), on the grid
+/// for (b), which has none). Returns its stop flag and handle.
+pub fn start_checksum_server(
     name: &str,
     domain: &str,
     payload: Payload,
-    wait_mode: WaitMode,
-    spin_us: u64,
+    (wait_mode, spin_us): (WaitMode, u64),
+    sampling: bool,
 ) -> anyhow::Result<(
     std::sync::Arc<std::sync::atomic::AtomicBool>,
     std::thread::JoinHandle<anyhow::Result<()>>,
@@ -106,6 +154,15 @@ pub fn start_noop_server(
         })
         .collect();
     spec.proprio_dim = PROPRIO;
+    let config = if payload.views().iter().all(|&(_, _, seg)| seg) {
+        SamplingConfig::pull_cube_tool()
+    } else {
+        SamplingConfig::atm_grid()
+    };
+    if sampling {
+        spec.points_per_view = config.points_per_view as usize;
+        spec.sampling = Some(config);
+    }
     let config = ServiceConfig {
         name: name.to_owned(),
         domain: Some(domain.to_owned()),
@@ -115,7 +172,10 @@ pub fn start_noop_server(
     };
     let (tx, rx) = mpsc::channel();
     let handle = std::thread::spawn(move || -> anyhow::Result<()> {
-        let mut server = Server::new(config, NoopEngine::new(spec))?;
+        let engine = ChecksumEngine {
+            inner: NoopEngine::new(spec),
+        };
+        let mut server = Server::new(config, engine)?;
         let _ = tx.send(server.stop_flag());
         server.serve()?;
         Ok(())
@@ -129,25 +189,29 @@ pub fn start_noop_server(
 pub enum Fill {
     /// `Client::step_into`: one copy from the bench's buffers into shared memory.
     Copy,
-    /// `Client::loan_step`: the views are produced in place (as a renderer writing into the
-    /// loan would); the bench writes proprio and a frame counter per view, no image copy.
+    /// `Client::loan_step`: each step's frame is produced in place, as a renderer writing into
+    /// the loan would: every RGB byte written (no source read), the label maps copied in.
     InPlace,
+    /// As `InPlace`, and the service samples the query points as the real service does (the
+    /// other transports' servers do not: these rows are samtm's real path, not a comparison).
+    InPlaceSampled,
 }
 
 impl Fill {
-    /// Both, in output order.
-    pub const ALL: [Fill; 2] = [Fill::Copy, Fill::InPlace];
+    /// All, in output order.
+    pub const ALL: [Fill; 3] = [Fill::Copy, Fill::InPlace, Fill::InPlaceSampled];
 
     /// Transport name in the output.
     pub fn transport(self) -> &'static str {
         match self {
             Fill::Copy => "samtm-shm",
             Fill::InPlace => "samtm-shm-inplace",
+            Fill::InPlaceSampled => "samtm-inplace+qp",
         }
     }
 }
 
-/// Round-trip latency of the service path with a no-op network.
+/// Round-trip latency of the service path with a network that only reads the payload.
 pub fn latency(
     payload: Payload,
     mode: Mode,
@@ -163,7 +227,14 @@ pub fn latency(
     } else {
         WaitMode::Blocking
     };
-    let (stop, handle) = start_noop_server(&name, &domain, payload, wait_mode, spin_us)?;
+    let spin_us = if mode == Mode::SpinThenSleep {
+        spin_us
+    } else {
+        0
+    };
+    let sampling = fill == Fill::InPlaceSampled;
+    let (stop, handle) =
+        start_checksum_server(&name, &domain, payload, (wait_mode, spin_us), sampling)?;
     let result = (|| -> anyhow::Result<Vec<Duration>> {
         let mut client = Client::connect(ClientConfig {
             name: name.clone(),
@@ -173,7 +244,7 @@ pub fn latency(
             } else {
                 ClientWait::Blocking
             },
-            notify_service: mode == Mode::Blocking,
+            notify_service: mode != Mode::Poll,
             initial_request_bytes: payload.bytes(),
             spin_before_sleep: Duration::from_micros(spin_us),
             ..ClientConfig::default()
@@ -183,6 +254,7 @@ pub fn latency(
             ..EpisodeOptions::default()
         });
         let buffers = ObsBuffers::new(payload);
+        let copied = checksum_f32(checksum(&buffers.concatenated()));
         let views = buffers.views();
         let obs = buffers.observation(&views);
         let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
@@ -192,21 +264,55 @@ pub fn latency(
             task: TaskSpec::None,
             want_tracks: false,
         };
+        // In place, the bench renders each step's frame into the loan: every RGB byte is the
+        // step's counter (written, never read from elsewhere, as a renderer writes its
+        // output), the label maps are copied from the bench's buffers (the query-point
+        // sampler needs real masks), the proprio is set. So the checksum of step i is known.
+        let rgb_bytes: usize = views.iter().map(|v| v.rgb.len()).sum();
+        let proprio_bytes: Vec<u8> = buffers
+            .proprio
+            .iter()
+            .flat_map(|p| p.to_le_bytes())
+            .collect();
+        let mut labels_and_proprio = checksum(&proprio_bytes);
+        for view in &views {
+            labels_and_proprio =
+                labels_and_proprio.wrapping_add(view.segmentation.map_or(0, checksum));
+        }
+        let rendered = |i: usize| {
+            checksum_f32(
+                labels_and_proprio.wrapping_add((i as u8 as u32).wrapping_mul(rgb_bytes as u32)),
+            )
+        };
         let mut out = StepResult::default();
         let mut samples = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
             let t = Instant::now();
-            match fill {
-                Fill::Copy => client.step_into(&obs, &mut out)?,
-                Fill::InPlace => {
+            let expected = match fill {
+                Fill::Copy => {
+                    client.step_into(&obs, &mut out)?;
+                    copied
+                }
+                Fill::InPlace | Fill::InPlaceSampled => {
                     let mut loan = client.loan_step(&shape)?;
-                    for v in 0..specs.len() {
-                        loan.rgb_mut(v)?[0] = i as u8;
+                    for (v, view) in views.iter().enumerate() {
+                        loan.rgb_mut(v)?.fill(i as u8);
+                        if let (Some(dst), Some(seg)) =
+                            (loan.segmentation_mut(v)?, view.segmentation)
+                        {
+                            dst.copy_from_slice(seg);
+                        }
                     }
                     loan.set_proprio(&buffers.proprio)?;
                     loan.send(&mut out)?;
+                    rendered(i)
                 }
-            }
+            };
+            anyhow::ensure!(
+                out.chunk.first() == Some(&expected),
+                "the service's checksum {:?} is not the payload's {expected}",
+                out.chunk.first()
+            );
             if i >= warmup {
                 samples.push(t.elapsed());
             }
@@ -218,14 +324,9 @@ pub fn latency(
         .join()
         .map_err(|_| anyhow::anyhow!("service thread panicked"))??;
     let mut samples = result?;
-    let mode_name = if mode == Mode::Poll {
-        "poll"
-    } else {
-        "blocking"
-    };
     Ok(Figures::from_samples(
         fill.transport(),
-        mode_name,
+        mode.name(),
         payload.name(),
         &mut samples,
     ))

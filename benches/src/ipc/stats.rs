@@ -83,7 +83,7 @@ impl Figures {
     /// Table header.
     pub fn header() -> String {
         format!(
-            "{:<17} {:<9} {:<28} {:>9} {:>9} {:>9} {:>9}  {}",
+            "{:<17} {:<10} {:<28} {:>9} {:>9} {:>9} {:>9}  {}",
             "transport", "mode", "payload", "p50 us", "p99 us", "p99.9 us", "max us", "throughput"
         )
     }
@@ -100,7 +100,7 @@ impl Figures {
             )
         });
         format!(
-            "{:<17} {:<9} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}",
+            "{:<17} {:<10} {:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}  {tp}",
             self.transport,
             self.mode,
             self.payload,
@@ -116,7 +116,11 @@ fn round(x: f64) -> f64 {
     (x * 100.0).round() / 100.0
 }
 
-/// Prints the issue's goals against this run's figures.
+/// LeRobot's measured serving overhead at p50, lower end (ms; ../shared/docs/lerobot-act.md).
+const LEROBOT_OVERHEAD_P50_MS: f64 = 7.5;
+
+/// Prints the issue's goals against this run's figures, each comparison like for like
+/// (polling against polling, sleeping against sleeping).
 pub fn print_goals(all: &[Figures]) {
     let find = |t: &str, m: &str, p: &str| {
         all.iter()
@@ -124,23 +128,32 @@ pub fn print_goals(all: &[Figures]) {
     };
     println!();
     for payload in super::Payload::ALL.map(|p| p.name()) {
-        for transport in super::samtm::Fill::ALL.map(|f| f.transport()) {
-            let (Some(poll), Some(block), Some(uds), Some(grpc)) = (
+        for transport in
+            [super::samtm::Fill::Copy, super::samtm::Fill::InPlace].map(|f| f.transport())
+        {
+            let (Some(poll), Some(sleep), Some(uds_poll), Some(uds_sleep), Some(grpc)) = (
                 find(transport, "poll", payload),
-                find(transport, "blocking", payload),
-                find("uds", "blocking", payload),
-                find("grpc", "blocking", payload),
+                find(transport, "sleep", payload),
+                find("uds", "poll", payload),
+                find("uds", "sleep", payload),
+                find("grpc", "sleep", payload),
             ) else {
                 continue;
             };
             println!(
-                "{payload} {transport}: polling p50 {:.1} us / p99 {:.1} us (goal for (a): <= 5 / <= 20); \
-                 blocking p50 {:.1} us vs UDS {:.1} us; gRPC p50 / samtm polling p50 = {:.0}x (goal >= 20x)",
+                "{payload} {transport}: polling p50 {:.1} us / p99 {:.1} us vs UDS polling {:.1} / {:.1}; \
+                 sleeping p50 {:.1} us vs UDS sleeping {:.1}; gRPC p50 / samtm sleeping p50 = {:.0}x \
+                 (goal >= 20x; / samtm polling {:.0}x); LeRobot's {LEROBOT_OVERHEAD_P50_MS} ms / samtm \
+                 sleeping p50 = {:.0}x (goal >= 1000x)",
                 poll.p50_us,
                 poll.p99_us,
-                block.p50_us,
-                uds.p50_us,
-                grpc.p50_us / poll.p50_us.max(1e-9)
+                uds_poll.p50_us,
+                uds_poll.p99_us,
+                sleep.p50_us,
+                uds_sleep.p50_us,
+                grpc.p50_us / sleep.p50_us.max(1e-9),
+                grpc.p50_us / poll.p50_us.max(1e-9),
+                LEROBOT_OVERHEAD_P50_MS * 1e3 / sleep.p50_us.max(1e-9),
             );
         }
     }
