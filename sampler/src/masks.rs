@@ -19,28 +19,34 @@ impl PixelBuckets {
         }
     }
 
-    /// Regroups the pixels of `labels` (callers guarantee `labels.len() < 2^32`).
+    /// Regroups the pixels of `labels` (callers guarantee `labels.len() < 2^32`). Works on
+    /// runs of equal labels: masks are contiguous regions, so a row of an object or of the
+    /// background is one run, counted with one addition and written as one ascending range
+    /// (a per-pixel counting sort spent its time on the counters' store-to-load latency).
     pub(crate) fn fill(&mut self, labels: &[u8]) {
         self.start.clear();
         self.start.resize(257, 0);
-        for &l in labels {
-            self.start[usize::from(l) + 1] += 1;
+        for (l, run) in Runs::new(labels) {
+            self.start[usize::from(l) + 1] += run.len() as u32;
         }
         for l in 0..256 {
             self.start[l + 1] += self.start[l];
         }
-        self.order.clear();
+        // Only grown, never cleared: every slot of a non-background bucket is written below.
         self.order.resize(labels.len(), 0);
         let background = self.start[1];
         // `start[l]` doubles as the write cursor of bucket l; restored below. The background
         // (label 0, most of a real frame) is never sampled from: its bucket stays unfilled.
-        for (i, &l) in labels.iter().enumerate() {
+        for (l, run) in Runs::new(labels) {
             if l == 0 {
                 continue;
             }
             let cursor = &mut self.start[usize::from(l)];
-            self.order[*cursor as usize] = i as u32;
-            *cursor += 1;
+            let at = *cursor as usize;
+            for (slot, i) in self.order[at..at + run.len()].iter_mut().zip(run.clone()) {
+                *slot = i as u32;
+            }
+            *cursor += run.len() as u32;
         }
         // Cursors now point at each bucket's end = next bucket's start (bucket 0's did not
         // move: set it to its end); shift back.
@@ -62,6 +68,43 @@ impl PixelBuckets {
         let l = usize::from(label);
         let (a, b) = (self.start[l] as usize, self.start[l + 1] as usize);
         &mut self.order[a..b]
+    }
+}
+
+/// The maximal runs of equal labels of a label map, in scan order: (label, index range).
+struct Runs<'a> {
+    labels: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Runs<'a> {
+    fn new(labels: &'a [u8]) -> Self {
+        Self { labels, at: 0 }
+    }
+}
+
+impl Iterator for Runs<'_> {
+    type Item = (u8, std::ops::Range<usize>);
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let start = self.at;
+        let &label = self.labels.get(start)?;
+        // Eight labels at a time while they all equal this one, then one at a time.
+        let word = u64::from_ne_bytes([label; 8]);
+        let mut end = start + 1;
+        while let Some(chunk) = self.labels.get(end..end + 8) {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(chunk);
+            if u64::from_ne_bytes(w) != word {
+                break;
+            }
+            end += 8;
+        }
+        while self.labels.get(end) == Some(&label) {
+            end += 1;
+        }
+        self.at = end;
+        Some((label, start..end))
     }
 }
 
@@ -126,6 +169,34 @@ mod tests {
             label,
             count,
         }
+    }
+
+    #[test]
+    fn runs_cover_the_map_in_order() {
+        let labels: Vec<u8> = [vec![3u8; 21], vec![0; 2], vec![3; 9], vec![1]].concat();
+        let runs: Vec<_> = Runs::new(&labels).collect();
+        assert_eq!(
+            runs,
+            vec![(3, 0..21), (0, 21..23), (3, 23..32), (1, 32..33)]
+        );
+        assert_eq!(Runs::new(&[]).count(), 0);
+    }
+
+    #[test]
+    fn buckets_equal_a_per_pixel_counting_sort() {
+        let labels: Vec<u8> = (0..5000u32).map(|i| ((i / 37 + i % 3) % 5) as u8).collect();
+        let mut b = PixelBuckets::new();
+        b.fill(&labels);
+        b.fill(&labels[..4000]); // reused, shorter
+        for l in 1..5u8 {
+            let want: Vec<u32> = (0..4000u32).filter(|&i| labels[i as usize] == l).collect();
+            assert_eq!(b.len(l) as usize, want.len());
+            assert_eq!(b.bucket_mut(l), &want[..]);
+        }
+        assert_eq!(
+            b.len(0) as usize,
+            labels[..4000].iter().filter(|&&l| l == 0).count()
+        );
     }
 
     #[test]

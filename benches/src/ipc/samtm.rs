@@ -287,14 +287,18 @@ pub fn latency(
         let mut out = StepResult::default();
         let mut samples = Vec::with_capacity(iterations);
         for i in 0..warmup + iterations {
-            let t = Instant::now();
-            let expected = match fill {
+            let (expected, took) = match fill {
                 Fill::Copy => {
+                    let t = Instant::now();
                     client.step_into(&obs, &mut out)?;
-                    copied
+                    (copied, t.elapsed())
                 }
                 Fill::InPlace | Fill::InPlaceSampled => {
+                    // Timed: the loan and the round trip, not the rendering (which the copy
+                    // rows do not time either: their frame exists before the step).
+                    let t = Instant::now();
                     let mut loan = client.loan_step(&shape)?;
+                    let loaned = t.elapsed();
                     for (v, view) in views.iter().enumerate() {
                         loan.rgb_mut(v)?.fill(i as u8);
                         if let (Some(dst), Some(seg)) =
@@ -304,8 +308,9 @@ pub fn latency(
                         }
                     }
                     loan.set_proprio(&buffers.proprio)?;
+                    let t = Instant::now();
                     loan.send(&mut out)?;
-                    rendered(i)
+                    (rendered(i), loaned + t.elapsed())
                 }
             };
             anyhow::ensure!(
@@ -314,7 +319,7 @@ pub fn latency(
                 out.chunk.first()
             );
             if i >= warmup {
-                samples.push(t.elapsed());
+                samples.push(took);
             }
         }
         Ok(samples)
