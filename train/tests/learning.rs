@@ -245,3 +245,59 @@ fn bc_learns_an_action_that_only_the_images_show() {
         "swapped-images MSE {swapped} not above twice {mse}"
     );
 }
+
+/// Issue 12, item 8: a task where only the tracks carry the action. Each episode's squares
+/// circle at a speed and direction of their own, the proprio does not show square 1 and the
+/// policy sees one frame (window 1), so neither images nor proprio say where square 1 goes
+/// next; its future track does. The track-guided policy, given the ground-truth tracks of its
+/// query points (`oracle_tracks`: what a perfect planner predicts), must beat BC (tracks zeroed,
+/// otherwise the same) by a clear margin, and must get worse when its tracks are taken from
+/// other windows.
+#[test]
+fn the_track_guided_policy_uses_tracks_that_carry_the_action() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    common::write_dataset_with(&data, 40, 4, &common::Spec::tiny_tracks_carry_the_action());
+    // The oracle replaces the planner's tracks, but the checkpoint needs a planner: a short run.
+    let planner_dir = tmp.path().join("planner");
+    let mut pa = PlannerArgs::new(data.clone(), common::tiny_config(), loop_cfg(20, 2e-3));
+    pa.batch = 8;
+    pa.augment = AugmentConfig::off();
+    train_planner(pa, &planner_dir, QUIET).unwrap();
+
+    let run = |variant: Variant, label: &str| {
+        let mut qa = PolicyArgs::new(
+            data.clone(),
+            planner_dir.clone(),
+            variant,
+            loop_cfg(300, 3e-3),
+        );
+        qa.demos = Some(34);
+        qa.val_episodes = 6;
+        qa.batch = 16;
+        qa.window = 1;
+        qa.augment = AugmentConfig::off();
+        qa.oracle_tracks = true;
+        let report = train_policy(qa, &tmp.path().join(label), QUIET).unwrap();
+        let (mse, base) = (
+            report.val_action_mse.unwrap(),
+            report.val_mean_action_mse.unwrap(),
+        );
+        eprintln!(
+            "{label}: val action MSE {mse:.5}, mean-action baseline {base:.5}, tracks from other windows {:?}",
+            report.val_swapped_tracks_mse
+        );
+        (mse, base, report.val_swapped_tracks_mse)
+    };
+    let (track_guided, base, swapped) = run(Variant::Samtm, "samtm");
+    let (bc, _, _) = run(Variant::Bc, "bc");
+    assert!(
+        track_guided < 0.5 * bc,
+        "track-guided {track_guided} not below half of BC's {bc} (baseline {base})"
+    );
+    let swapped = swapped.unwrap();
+    assert!(
+        swapped > 2.0 * track_guided,
+        "with other windows' tracks {swapped} vs its own {track_guided}: the tracks are not read"
+    );
+}

@@ -37,6 +37,9 @@ pub struct Spec {
     /// Proprio carries square 1's centre (else zeros there: only the images show where it is,
     /// so a vision-blind policy can do no better than the mean action).
     pub proprio_shows_square: bool,
+    /// Each episode's squares circle at a speed and direction of its own (`OMEGA` times
+    /// +-[1.5, 3]): one frame does not show where square 1 goes next, its future track does.
+    pub speed_varies: bool,
 }
 
 impl Spec {
@@ -50,6 +53,17 @@ impl Spec {
             proprio_dim: 3,
             action_dim: 2,
             proprio_shows_square: true,
+            speed_varies: false,
+        }
+    }
+
+    /// The tiny layout with proprio = (0, 0, phase) and a speed per episode: neither the
+    /// proprio nor one frame shows the action, the squares' future tracks do.
+    pub fn tiny_tracks_carry_the_action() -> Self {
+        Self {
+            proprio_shows_square: false,
+            speed_varies: true,
+            ..Self::tiny()
         }
     }
 
@@ -72,6 +86,7 @@ impl Spec {
             proprio_dim: 9,
             action_dim: 7,
             proprio_shows_square: true,
+            speed_varies: false,
         }
     }
 }
@@ -91,12 +106,14 @@ fn lcg(state: &mut u64) -> f32 {
 struct Square {
     radius: f32,
     phase: f32,
+    /// Radians per step.
+    omega: f32,
 }
 
 fn centre(s: &Square, t: f32, size: usize) -> (f32, f32) {
     let scale = size as f32 / SIZE as f32;
     let c = size as f32 / 2.0;
-    let a = s.phase + OMEGA * t;
+    let a = s.phase + s.omega * t;
     (
         c + scale * s.radius * a.cos(),
         c + scale * s.radius * a.sin(),
@@ -204,12 +221,21 @@ pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
     let size = spec.size;
     for e in 0..n {
         let mut state = seed ^ (e as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let squares: Vec<Square> = (0..3)
+        let mut squares: Vec<Square> = (0..3)
             .map(|_| Square {
                 radius: 5.0 + 6.0 * lcg(&mut state),
                 phase: std::f32::consts::TAU * lcg(&mut state),
+                omega: OMEGA,
             })
             .collect();
+        if spec.speed_varies {
+            // Drawn after the layout, so the squares' places are those of the fixed-speed set.
+            let (speed, clockwise) = (1.5 + 1.5 * lcg(&mut state), lcg(&mut state) < 0.5);
+            let omega = if clockwise { -OMEGA } else { OMEGA } * speed;
+            for s in &mut squares {
+                s.omega = omega;
+            }
+        }
         let mut w =
             EpisodeWriter::new(meta(e as u64, spec), vec![classes.clone(), classes.clone()])
                 .unwrap();
