@@ -50,6 +50,11 @@ class StepResult:
     step_index: int
     latency_us: float  # client-side round trip, loan to parsed response
     replayed: bool = False  # a resend (after Timeout) of a step the service had answered: its copy
+    # Where the client's time went, microseconds: "prepare" (checking the views, the loan and
+    # copying into it, the header), "wait" (send to response, the service's time included),
+    # "parse" (status and the arrays). Overhead beside the service: prepare + wait - the
+    # service's timings_us["total"] + parse.
+    client_us: dict[str, float] | None = None
 
     def copy(self) -> "StepResult":
         """A copy whose arrays own their memory (survives the next step)."""
@@ -58,6 +63,7 @@ class StepResult:
             self.action.copy(), self.chunk.copy(), self.chunk_row, self.model_ran, self.period,
             c(self.tracks), c(self.query_points), dict(self.timings_us), self.episode_id,
             self.step_index, self.latency_us, self.replayed,
+            None if self.client_us is None else dict(self.client_us),
         )
 
 
@@ -162,6 +168,7 @@ class Client:
             (default: the episode id). chunk/period/decay: per-episode overrides (0/None:
             checkpoint defaults). task: instruction text or an f32 embedding.
         """
+        t_start = time.perf_counter()
         ports = self._connected()
         if not episode_start and not self._in_episode:
             raise errors.UnknownSession(
@@ -222,15 +229,24 @@ class Client:
         # instead: the same call again resends it (an episode start resends the start).
         resendable = self._in_episode and not episode_start
         self._in_episode = False
+        t_send = time.perf_counter()
         try:
             response = self._round_trip(ports, request)
         except errors.Timeout:
             self._in_episode = resendable
             raise
+        t_received = time.perf_counter()
         try:
             rh = response.user_header().contents
             self._check_status(rh)
-            result = self._parse_step(response, rh, (time.perf_counter() - t0) * 1e6)
+            result = self._parse_step(response, rh, 0.0)
+            t_end = time.perf_counter()
+            result.latency_us = (t_end - t0) * 1e6
+            result.client_us = {
+                "prepare": (t_send - t_start) * 1e6,
+                "wait": (t_received - t_send) * 1e6,
+                "parse": (t_end - t_received) * 1e6,
+            }
         except errors.SamtmError as e:
             response.delete()  # a traceback would otherwise hold the slot
             if isinstance(e, (errors.StepRunning, errors.InternalError)):

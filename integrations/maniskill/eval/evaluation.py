@@ -137,6 +137,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     obs, _ = env.reset(seed=seed)
     observer.reset()
     latencies, service_us, sim_s = [], [], 0.0
+    phases: list[tuple[float, float, float]] = []  # client prepare, transport, parse (us)
     model_runs, success, steps, error, error_kind = 0, False, 0, None, None
     frames: list = []
     last_tracks = None
@@ -153,6 +154,8 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
                             decay=args.decay if t == 0 else None)
             latencies.append(r.latency_us)
             service_us.append(r.timings_us["total"])
+            phases.append((r.client_us["prepare"], r.client_us["wait"] - r.timings_us["total"],
+                           r.client_us["parse"]))
             model_runs += int(r.model_ran)
             action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
             trace["proprio"].append([round(float(x), 5) for x in proprio])
@@ -195,10 +198,15 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "service_total_us": stats(service_us),
         # Round trip minus the service's receive-to-send time: transport + Python client cost.
         "client_overhead_us": stats([a - b for a, b in zip(latencies, service_us)]),
+        # The same, split: the Python client before sending, the transport (send to response
+        # less the service's own time: wake-ups, iceoryx2), the Python client after.
+        "client_phases_us": {name: stats([p[i] for p in phases])
+                             for i, name in enumerate(("prepare", "transport", "parse"))},
         "sim_seconds": round(sim_s, 3),
         "sim_steps_per_s": round(steps / sim_s, 2) if sim_s > 0 else None,
         "wall_seconds": round(time.perf_counter() - t_wall, 3),
         "latencies_us": [round(x, 1) for x in latencies],
+        "phases_us": [[round(x, 1) for x in p] for p in phases],
         "service_us": service_us,
         "trace": trace,
     }
@@ -246,6 +254,8 @@ def summarise(args, records: list[dict]) -> dict:
         "client_latency_us": stats(lat),
         "client_overhead_us": stats([a - b for r in records
                                      for a, b in zip(r["latencies_us"], r.get("service_us", []))]),
+        "client_phases_us": {name: stats([p[i] for r in records for p in r.get("phases_us", [])])
+                             for i, name in enumerate(("prepare", "transport", "parse"))},
     }
 
 
