@@ -416,6 +416,9 @@ impl Client {
                 header.flags |= FLAG_OVERRIDE_DECAY;
                 header.override_decay = m;
             }
+            if let Some(model) = self.episode.model {
+                header.model = model.bytes();
+            }
         }
         header
     }

@@ -42,7 +42,7 @@ mod result;
 pub use client::{Client, ClientConfig, ClientWait};
 pub use error::{ConnectError, StepError};
 pub use in_place::{StepLoan, StepShape};
-pub use observation::{EpisodeOptions, Observation, Task, View};
+pub use observation::{EpisodeOptions, ModelName, Observation, Task, View};
 pub use result::{Health, StepResult, Tracks};
 pub use samtm_shm_schemas::payload::{TaskSpec, ViewSpec};
 pub use samtm_shm_schemas::{Metric, Stage, ViewRole};

@@ -79,4 +79,31 @@ pub struct EpisodeOptions {
     pub period: Option<u32>,
     /// Ensembling decay m override.
     pub decay: Option<f32>,
+    /// The model to serve the episode, for a service with a model repository (`serve
+    /// --models`); None = the service's default.
+    pub model: Option<ModelName>,
+}
+
+/// A model name for [`EpisodeOptions::model`]: up to 31 bytes of UTF-8 without NUL.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct ModelName([u8; samtm_shm_schemas::MODEL_NAME_LEN]);
+
+impl ModelName {
+    /// The name, or None if it does not fit the protocol's field.
+    pub fn new(name: &str) -> Option<Self> {
+        let mut header = samtm_shm_schemas::RequestHeader::default();
+        header.set_model_name(name).then_some(Self(header.model))
+    }
+
+    /// The bytes of the request field.
+    pub fn bytes(&self) -> [u8; samtm_shm_schemas::MODEL_NAME_LEN] {
+        self.0
+    }
+}
+
+impl std::fmt::Debug for ModelName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let len = self.0.iter().position(|&b| b == 0).unwrap_or(self.0.len());
+        write!(f, "{:?}", String::from_utf8_lossy(&self.0[..len]))
+    }
 }

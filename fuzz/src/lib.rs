@@ -279,6 +279,7 @@ pub fn header_from_bytes(data: &[u8]) -> (RequestHeader, &[u8]) {
         override_period: u32_at(b, 88),
         override_decay: f32::from_bits(u32_at(b, 92)),
         views,
+        model: std::array::from_fn(|i| b.get(192 + i).copied().unwrap_or(0)),
     };
     (header, data.get(HEADER_LEN..).unwrap_or(&[]))
 }

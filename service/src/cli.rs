@@ -1,12 +1,15 @@
 //! The `samtm-service` commands: `serve`, `demo`, `layout`, `init-checkpoint`.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use crate::candle_engine::CandleEngine;
 use crate::config::{ServiceConfig, WaitMode};
+use crate::repository::{Loader, ReloadRequested, Repository};
 use crate::server::Server;
 
 /// Command line.
@@ -35,8 +38,16 @@ pub enum WaitArg {
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeArgs {
     /// Checkpoint directory (config.json + planner/policy safetensors).
+    #[arg(long, required_unless_present = "models", conflicts_with = "models")]
+    pub checkpoint: Option<PathBuf>,
+    /// A model repository instead: every checkpoint directory in this folder is served under
+    /// its folder name (clients name one at episode start); SIGHUP reloads the folder: new
+    /// sessions get what changed, open sessions finish on the model they started with.
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub models: Option<PathBuf>,
+    /// The repository's model for sessions that name none [default: the first name].
+    #[arg(long, requires = "models")]
+    pub default_model: Option<String>,
     /// Instance name clients connect to (overrides the config file) [default: default].
     #[arg(long)]
     pub name: Option<String>,
@@ -138,15 +149,50 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         threads = candle_core::utils::get_num_threads(),
         "compute threads"
     );
-    let mut engine = CandleEngine::load(&args.checkpoint, candle_core::Device::Cpu)
-        .with_context(|| format!("loading checkpoint {}", args.checkpoint.display()))?;
-    {
-        let _span = tracing::info_span!("warmup", runs = config.warmup_runs).entered();
-        crate::warmup::warm_up(&mut engine, config.warmup_runs).context("warm-up")?;
+    let warmup_runs = config.warmup_runs;
+    let load = move |dir: &Path| -> anyhow::Result<CandleEngine> {
+        let mut engine = CandleEngine::load(dir, candle_core::Device::Cpu)
+            .with_context(|| format!("loading checkpoint {}", dir.display()))?;
+        let _span = tracing::info_span!("warmup", runs = warmup_runs).entered();
+        crate::warmup::warm_up(&mut engine, warmup_runs).context("warm-up")?;
+        Ok(engine)
+    };
+    if let Some(root) = &args.models {
+        let reload = reload_on_sighup()?;
+        let loader: Arc<Loader<CandleEngine>> =
+            Arc::new(move |dir: &Path| load(dir).map_err(|e| format!("{e:#}")));
+        let repository = Repository::open(root, args.default_model.as_deref(), loader, reload)?;
+        Server::new(config, repository)?.serve()?;
+    } else {
+        let dir = args
+            .checkpoint
+            .as_deref()
+            .context("--checkpoint or --models is required")?;
+        Server::new(config, load(dir)?)?.serve()?;
     }
-    let mut server = Server::new(config, engine)?;
-    server.serve()?;
     Ok(())
+}
+
+/// Set by SIGHUP, cleared by the repository's reload thread.
+static RELOAD: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sighup(_: libc::c_int) {
+    // Only an atomic store: async-signal-safe.
+    RELOAD.store(true, Ordering::Release);
+}
+
+/// Installs the SIGHUP handler; the returned function says (once) whether a reload was asked.
+fn reload_on_sighup() -> anyhow::Result<ReloadRequested> {
+    // SAFETY: `on_sighup` only stores to an atomic (async-signal-safe); the handler is
+    // installed once, before the serving threads start, and never removed.
+    #[allow(unsafe_code)]
+    let previous =
+        unsafe { libc::signal(libc::SIGHUP, on_sighup as *const () as libc::sighandler_t) };
+    anyhow::ensure!(
+        previous != libc::SIG_ERR,
+        "installing the SIGHUP handler failed"
+    );
+    Ok(Box::new(|| RELOAD.swap(false, Ordering::AcqRel)))
 }
 
 /// `init-checkpoint`.

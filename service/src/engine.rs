@@ -117,6 +117,12 @@ pub trait Engine: Send + 'static {
         out: &mut BatchOutput,
     ) -> Result<EngineTimings, EngineError>;
 
+    /// The names of the models a client may pick at episode start, for a repository of
+    /// models (`crate::repository`); None for a single model, which takes no name.
+    fn models(&self) -> Option<std::sync::Arc<crate::repository::ModelNames>> {
+        None
+    }
+
     /// Adds a batch of steps between queries to their sessions' histories without producing
     /// chunks (called only when `spec().lookback > 0`). A model without history has nothing
     /// to do.

@@ -2,7 +2,8 @@
 //!
 //! Layers, one way: `transport` (iceoryx2 ports) -> `server` (the loop: validation, sessions,
 //! batching, ensembling) -> `engine` (the model behind a small trait; `candle_engine` is the
-//! real one, `engine::NoopEngine` the no-op used by the IPC benchmark). The `cli` feature (on
+//! real one, `engine::NoopEngine` the no-op used by the IPC benchmark, `repository` several
+//! named checkpoints behind one engine, reloaded on SIGHUP). The `cli` feature (on
 //! by default, needed by the binary) adds `cli` (the `serve`, `demo`, `layout` and
 //! `init-checkpoint` commands), `demo` and `episode_file`, with clap and anyhow; the serving
 //! library itself uses neither.
@@ -21,6 +22,7 @@ pub mod metrics;
 mod model_worker;
 pub mod query_points;
 pub mod refusal;
+pub mod repository;
 pub mod server;
 pub mod session;
 pub mod tensor_io;

@@ -31,6 +31,7 @@ use crate::metrics::Metrics;
 use crate::model_worker::{Executor, Job, SharedPayload};
 use crate::query_points;
 use crate::refusal::Refusal;
+use crate::repository::ModelNames;
 use crate::session::{Session, SessionError, SessionTable};
 use crate::transport::{DeadNodeWatch, Request, Signal, Transport, TransportError, Waker};
 
@@ -94,6 +95,8 @@ pub struct Server<E: Engine> {
     sessions: SessionTable<E::State>,
     metrics: Metrics,
     sampler: Option<Sampler>,
+    /// The models a session may name at its start (a repository), else None: one model.
+    models: Option<Arc<ModelNames>>,
     scratch: Scratch,
     /// Model steps received and not yet run, in the order received.
     pending: Vec<Pending>,
@@ -139,6 +142,7 @@ impl<E: Engine> Server<E> {
         let domain_name = domain::resolve(config.domain.as_deref());
         let transport = Transport::open(&domain_name, &config.name)?;
         let spec = engine.spec().clone();
+        let models = engine.models();
         let sampler = match &spec.sampling {
             Some(s) if spec.points_per_view > 0 => Some(Sampler::new(s.clone())?),
             _ => None,
@@ -170,6 +174,7 @@ impl<E: Engine> Server<E> {
             sessions: SessionTable::new(config.max_sessions),
             metrics: Metrics::new(),
             sampler,
+            models,
             scratch: Scratch::new(),
             pending: Vec::with_capacity(QUEUE_CAPACITY.max(max_batch)),
             batch: Vec::with_capacity(max_batch),
@@ -590,6 +595,17 @@ impl<E: Engine> Server<E> {
         header: &RequestHeader,
         now: Instant,
     ) -> Result<(), Refusal> {
+        match (header.model_name(), &self.models) {
+            (None, _) => return Err(Refusal::InvalidInput("the model name is not UTF-8".into())),
+            (Some(name), Some(models)) => models.check(name).map_err(Refusal::InvalidInput)?,
+            (Some(""), None) => {}
+            (Some(name), None) => {
+                return Err(Refusal::InvalidInput(format!(
+                    "no model {name:?}: this service serves one model ({}); send no model name",
+                    self.spec.description
+                )))
+            }
+        }
         let spec = &self.spec;
         let chunk = if header.override_chunk == 0 {
             spec.chunk

@@ -3,7 +3,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::{MAX_VIEWS, PROTOCOL_VERSION};
+use crate::{MAX_VIEWS, MODEL_NAME_LEN, PROTOCOL_VERSION};
 
 /// What a request asks for.
 #[repr(u32)]
@@ -137,6 +137,9 @@ pub struct RequestHeader {
     pub override_decay: f32,
     /// The views; the first `num_views` are valid.
     pub views: [ViewDesc; MAX_VIEWS],
+    /// Episode start: the model to serve this session (UTF-8, zero-padded; all zeros = the
+    /// service's default model). A service with one model accepts only that.
+    pub model: [u8; MODEL_NAME_LEN],
 }
 
 impl Default for RequestHeader {
@@ -160,6 +163,7 @@ impl Default for RequestHeader {
             override_period: 0,
             override_decay: 0.0,
             views: [ViewDesc::default(); MAX_VIEWS],
+            model: [0; MODEL_NAME_LEN],
         }
     }
 }
@@ -168,6 +172,27 @@ impl RequestHeader {
     /// The listener id as one u128.
     pub fn listener_id_u128(&self) -> u128 {
         (self.listener_id[1] as u128) << 64 | self.listener_id[0] as u128
+    }
+
+    /// The model name of an episode start ("" = the default); None if it is not UTF-8.
+    pub fn model_name(&self) -> Option<&str> {
+        let len = self
+            .model
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(MODEL_NAME_LEN);
+        std::str::from_utf8(&self.model[..len]).ok()
+    }
+
+    /// Stores a model name; false (and nothing stored) if it is longer than
+    /// `MODEL_NAME_LEN - 1` bytes or contains a NUL.
+    pub fn set_model_name(&mut self, name: &str) -> bool {
+        if name.len() >= MODEL_NAME_LEN || name.as_bytes().contains(&0) {
+            return false;
+        }
+        self.model = [0; MODEL_NAME_LEN];
+        self.model[..name.len()].copy_from_slice(name.as_bytes());
+        true
     }
 
     /// Stores a u128 listener id.
@@ -179,7 +204,7 @@ impl RequestHeader {
 // The layout is part of the protocol: a change here is a protocol version bump.
 const _: () = assert!(core::mem::size_of::<ViewDesc>() == 24);
 const _: () = assert!(core::mem::align_of::<ViewDesc>() == 4);
-const _: () = assert!(core::mem::size_of::<RequestHeader>() == 192);
+const _: () = assert!(core::mem::size_of::<RequestHeader>() == 224);
 const _: () = assert!(core::mem::align_of::<RequestHeader>() == 8);
 const _: () = assert!(core::mem::offset_of!(RequestHeader, session_id) == 16);
 const _: () = assert!(core::mem::offset_of!(RequestHeader, proprio_offset) == 64);

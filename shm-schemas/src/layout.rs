@@ -70,6 +70,7 @@ fn request_header() -> Value {
             field!(RequestHeader, override_period, "u32", 1),
             field!(RequestHeader, override_decay, "f32", 1),
             field!(RequestHeader, views, type_name::<ViewDesc>(), crate::MAX_VIEWS),
+            field!(RequestHeader, model, "u8", crate::MODEL_NAME_LEN),
         ],
     })
 }
@@ -135,7 +136,7 @@ pub fn layout_value() -> Value {
             "max_request_bytes": crate::MAX_REQUEST_BYTES, "max_action_dim": crate::MAX_ACTION_DIM,
             "max_chunk": crate::MAX_CHUNK, "max_track_points": crate::MAX_TRACK_POINTS,
             "max_track_len": crate::MAX_TRACK_LEN, "max_response_bytes": crate::MAX_RESPONSE_BYTES,
-            "message_len": crate::MESSAGE_LEN, "num_stages": crate::NUM_STAGES, "num_metrics": crate::NUM_METRICS,
+            "message_len": crate::MESSAGE_LEN, "model_name_len": crate::MODEL_NAME_LEN, "num_stages": crate::NUM_STAGES, "num_metrics": crate::NUM_METRICS,
         },
         "types": {
             "ViewDesc": view_desc(),
@@ -182,11 +183,11 @@ mod tests {
         assert_eq!(v["protocol_version"], crate::PROTOCOL_VERSION);
         let req = &v["types"]["RequestHeader"];
         assert_eq!(req["type_name"], "samtm::RequestHeader");
-        assert_eq!(req["size"], 192);
+        assert_eq!(req["size"], 224);
         let fields = req["fields"].as_array().unwrap();
         let last = fields.last().unwrap();
-        assert_eq!(last["name"], "views");
-        assert_eq!(last["offset"], 96);
+        assert_eq!(last["name"], "model");
+        assert_eq!(last["offset"], 192);
         // Fields are in offset order and do not overlap.
         let sizes = |t: &str| match t {
             "u8" => 1,
@@ -200,7 +201,7 @@ mod tests {
             assert!(off >= end, "{f}");
             end = off + sizes(f["type"].as_str().unwrap()) * f["count"].as_u64().unwrap();
         }
-        assert_eq!(end, 192);
+        assert_eq!(end, 224);
         assert_eq!(v["types"]["ResponseHeader"]["size"], 240);
         assert_eq!(v["services"]["step"]["name"], "samtm/{name}/step");
     }

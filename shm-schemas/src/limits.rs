@@ -32,3 +32,5 @@ pub const MESSAGE_LEN: usize = 120;
 pub const NUM_STAGES: usize = 8;
 /// Number of u64 metrics in a health response.
 pub const NUM_METRICS: usize = 13;
+/// Bytes of a request's model name field (names up to 31 bytes, zero-padded).
+pub const MODEL_NAME_LEN: usize = 32;

@@ -79,8 +79,21 @@ impl ServiceProcess {
 
     /// Starts `bin serve --checkpoint <dir> --domain D --name N <extra>`.
     pub fn spawn_with(bin: &str, dir: &Path, domain: &str, name: &str, extra: &[&str]) -> Self {
+        Self::spawn_serving(bin, "--checkpoint", dir, domain, name, extra)
+    }
+
+    /// Starts `bin serve <what> <dir> --domain D --name N <extra>` (`what`: `--checkpoint`
+    /// or `--models`).
+    pub fn spawn_serving(
+        bin: &str,
+        what: &str,
+        dir: &Path,
+        domain: &str,
+        name: &str,
+        extra: &[&str],
+    ) -> Self {
         let child = Command::new(bin)
-            .args(["serve", "--checkpoint"])
+            .args(["serve", what])
             .arg(dir)
             .args(["--domain", domain, "--name", name])
             .args(extra)

@@ -158,6 +158,7 @@ class Client:
         chunk: int = 0,
         period: int = 0,
         decay: float | None = None,
+        model: str | None = None,
     ) -> StepResult:
         """Sends one control step and waits for the action.
 
@@ -166,7 +167,9 @@ class Client:
         proprio: up to 64 floats. episode_start: first step of an episode (also needed after
             ServiceGone; after Timeout/StepRunning the same call resends the step). seed: the query-point sampler's seed for the episode
             (default: the episode id). chunk/period/decay: per-episode overrides (0/None:
-            checkpoint defaults). task: instruction text or an f32 embedding.
+            checkpoint defaults). task: instruction text or an f32 embedding. model: at episode
+            start, the model to serve the episode (a service with `serve --models`; None: its
+            default).
         """
         t_start = time.perf_counter()
         ports = self._connected()
@@ -184,6 +187,10 @@ class Client:
         task_bytes, task_kind = self._task(task)
         plan = plan_request(views, proprio_arr.size, len(task_bytes))
 
+        model_name = (model or "").encode("utf-8") if episode_start else b""
+        if len(model_name) >= self._limits["model_name_len"] or b"\0" in model_name:
+            raise errors.InvalidInput(
+                f"model name {model!r}: at most {self._limits['model_name_len'] - 1} bytes, no NUL")
         if episode_start:
             episode_id, step_index = self.episode_id + 1, 0
         else:
@@ -222,6 +229,8 @@ class Client:
         if task_bytes:
             ctypes.memmove(base + plan.task_offset, task_bytes, len(task_bytes))
         h.override_chunk, h.override_period = int(chunk), int(period)
+        if model_name:
+            h.model[: len(model_name)] = list(model_name)
         h.override_decay = 0.0 if decay is None else float(decay)
 
         # From here on most failures leave the session's state unknown: a new episode must

@@ -19,6 +19,7 @@ MAX_VIEWS = 4
 NUM_STAGES = 8
 MESSAGE_LEN = 120
 NUM_METRICS = 13
+MODEL_NAME_LEN = 32
 
 
 class ViewDesc(ctypes.Structure):
@@ -60,6 +61,7 @@ class RequestHeader(ctypes.Structure):
         ("override_period", ctypes.c_uint32),
         ("override_decay", ctypes.c_float),
         ("views", ViewDesc * MAX_VIEWS),
+        ("model", ctypes.c_uint8 * MODEL_NAME_LEN),
     ]
 
     @staticmethod
@@ -116,6 +118,7 @@ _CONSTANTS = {
     ("limits", "num_stages"): NUM_STAGES,
     ("limits", "message_len"): MESSAGE_LEN,
     ("limits", "num_metrics"): NUM_METRICS,
+    ("limits", "model_name_len"): MODEL_NAME_LEN,
 }
 
 

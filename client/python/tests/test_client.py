@@ -169,6 +169,16 @@ def test_stalled_service_times_out(make_service, checkpoint_config):
         assert c.step(images, seg, proprio, episode_start=True).action.size
 
 
+def test_a_model_name_is_checked(service, checkpoint_config):
+    images, seg, proprio = observation(checkpoint_config)
+    with connect(service) as c:
+        with pytest.raises(samtm.InvalidInput, match="serves one model"):
+            c.step(images, seg, proprio, episode_start=True, model="m1")
+        with pytest.raises(samtm.InvalidInput, match="at most 31 bytes"):
+            c.step(images, seg, proprio, episode_start=True, model="x" * 32)
+        assert c.step(images, seg, proprio, episode_start=True).action.size
+
+
 def _pause(pid: int) -> None:
     """SIGSTOP, then wait until the kernel reports the process stopped."""
     os.kill(pid, signal.SIGSTOP)
