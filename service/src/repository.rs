@@ -512,3 +512,48 @@ impl<E: Engine> Watcher<E> {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::NoopEngine;
+
+    /// A repository folder with checkpoint folders `names` (an empty config.json each) and a
+    /// loader that gives folder `odd` another proprio size.
+    fn open(names: &[&str], odd: &str) -> Result<Repository<NoopEngine>, RepositoryError> {
+        let root = tempfile::tempdir().unwrap();
+        for n in names {
+            std::fs::create_dir(root.path().join(n)).unwrap();
+            std::fs::write(root.path().join(n).join("config.json"), "{}").unwrap();
+        }
+        std::fs::create_dir(root.path().join("not-a-checkpoint")).unwrap();
+        let odd = odd.to_owned();
+        let load: Arc<Loader<NoopEngine>> = Arc::new(move |dir: &Path| {
+            let mut spec = NoopEngine::default_spec();
+            if dir.ends_with(&odd) {
+                spec.proprio_dim += 1;
+            }
+            Ok(NoopEngine::new(spec))
+        });
+        Repository::open(root.path(), None, load, Box::new(|| false))
+    }
+
+    #[test]
+    fn names_come_from_the_folders_and_unknown_ones_are_refused() {
+        let repo = open(&["b", "a"], "none").unwrap();
+        let names = repo.models().unwrap();
+        assert!(names.check("a").is_ok() && names.check("b").is_ok() && names.check("").is_ok());
+        let e = names.check("c").unwrap_err();
+        assert!(e.contains("a, b") && e.contains("default \"a\""), "{e}");
+        assert!(repo.spec().description.contains("a, b (default a)"));
+    }
+
+    #[test]
+    fn a_model_with_another_interface_is_refused_by_name() {
+        match open(&["a", "b"], "b") {
+            Err(RepositoryError::Interface(name, _)) => assert_eq!(name, "b"),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(open(&[], "none"), Err(RepositoryError::Empty(_))));
+    }
+}
