@@ -159,6 +159,9 @@ struct Update<E> {
 pub struct Repository<E: Engine> {
     spec: EngineSpec,
     current: BTreeMap<String, Arc<Loaded<E>>>,
+    /// The last version of each model whose folder a reload removed: a session the loop
+    /// accepted just before the reload still starts on it (a batch must not fail for it).
+    removed: BTreeMap<String, Arc<Loaded<E>>>,
     default: String,
     names: Arc<ModelNames>,
     updates: Receiver<Update<E>>,
@@ -246,6 +249,7 @@ impl<E: Engine> Repository<E> {
         Ok(Self {
             spec,
             current,
+            removed: BTreeMap::new(),
             default,
             names,
             updates,
@@ -271,11 +275,14 @@ impl<E: Engine> Repository<E> {
             match update.model {
                 Some(model) => {
                     info!(model = %update.name, "model installed; new sessions get it");
+                    self.removed.remove(&update.name);
                     self.current.insert(update.name, model);
                 }
                 None => {
                     info!(model = %update.name, "model removed; its open sessions finish on it");
-                    self.current.remove(&update.name);
+                    if let Some(model) = self.current.remove(&update.name) {
+                        self.removed.insert(update.name, model);
+                    }
                 }
             }
         }
@@ -296,9 +303,11 @@ impl<E: Engine> Repository<E> {
                 Some(name) => name,
                 None => return Err(EngineError::Input("model name is not UTF-8".into())),
             };
-            let model = self.current.get(name).ok_or_else(|| {
-                EngineError::Input(format!("model {name:?} was removed by a reload"))
-            })?;
+            let model = self
+                .current
+                .get(name)
+                .or_else(|| self.removed.get(name))
+                .ok_or_else(|| EngineError::Input(format!("no model {name:?}")))?;
             state.model = Some(model.clone());
         }
         Ok(())
