@@ -476,6 +476,7 @@ fn header_bytes(h: &RequestHeader) -> Vec<u8> {
             b.extend_from_slice(&x.to_le_bytes());
         }
     }
+    b.extend_from_slice(&h.model);
     assert_eq!(b.len(), HEADER_LEN);
     b
 }
