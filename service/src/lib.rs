@@ -20,6 +20,7 @@ pub mod ensembler;
 pub mod episode_file;
 pub mod metrics;
 mod model_worker;
+pub mod priority;
 pub mod query_points;
 pub mod refusal;
 pub mod repository;

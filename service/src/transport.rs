@@ -228,6 +228,11 @@ impl Transport {
         let handle = std::thread::Builder::new()
             .name("samtm-reaper".into())
             .spawn(move || {
+                // Housekeeping: it must never delay the loop on a shared core (a listing of
+                // thousands of stale node directories takes milliseconds).
+                if let Err(e) = crate::priority::lower_this_thread(19) {
+                    tracing::debug!(error = %e, "cannot lower the reaper's priority");
+                }
                 while !quit.load(Ordering::Relaxed) {
                     let mut dead = false;
                     let listed = Node::<ipc::Service>::list(&config, |state| {
