@@ -560,6 +560,8 @@ fn expected_status(d: &mut Decoder, h: &RequestHeader, slice: &[u8]) -> Status {
         // task_kind 2 with an empty text and no episode-start flag).
         Ok(Accepted::Step { .. }) if h.task_kind == TASK_TEXT => Status::InvalidInput,
         Ok(Accepted::Step { .. }) if h.flags & FLAG_EPISODE_START == 0 => Status::UnknownSession,
+        // One model: an episode start may name none (bytes up to the first NUL, UTF-8).
+        Ok(Accepted::Step { .. }) if h.model_name() != Some("") => Status::InvalidInput,
         Ok(Accepted::Step { .. }) => {
             let k = 8; // NoopEngine::default_spec()
             let chunk = if h.override_chunk == 0 {
@@ -591,6 +593,11 @@ fn service_request() -> impl Strategy<Value = Request> {
         }),
         valid_request(3).prop_map(|mut r| {
             r.header.views[0].seg_offset = NO_SEGMENTATION;
+            r
+        }),
+        // A model name, which a one-model service refuses at an episode start.
+        (valid_request(2), prop_oneof![Just("m1"), Just("")]).prop_map(|(mut r, name)| {
+            r.header.set_model_name(name);
             r
         }),
         wire_bytes().prop_map(|b| {
