@@ -254,7 +254,8 @@ pub fn latency(
             ..EpisodeOptions::default()
         });
         let buffers = ObsBuffers::new(payload);
-        let copied = checksum_f32(checksum(&buffers.concatenated()));
+        let copied_sum = checksum(&buffers.concatenated());
+        let copied = checksum_f32(copied_sum);
         let views = buffers.views();
         let obs = buffers.observation(&views);
         let specs: Vec<_> = views.iter().map(|v| v.spec()).collect();
@@ -267,18 +268,12 @@ pub fn latency(
         // In place, the bench renders each step's frame into the loan: every RGB byte is the
         // step's counter (written, never read from elsewhere, as a renderer writes its
         // output), the label maps are copied from the bench's buffers (the query-point
-        // sampler needs real masks), the proprio is set. So the checksum of step i is known.
+        // sampler needs real masks), the proprio is set. So the checksum of step i is the
+        // copied frame's less its RGB bytes, plus the counter once per RGB byte.
         let rgb_bytes: usize = views.iter().map(|v| v.rgb.len()).sum();
-        let proprio_bytes: Vec<u8> = buffers
-            .proprio
+        let labels_and_proprio = views
             .iter()
-            .flat_map(|p| p.to_le_bytes())
-            .collect();
-        let mut labels_and_proprio = checksum(&proprio_bytes);
-        for view in &views {
-            labels_and_proprio =
-                labels_and_proprio.wrapping_add(view.segmentation.map_or(0, checksum));
-        }
+            .fold(copied_sum, |sum, v| sum.wrapping_sub(checksum(v.rgb)));
         let rendered = |i: usize| {
             checksum_f32(
                 labels_and_proprio.wrapping_add((i as u8 as u32).wrapping_mul(rgb_bytes as u32)),

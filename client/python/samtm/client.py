@@ -248,7 +248,7 @@ class Client:
         try:
             rh = response.user_header().contents
             self._check_status(rh)
-            result = self._parse_step(response, rh, 0.0)
+            result = self._parse_step(response, rh)
             t_end = time.perf_counter()
             result.latency_us = (t_end - t0) * 1e6
             result.client_us = {
@@ -410,7 +410,8 @@ class Client:
         }.get(name or "", errors.ProtocolError)
         raise cls(f"service: {name or f'status {rh.status}'}: {msg}")
 
-    def _parse_step(self, response: Any, rh: ResponseHeader, latency_us: float) -> StepResult:
+    def _parse_step(self, response: Any, rh: ResponseHeader) -> StepResult:
+        """The result; `step` sets its `latency_us` and `client_us` once parsing is done."""
         mv = response.payload().as_memory_view()
         size = len(mv)
 
@@ -440,7 +441,7 @@ class Client:
             timings_us=dict(zip(STAGES, list(rh.timings_us))),
             episode_id=int(rh.episode_id),
             step_index=int(rh.step_index),
-            latency_us=latency_us,
+            latency_us=0.0,
             replayed=bool(rh.flags & self._resp_flags["REPLAYED"]),
         )
 
