@@ -35,6 +35,16 @@ pub enum ModelError {
         /// The version this build reads.
         expected_version: u32,
     },
+    /// A LeRobot policy directory holds a file or key that cannot be served.
+    #[error("{path}: `{key}`: {reason}")]
+    LeRobot {
+        /// The file.
+        path: PathBuf,
+        /// The key in it.
+        key: String,
+        /// What is wrong.
+        reason: String,
+    },
     /// The dimensions in a config are inconsistent or out of range.
     #[error("invalid model config: {reason}")]
     InvalidConfig {

@@ -37,6 +37,7 @@
 //! keys, no prefix) and `policy.safetensors` (official BCViLTPolicy keys without `track.*`).
 //! All files are written to a temporary name and renamed.
 
+pub mod act;
 mod checkpoint;
 mod config;
 mod error;
