@@ -21,3 +21,4 @@ trap 'rm -rf "$dir"' EXIT
 OMP_NUM_THREADS=2 "$PY" tools/lerobot/make_act_parity.py --out "$dir" --legacy 2>&1 | grep -v -i warning
 export SAMTM_ACT_PARITY_DIR="$dir"
 cargo test -q -p samtm-models --test act_parity -- --nocapture
+cargo test -q -p samtm-tests --test act_serving -- --nocapture

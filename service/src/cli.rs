@@ -168,7 +168,18 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             .checkpoint
             .as_deref()
             .context("--checkpoint or --models is required")?;
-        Server::new(config, load(dir)?)?.serve()?;
+        if samtm_models::act::ActConfig::is_lerobot_dir(dir) {
+            // A LeRobot policy folder (config.json with a "type"), served unchanged.
+            let mut engine = crate::act_engine::ActEngine::load(dir, candle_core::Device::Cpu)
+                .with_context(|| format!("loading LeRobot policy {}", dir.display()))?;
+            tracing::info!(model = %crate::engine::Engine::spec(&engine).description, "LeRobot policy loaded");
+            let _span = tracing::info_span!("warmup", runs = warmup_runs).entered();
+            crate::warmup::warm_up(&mut engine, warmup_runs).context("warm-up")?;
+            drop(_span);
+            Server::new(config, engine)?.serve()?;
+        } else {
+            Server::new(config, load(dir)?)?.serve()?;
+        }
     }
     Ok(())
 }

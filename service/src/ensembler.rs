@@ -11,8 +11,9 @@
 //! The accepted range is |m| <= [`MAX_DECAY`]; the weights are computed relative to the
 //! heaviest one, so every m in range gives finite actions.
 
-/// Largest |m| accepted: at m = 10 one step of age already changes a weight by e^10, so larger
-/// values select a single chunk exactly as 10 does.
+/// Largest |m| accepted. At |m| = 10 exactly one chunk is used: the oldest covering the step
+/// for m = 10, the newest for m = -10 (LeRobot's `n_action_steps` chunk execution with period
+/// s = n_action_steps); every |m| below it weighs all covering chunks.
 pub const MAX_DECAY: f32 = 10.0;
 
 /// Why an ensembler cannot be built or fed.
@@ -177,6 +178,10 @@ impl Ensembler {
         } else {
             0.0
         };
+        // At the limit one chunk only (exactly: e^-10 would still mix in 4.5e-5 of the others).
+        let only =
+            (m.abs() >= f64::from(MAX_DECAY))
+                .then(|| if m > 0.0 { 0 } else { n.saturating_sub(1) });
         let mut total = 0.0f64;
         let mut i = 0usize; // index among covering chunks, 0 = oldest
         for j in 0..self.len {
@@ -185,7 +190,11 @@ impl Ensembler {
                 continue;
             }
             let start = self.starts[slot];
-            let w = (-m * (i as f64 - shift)).exp();
+            let w = match only {
+                Some(o) if o == i => 1.0,
+                Some(_) => 0.0,
+                None => (-m * (i as f64 - shift)).exp(),
+            };
             let row = (step - start) as usize;
             let base = slot * k * a + row * a;
             for (o, v) in out.iter_mut().zip(&self.rows[base..base + a]) {
@@ -290,5 +299,17 @@ mod tests {
         let w1 = (0.7f64).exp(); // weight of the newest relative to the oldest
         let x = (10.0 + w1 * 30.0) / (1.0 + w1);
         assert!((out[0] as f64 - x).abs() < 1e-4, "{out:?} vs {x}");
+    }
+
+    #[test]
+    fn the_decay_limit_selects_one_chunk_exactly() {
+        for (m, want) in [(-MAX_DECAY, 30.0f32), (MAX_DECAY, 10.0)] {
+            let mut e = Ensembler::new(params(2, 1, m)).unwrap();
+            e.push(0, &[0.0, 0.0, 10.0, 20.0]).unwrap();
+            e.push(1, &[30.0, 40.0, 0.0, 0.0]).unwrap();
+            let mut out = [0.0; 2];
+            e.action(1, &mut out).unwrap();
+            assert_eq!(out[0], want, "m = {m}");
+        }
     }
 }

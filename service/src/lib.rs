@@ -8,6 +8,7 @@
 //! `init-checkpoint` commands), `demo` and `episode_file`, with clap and anyhow; the serving
 //! library itself uses neither.
 
+pub mod act_engine;
 pub mod candle_engine;
 #[cfg(feature = "cli")]
 pub mod cli;
