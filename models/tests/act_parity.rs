@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use samtm_models::act::{ActObservation, ActPolicy};
+use samtm_models::act::{ActImage, ActObservation, ActPolicy};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -62,12 +62,17 @@ fn check_dir(dir: &Path) -> f32 {
     // All steps as one batch and step by step: both must match.
     for batch in [steps, 1] {
         for start in (0..steps).step_by(batch) {
-            let views: Vec<Vec<&[u8]>> = (start..start + batch)
+            let views: Vec<Vec<ActImage>> = (start..start + batch)
                 .map(|t| {
                     images
                         .iter()
                         .zip(&per_image)
-                        .map(|(img, &n)| &img[t * n..(t + 1) * n])
+                        .zip(&c.cameras)
+                        .map(|((img, &n), cam)| ActImage {
+                            rgb: &img[t * n..(t + 1) * n],
+                            height: cam.height,
+                            width: cam.width,
+                        })
                         .collect()
                 })
                 .collect();

@@ -14,14 +14,16 @@ mod config;
 mod normalize;
 mod resnet;
 mod transformer;
+mod untrained;
 
 use std::path::Path;
 
 use candle_core::{Device, Module, Tensor};
-use candle_nn::{LayerNorm, Linear};
+use candle_nn::{LayerNorm, Linear, VarBuilder};
 
 pub use config::{ActConfig, Activation, Camera, FeatureType, NormMode, ACT_CONFIG_FILE};
 pub use normalize::{ActNormalization, FeatureNorm, POSTPROCESSOR_FILE, PREPROCESSOR_FILE};
+pub use untrained::{UNTRAINED_POST_STATS, UNTRAINED_PRE_STATS};
 
 use crate::error::{ModelError, Result};
 use crate::weights::WeightFile;
@@ -31,12 +33,24 @@ use transformer::{final_norm, DecoderLayer, EncoderLayer};
 /// The weights file of a LeRobot policy directory.
 pub const ACT_WEIGHTS_FILE: &str = "model.safetensors";
 
-/// One observation of one episode, borrowed: images RGB8 row-major (H, W, 3) in the config's
-/// camera order, each of that camera's size.
+/// One camera image, borrowed: RGB8 row-major (H, W, 3). Any size is accepted, as LeRobot's
+/// ACT accepts it (its preprocessing does not resize; the image tokens and their position
+/// embedding follow the feature map); every image of one camera in a batch has one size.
+#[derive(Debug, Clone, Copy)]
+pub struct ActImage<'a> {
+    /// The pixels.
+    pub rgb: &'a [u8],
+    /// Height.
+    pub height: usize,
+    /// Width.
+    pub width: usize,
+}
+
+/// One observation of one episode, borrowed, with its images in the config's camera order.
 #[derive(Debug, Clone, Copy)]
 pub struct ActObservation<'a> {
     /// One image per camera.
-    pub images: &'a [&'a [u8]],
+    pub images: &'a [ActImage<'a>],
     /// `observation.state` (empty when the policy takes none).
     pub state: &'a [f32],
     /// `observation.environment_state` (empty when the policy takes none).
@@ -54,7 +68,8 @@ pub struct ActPolicy {
     state_proj: Option<Linear>,
     env_proj: Option<Linear>,
     pos_1d: Tensor,
-    camera_pos: Vec<Tensor>,
+    /// 2-D position embeddings by feature-map size (h, w).
+    camera_pos: std::sync::Mutex<Vec<((usize, usize), Tensor)>>,
     encoder: Vec<EncoderLayer>,
     encoder_norm: Option<LayerNorm>,
     decoder: Vec<DecoderLayer>,
@@ -102,16 +117,6 @@ fn sine_position_2d(h: usize, w: usize, d: usize, dev: &Device) -> Result<Tensor
     Ok(Tensor::from_vec(out, (1, h * w, d), dev)?)
 }
 
-/// The backbone's output size for an input side (conv1, max pool and three stride-2 stages).
-fn feature_side(n: usize) -> usize {
-    let mut s = (n + 2 * 3 - 7) / 2 + 1; // conv1
-    s = (s + 2 - 3) / 2 + 1; // max pool
-    for _ in 0..3 {
-        s = (s + 2 - 3) / 2 + 1; // 3x3 stride-2 convs
-    }
-    s
-}
-
 impl ActPolicy {
     /// Loads the policy in `dir` (see the module docs for the files).
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
@@ -119,117 +124,108 @@ impl ActPolicy {
         let weights_path = dir.join(ACT_WEIGHTS_FILE);
         let norm = ActNormalization::load(dir, &config, &weights_path)?;
         let file = WeightFile::open(&weights_path, device)?;
-        let c = &config;
-        let d = c.dim_model;
-        let (
-            backbone,
-            image_proj,
-            camera_pos,
-            latent_token,
-            state_proj,
-            env_proj,
-            pos_1d,
-            encoder,
-            encoder_norm,
-            decoder,
-            decoder_norm,
-            decoder_pos,
-            action_head,
-        ) = file.build(|vb| {
-            let vb = vb.pp("model");
-            let (backbone, image_proj) = if c.cameras.is_empty() {
-                (None, None)
-            } else {
-                (
-                    Some(ResNet::new(vb.pp("backbone"), c.resnet_blocks)?),
-                    Some(PointwiseProjection::new(
-                        vb.pp("encoder_img_feat_input_proj"),
-                        FEATURE_CHANNELS,
-                        d,
-                    )?),
-                )
-            };
-            let camera_pos = c
-                .cameras
-                .iter()
-                .map(|cam| {
-                    sine_position_2d(feature_side(cam.height), feature_side(cam.width), d, device)
-                })
-                .collect::<Result<Vec<_>>>()?;
-            // The latent is zero at inference, so its projection is the bias (the weight is
-            // still loaded, to check the file).
-            let lp = vb.pp("encoder_latent_input_proj");
-            let _ = lp.get((d, c.latent_dim), "weight")?;
-            let latent_token = lp.get(d, "bias")?.reshape((1, 1, d))?;
-            let lin = |name: &str, inp: usize| -> Result<Linear> {
-                let v = vb.pp(name);
-                Ok(Linear::new(
-                    v.get((d, inp), "weight")?,
-                    Some(v.get(d, "bias")?),
-                ))
-            };
-            let state_proj = c
-                .state_dim
-                .map(|s| lin("encoder_robot_state_input_proj", s))
-                .transpose()?;
-            let env_proj = c
-                .env_state_dim
-                .map(|s| lin("encoder_env_state_input_proj", s))
-                .transpose()?;
-            let n_1d =
-                1 + usize::from(c.state_dim.is_some()) + usize::from(c.env_state_dim.is_some());
-            let pos_1d = vb
-                .pp("encoder_1d_feature_pos_embed")
-                .get((n_1d, d), "weight")?
-                .reshape((1, n_1d, d))?;
-            let encoder = (0..c.n_encoder_layers)
-                .map(|i| EncoderLayer::new(vb.pp(format!("encoder.layers.{i}")), c))
-                .collect::<Result<Vec<_>>>()?;
-            let encoder_norm = if c.pre_norm {
-                Some(final_norm(vb.pp("encoder.norm"), d)?)
-            } else {
-                None
-            };
-            let decoder = (0..c.n_decoder_layers)
-                .map(|i| DecoderLayer::new(vb.pp(format!("decoder.layers.{i}")), c))
-                .collect::<Result<Vec<_>>>()?;
-            let decoder_norm = final_norm(vb.pp("decoder.norm"), d)?;
-            let decoder_pos = vb
-                .pp("decoder_pos_embed")
-                .get((c.chunk, d), "weight")?
-                .reshape((1, c.chunk, d))?;
-            let head = vb.pp("action_head");
-            let action_head = Linear::new(
-                head.get((c.action_dim, d), "weight")?,
-                Some(head.get(c.action_dim, "bias")?),
-            );
-            Ok((
-                backbone,
-                image_proj,
-                camera_pos,
-                latent_token,
-                state_proj,
-                env_proj,
-                pos_1d,
-                encoder,
-                encoder_norm,
-                decoder,
-                decoder_norm,
-                decoder_pos,
-                action_head,
-            ))
-        })?;
+        let policy = file.build(|vb| Self::assemble(vb, &config, &norm, device))?;
         file.finish(is_training_only_key)?;
-        Ok(Self {
-            config,
-            norm,
+        Ok(policy)
+    }
+
+    /// Builds the networks from `vb` (LeRobot's key names).
+    fn assemble(
+        vb: VarBuilder,
+        c: &ActConfig,
+        norm: &ActNormalization,
+        device: &Device,
+    ) -> Result<Self> {
+        let d = c.dim_model;
+        let vb = vb.pp("model");
+        let (backbone, image_proj) = if c.cameras.is_empty() {
+            (None, None)
+        } else {
+            (
+                Some(ResNet::new(vb.pp("backbone"), c.resnet_blocks)?),
+                Some(PointwiseProjection::new(
+                    vb.pp("encoder_img_feat_input_proj"),
+                    FEATURE_CHANNELS,
+                    d,
+                )?),
+            )
+        };
+        // The latent is zero at inference, so its projection is the bias (the weight is
+        // still loaded, to check the file).
+        let lp = vb.pp("encoder_latent_input_proj");
+        let _ = lp.get_with_hints(
+            (d, c.latent_dim),
+            "weight",
+            crate::nn::linear_init(c.latent_dim),
+        )?;
+        let latent_token = lp
+            .get_with_hints(d, "bias", crate::nn::linear_init(c.latent_dim))?
+            .reshape((1, 1, d))?;
+        let lin = |name: &str, inp: usize| -> Result<Linear> {
+            let v = vb.pp(name);
+            Ok(Linear::new(
+                v.get_with_hints((d, inp), "weight", crate::nn::linear_init(inp))?,
+                Some(v.get_with_hints(d, "bias", crate::nn::linear_init(inp))?),
+            ))
+        };
+        let state_proj = c
+            .state_dim
+            .map(|s| lin("encoder_robot_state_input_proj", s))
+            .transpose()?;
+        let env_proj = c
+            .env_state_dim
+            .map(|s| lin("encoder_env_state_input_proj", s))
+            .transpose()?;
+        let n_1d = 1 + usize::from(c.state_dim.is_some()) + usize::from(c.env_state_dim.is_some());
+        let pos_1d = vb
+            .pp("encoder_1d_feature_pos_embed")
+            .get_with_hints(
+                (n_1d, d),
+                "weight",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            )?
+            .reshape((1, n_1d, d))?;
+        let encoder = (0..c.n_encoder_layers)
+            .map(|i| EncoderLayer::new(vb.pp(format!("encoder.layers.{i}")), c))
+            .collect::<Result<Vec<_>>>()?;
+        let encoder_norm = if c.pre_norm {
+            Some(final_norm(vb.pp("encoder.norm"), d)?)
+        } else {
+            None
+        };
+        let decoder = (0..c.n_decoder_layers)
+            .map(|i| DecoderLayer::new(vb.pp(format!("decoder.layers.{i}")), c))
+            .collect::<Result<Vec<_>>>()?;
+        let decoder_norm = final_norm(vb.pp("decoder.norm"), d)?;
+        let decoder_pos = vb
+            .pp("decoder_pos_embed")
+            .get_with_hints(
+                (c.chunk, d),
+                "weight",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            )?
+            .reshape((1, c.chunk, d))?;
+        let head = vb.pp("action_head");
+        let action_head = Linear::new(
+            head.get_with_hints((c.action_dim, d), "weight", crate::nn::linear_init(d))?,
+            Some(head.get_with_hints(c.action_dim, "bias", crate::nn::linear_init(d))?),
+        );
+        Ok(ActPolicy {
+            config: c.clone(),
+            norm: norm.clone(),
             backbone,
             image_proj,
             latent_token,
             state_proj,
             env_proj,
             pos_1d,
-            camera_pos,
+            camera_pos: std::sync::Mutex::new(Vec::new()),
             encoder,
             encoder_norm,
             decoder,
@@ -260,12 +256,20 @@ impl ActPolicy {
                     found: vec![o.images.len()],
                 });
             }
-            for (img, cam) in o.images.iter().zip(&c.cameras) {
-                if img.len() != cam.height * cam.width * 3 {
+            for (i, (img, cam)) in o.images.iter().zip(&c.cameras).enumerate() {
+                let first = &obs[0].images[i];
+                if img.height == 0
+                    || img.width == 0
+                    || img.rgb.len() != img.height * img.width * 3
+                    || (img.height, img.width) != (first.height, first.width)
+                {
                     return Err(ModelError::BadInput {
                         name: "image",
-                        expected: format!("{} {}x{}x3 RGB8 bytes", cam.key, cam.height, cam.width),
-                        found: vec![img.len()],
+                        expected: format!(
+                            "{}: {}x{}x3 RGB8 bytes, one size per camera in a batch",
+                            cam.key, first.height, first.width
+                        ),
+                        found: vec![img.height, img.width, img.rgb.len()],
                     });
                 }
             }
@@ -296,13 +300,13 @@ impl ActPolicy {
         obs: &[ActObservation<'_>],
         scratch: &mut Vec<f32>,
     ) -> Result<Tensor> {
-        let cam = &self.config.cameras[i];
         let norm = &self.norm.cameras[i];
-        let hw = cam.height * cam.width;
+        let (h, w) = (obs[0].images[i].height, obs[0].images[i].width);
+        let hw = h * w;
         scratch.clear();
         scratch.resize(obs.len() * 3 * hw, 0.0);
         for (b, o) in obs.iter().enumerate() {
-            let img = o.images[i];
+            let img = o.images[i].rgb;
             let out = &mut scratch[b * 3 * hw..(b + 1) * 3 * hw];
             for ch in 0..3 {
                 let plane = &mut out[ch * hw..(ch + 1) * hw];
@@ -313,9 +317,23 @@ impl ActPolicy {
         }
         Ok(Tensor::from_slice(
             scratch,
-            (obs.len(), 3, cam.height, cam.width),
+            (obs.len(), 3, h, w),
             &self.device,
         )?)
+    }
+
+    /// The image position embedding for an (h, w) feature map, computed once per size.
+    fn position_embedding(&self, h: usize, w: usize) -> Result<Tensor> {
+        let mut cache = self
+            .camera_pos
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((_, t)) = cache.iter().find(|(size, _)| *size == (h, w)) {
+            return Ok(t.clone());
+        }
+        let t = sine_position_2d(h, w, self.config.dim_model, &self.device)?;
+        cache.push(((h, w), t.clone()));
+        Ok(t)
     }
 
     /// Predicts one de-normalised chunk per observation: `out` gets B x chunk x A values.
@@ -349,18 +367,9 @@ impl ActPolicy {
                 let images = self.camera_tensor(i, obs, &mut scratch)?;
                 let features = backbone.forward(&images)?;
                 let t = image_proj.tokens(&features)?;
-                if t.dim(1)? != self.camera_pos[i].dim(1)? {
-                    return Err(ModelError::InvalidConfig {
-                        reason: format!(
-                            "camera {} gives {} tokens, expected {}",
-                            c.cameras[i].key,
-                            t.dim(1)?,
-                            self.camera_pos[i].dim(1)?
-                        ),
-                    });
-                }
+                let (_, _, fh, fw) = features.dims4()?;
                 tokens.push(t);
-                pos.push(self.camera_pos[i].clone());
+                pos.push(self.position_embedding(fh, fw)?);
             }
         }
         let mut x = Tensor::cat(&tokens, 1)?;
@@ -385,26 +394,5 @@ impl ActPolicy {
         out.extend_from_slice(&actions);
         self.norm.action.unnormalize(out);
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn feature_map_sides_match_torchvision() {
-        // 224 -> 7, 480 -> 15, 640 -> 20, 96 -> 3, 48 -> 2 (ResNet's output stride 32, rounded up).
-        for (n, s) in [
-            (224, 7),
-            (480, 15),
-            (640, 20),
-            (96, 3),
-            (48, 2),
-            (64, 2),
-            (128, 4),
-        ] {
-            assert_eq!(feature_side(n), s, "{n}");
-        }
     }
 }

@@ -3,7 +3,7 @@
 //! eps)): inference-only, one convolution and one add per norm.
 
 use candle_core::{Module, Tensor};
-use candle_nn::VarBuilder;
+use candle_nn::{Init, VarBuilder};
 
 use crate::error::Result;
 
@@ -28,11 +28,15 @@ impl ConvBn {
         stride: usize,
         padding: usize,
     ) -> Result<Self> {
-        let w = vb_conv.get((out, inp, k, k), "weight")?;
-        let gamma = vb_bn.get(out, "weight")?;
-        let beta = vb_bn.get(out, "bias")?;
-        let mean = vb_bn.get(out, "running_mean")?;
-        let var = vb_bn.get(out, "running_var")?;
+        let w = vb_conv.get_with_hints(
+            (out, inp, k, k),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
+        let gamma = vb_bn.get_with_hints(out, "weight", Init::Const(1.0))?;
+        let beta = vb_bn.get_with_hints(out, "bias", Init::Const(0.0))?;
+        let mean = vb_bn.get_with_hints(out, "running_mean", Init::Const(0.0))?;
+        let var = vb_bn.get_with_hints(out, "running_var", Init::Const(1.0))?;
         let scale = (gamma * (var + BN_EPS)?.sqrt()?.recip()?)?;
         let weight = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
         let bias = (beta - (mean * &scale)?)?.reshape((1, out, 1, 1))?;
@@ -148,9 +152,13 @@ impl PointwiseProjection {
     /// `weight` (D, C, 1, 1) and `bias` (D) under `vb`.
     pub fn new(vb: VarBuilder, channels: usize, dim: usize) -> Result<Self> {
         let weight = vb
-            .get((dim, channels, 1, 1), "weight")?
+            .get_with_hints(
+                (dim, channels, 1, 1),
+                "weight",
+                crate::nn::linear_init(channels),
+            )?
             .reshape((dim, channels))?;
-        let bias = vb.get(dim, "bias")?;
+        let bias = vb.get_with_hints(dim, "bias", Init::Const(0.0))?;
         Ok(Self { weight, bias })
     }
 

@@ -4,7 +4,7 @@
 //! arithmetic.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::{Init, LayerNorm, Linear, VarBuilder};
 
 use super::config::{ActConfig, Activation};
 use crate::error::Result;
@@ -14,15 +14,15 @@ const LN_EPS: f64 = 1e-5;
 
 fn linear(vb: VarBuilder, inp: usize, out: usize) -> Result<Linear> {
     Ok(Linear::new(
-        vb.get((out, inp), "weight")?,
-        Some(vb.get(out, "bias")?),
+        vb.get_with_hints((out, inp), "weight", crate::nn::linear_init(inp))?,
+        Some(vb.get_with_hints(out, "bias", Init::Const(0.0))?),
     ))
 }
 
 fn layer_norm(vb: VarBuilder, dim: usize) -> Result<LayerNorm> {
     Ok(LayerNorm::new(
-        vb.get(dim, "weight")?,
-        vb.get(dim, "bias")?,
+        vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+        vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
         LN_EPS,
     ))
 }
@@ -47,8 +47,12 @@ struct Attention {
 
 impl Attention {
     fn new(vb: VarBuilder, dim: usize, heads: usize) -> Result<Self> {
-        let w = vb.get((3 * dim, dim), "in_proj_weight")?;
-        let b = vb.get(3 * dim, "in_proj_bias")?;
+        let w = vb.get_with_hints(
+            (3 * dim, dim),
+            "in_proj_weight",
+            crate::nn::linear_init(dim),
+        )?;
+        let b = vb.get_with_hints(3 * dim, "in_proj_bias", Init::Const(0.0))?;
         let part = |i: usize| -> Result<Linear> {
             Ok(Linear::new(
                 w.narrow(0, i * dim, dim)?.contiguous()?,
