@@ -2,5 +2,6 @@
 //! `infer` (networks, candle vs the PyTorch reference) and `ipc` (service round trip vs sockets
 //! and gRPC) are separate modules with their own argument structs.
 
+pub mod act;
 pub mod infer;
 pub mod ipc;

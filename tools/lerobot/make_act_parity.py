@@ -112,6 +112,14 @@ def randomise_frozen_batch_norms(policy, gen):
             buf.copy_(torch.randn(buf.shape, generator=gen) * 0.1)
 
 
+def observation(cameras, images, state, t):
+    """LeRobot's observation dict for step t: images float (3, H, W) in [0, 1], as a robot's."""
+    obs = {f"observation.images.{c}": torch.from_numpy(images[c][t]).permute(2, 0, 1).float() / 255.0
+           for c in cameras}
+    obs["observation.state"] = torch.from_numpy(state[t])
+    return obs
+
+
 def build(name, spec, out, steps, legacy, seed):
     cameras, d_state, d_action, overrides, norm = spec
     torch.manual_seed(seed)
@@ -145,10 +153,7 @@ def build(name, spec, out, steps, legacy, seed):
     policy.reset()
     with torch.no_grad():
         for t in range(steps):
-            obs = {f"observation.images.{c}": torch.from_numpy(images[c][t]).permute(2, 0, 1).float() / 255.0
-                   for c in cameras}
-            obs["observation.state"] = torch.from_numpy(state[t])
-            batch = pre(obs)
+            batch = pre(observation(cameras, images, state, t))
             chunks.append(post(policy.predict_action_chunk(batch))[0])
             actions.append(post(policy.select_action(batch))[0])
     tensors = {f"images.{c}": torch.from_numpy(v) for c, v in images.items()}
@@ -175,6 +180,7 @@ def build(name, spec, out, steps, legacy, seed):
         save_file(weights, str(legacy_dir / "model.safetensors"))
         shutil.copy(d / "config.json", legacy_dir / "config.json")
         shutil.copy(d / "parity.safetensors", legacy_dir / "parity.safetensors")
+    return policy, pre, post, images, state
 
 
 def main():
