@@ -11,6 +11,7 @@
 //! preprocessor does; actions leave de-normalised.
 
 mod config;
+mod conv;
 mod normalize;
 mod resnet;
 mod transformer;

@@ -5,6 +5,7 @@
 use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::conv::{max_pool_3s2p1, Conv};
 use crate::error::Result;
 
 /// torchvision's `FrozenBatchNorm2d` eps.
@@ -13,10 +14,7 @@ const BN_EPS: f64 = 1e-5;
 /// A convolution with its frozen batch norm folded in.
 #[derive(Debug, Clone)]
 struct ConvBn {
-    weight: Tensor,
-    bias: Tensor,
-    stride: usize,
-    padding: usize,
+    conv: Conv,
 }
 
 impl ConvBn {
@@ -39,18 +37,15 @@ impl ConvBn {
         let var = vb_bn.get_with_hints(out, "running_var", Init::Const(1.0))?;
         let scale = (gamma * (var + BN_EPS)?.sqrt()?.recip()?)?;
         let weight = w.broadcast_mul(&scale.reshape((out, 1, 1, 1))?)?;
-        let bias = (beta - (mean * &scale)?)?.reshape((1, out, 1, 1))?;
+        let bias = (beta - (mean * &scale)?)?;
         Ok(Self {
-            weight,
-            bias,
-            stride,
-            padding,
+            conv: Conv::new(&weight, &bias, stride, padding)?,
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
-            .broadcast_add(&self.bias)?)
+    /// conv + bias (+ residual), ReLU when `relu`.
+    fn forward(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+        self.conv.forward(x, residual, relu)
     }
 }
 
@@ -80,13 +75,12 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?.relu()?;
-        let y = self.conv2.forward(&y)?;
+        let y = self.conv1.forward(x, None, true)?;
         let skip = match &self.downsample {
-            Some(d) => d.forward(x)?,
+            Some(d) => d.forward(x, None, false)?,
             None => x.clone(),
         };
-        Ok((y + skip)?.relu()?)
+        self.conv2.forward(&y, Some(&skip), true)
     }
 }
 
@@ -127,11 +121,8 @@ impl ResNet {
 
     /// The feature map of `layer4`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.stem.forward(x)?.relu()?;
-        // Max pool 3x3, stride 2, padding 1: after the ReLU every value is >= 0, so padding with
-        // zeros gives the same maxima as torch's -inf padding.
-        let y = y.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-        let mut y = y.max_pool2d_with_stride((3, 3), (2, 2))?;
+        let y = self.stem.forward(x, None, true)?;
+        let mut y = max_pool_3s2p1(&y)?;
         for stage in &self.stages {
             for block in stage {
                 y = block.forward(&y)?;
