@@ -11,7 +11,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use candle_core::Device;
+use samtm_client::{
+    Client, ClientConfig, ClientWait, EpisodeOptions, Observation, StepResult, StepShape, View,
+};
 use samtm_models::act::{ActImage, ActObservation, ActPolicy};
+use samtm_shm_schemas::payload::{TaskSpec, ViewSpec};
+use samtm_shm_schemas::Stage;
 
 /// Arguments of `samtm-bench act`.
 #[derive(Debug, clap::Args)]
@@ -34,6 +39,14 @@ pub struct ActArgs {
     /// Python with LeRobot (default: the venv of tools/lerobot/setup).
     #[arg(long)]
     pub python: Option<PathBuf>,
+    /// Also serve each folder with this samtm-service binary and measure the serving overhead
+    /// of the Rust client (round trip minus the service's model time), copying the frames and
+    /// writing them in place.
+    #[arg(long)]
+    pub service: Option<PathBuf>,
+    /// Served steps per client mode (after 2 warm-up steps).
+    #[arg(long, default_value_t = 20)]
+    pub serve_steps: usize,
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -72,6 +85,8 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
     );
     println!("| cameras | params | LeRobot PyTorch p50 ms | samtm candle p50 ms | candle / PyTorch | max |chunk diff| |");
     println!("|---|---|---|---|---|---|");
+    let mut serving = Vec::new();
+    let mut torch_version = String::new();
     for &n in &args.cameras {
         let out = Command::new(&python)
             .arg(&script)
@@ -160,6 +175,7 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
         let ours = median(times);
+        torch_version = py.torch.clone();
         println!(
             "| {n} | {:.1} M | {:.1} | {:.1} | {:.2}x | {diff:.1e} |",
             py.params as f64 / 1e6,
@@ -167,7 +183,132 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
             ours,
             ours / py.p50_ms
         );
-        let _ = &py.torch;
+        if let Some(service) = &args.service {
+            let views: Vec<View> = c
+                .cameras
+                .iter()
+                .zip(&pixels)
+                .map(|(cam, p)| View {
+                    role: samtm_service::act_engine::role_of_camera(cam.name()),
+                    width: cam.width as u32,
+                    height: cam.height as u32,
+                    rgb: p,
+                    segmentation: None,
+                })
+                .collect();
+            serving.push((
+                n,
+                serve_overhead(service, &py.dir, &views, &state, args.serve_steps)?,
+            ));
+        }
+    }
+    println!("(LeRobot on torch {torch_version})");
+    if !serving.is_empty() {
+        println!();
+        println!("Serving overhead, Rust client (round trip minus the service's model time), us:");
+        println!("| cameras | frames | model p50 ms | overhead p50 | p99 |");
+        println!("|---|---|---|---|---|");
+        for (n, rows) in &serving {
+            for r in rows {
+                println!(
+                    "| {n} | {} | {:.1} | {:.0} | {:.0} |",
+                    r.mode, r.model_ms, r.p50_us, r.p99_us
+                );
+            }
+        }
     }
     Ok(())
+}
+
+/// One client mode's overhead figures.
+struct Overhead {
+    mode: &'static str,
+    model_ms: f64,
+    p50_us: f64,
+    p99_us: f64,
+}
+
+/// Serves `dir` with `service` and steps it with the Rust client, the model every step
+/// (period 1), copying the frames (`step_into`) and writing them into the loan first (untimed:
+/// a camera driver would write there), in blocking mode.
+fn serve_overhead(
+    service: &std::path::Path,
+    dir: &std::path::Path,
+    views: &[View<'_>],
+    state: &[f32],
+    steps: usize,
+) -> anyhow::Result<Vec<Overhead>> {
+    let tag = format!("actbench{}", std::process::id());
+    let mut child = Command::new(service)
+        .args(["serve", "--checkpoint"])
+        .arg(dir)
+        .args(["--name", &tag, "--domain", &tag, "--threads", "2"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .with_context(|| format!("starting {}", service.display()))?;
+    let result = (|| -> anyhow::Result<Vec<Overhead>> {
+        let mut client = Client::connect(ClientConfig {
+            name: tag.clone(),
+            domain: Some(tag.clone()),
+            connect_timeout: std::time::Duration::from_secs(120),
+            request_timeout: std::time::Duration::from_secs(30),
+            wait: ClientWait::Blocking,
+            ..ClientConfig::default()
+        })?;
+        client.start_episode(EpisodeOptions {
+            period: Some(1),
+            ..Default::default()
+        });
+        let obs = Observation {
+            views,
+            proprio: state,
+            task: Default::default(),
+            want_tracks: false,
+        };
+        let specs: Vec<ViewSpec> = views.iter().map(|v| v.spec()).collect();
+        let shape = StepShape {
+            views: &specs,
+            proprio_len: state.len(),
+            task: TaskSpec::None,
+            want_tracks: false,
+        };
+        let mut out = StepResult::default();
+        let mut rows = Vec::new();
+        for mode in ["copy", "in place"] {
+            let (mut over, mut model) = (Vec::new(), Vec::new());
+            for i in 0..steps + 2 {
+                let elapsed = if mode == "copy" {
+                    client.step_into(&obs, &mut out)?;
+                    out.round_trip
+                } else {
+                    let mut loan = client.loan_step(&shape)?;
+                    for (v, view) in views.iter().enumerate() {
+                        loan.rgb_mut(v)?.copy_from_slice(view.rgb);
+                    }
+                    loan.set_proprio(state)?;
+                    let t0 = Instant::now();
+                    loan.send(&mut out)?;
+                    t0.elapsed()
+                };
+                let policy_us = f64::from(out.timings_us[Stage::Policy as usize]);
+                if i >= 2 {
+                    over.push(elapsed.as_secs_f64() * 1e6 - policy_us);
+                    model.push(policy_us / 1e3);
+                }
+            }
+            over.sort_by(f64::total_cmp);
+            let p99 = over[((over.len() - 1) as f64 * 0.99).round() as usize];
+            rows.push(Overhead {
+                mode,
+                model_ms: median(model),
+                p50_us: median(over),
+                p99_us: p99,
+            });
+        }
+        Ok(rows)
+    })();
+    let _ = child.kill();
+    let _ = child.wait();
+    result
 }

@@ -57,12 +57,18 @@ impl ActEngine {
                     .into(),
             ));
         }
-        let limits = samtm_shm_schemas::MAX_VIEWS;
-        if c.cameras.len() > limits {
-            return Err(LoadError::Unservable(format!(
-                "{} cameras, the protocol carries at most {limits}",
-                c.cameras.len()
-            )));
+        use samtm_shm_schemas::{MAX_ACTION_DIM, MAX_CHUNK, MAX_PROPRIO, MAX_VIEWS};
+        for (what, got, max) in [
+            ("cameras", c.cameras.len(), MAX_VIEWS),
+            ("chunk_size", c.chunk, MAX_CHUNK),
+            ("action values", c.action_dim, MAX_ACTION_DIM),
+            ("state values", c.state_dim.unwrap_or(0), MAX_PROPRIO),
+        ] {
+            if got > max {
+                return Err(LoadError::Unservable(format!(
+                    "{got} {what}: the protocol carries at most {max}"
+                )));
+            }
         }
         let mut camera_of_view: Vec<usize> = (0..c.cameras.len()).collect();
         camera_of_view.sort_by_key(|&i| role_of_camera(c.cameras[i].name()) as u32);

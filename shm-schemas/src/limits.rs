@@ -15,8 +15,8 @@ pub const MAX_REQUEST_BYTES: usize =
     MAX_VIEWS * (MAX_WIDTH as usize * MAX_HEIGHT as usize * 4) + MAX_PROPRIO * 4 + MAX_TASK_BYTES;
 /// Most action dimensions.
 pub const MAX_ACTION_DIM: usize = 32;
-/// Longest action chunk (k).
-pub const MAX_CHUNK: usize = 64;
+/// Longest action chunk (k): LeRobot ACT's default chunk_size is 100.
+pub const MAX_CHUNK: usize = 128;
 /// Most query points per view in a response.
 pub const MAX_TRACK_POINTS: usize = 256;
 /// Longest predicted track (time steps).
