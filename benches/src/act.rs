@@ -184,7 +184,7 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
             ours / py.p50_ms
         );
         if let Some(service) = &args.service {
-            let views: Vec<View> = c
+            let mut views: Vec<View> = c
                 .cameras
                 .iter()
                 .zip(&pixels)
@@ -196,6 +196,8 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
                     segmentation: None,
                 })
                 .collect();
+            // The wire order: external cameras first, each role in the config's order.
+            views.sort_by_key(|v| v.role as u32);
             serving.push((
                 n,
                 serve_overhead(service, &py.dir, &views, &state, args.serve_steps)?,

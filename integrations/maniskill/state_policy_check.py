@@ -11,6 +11,14 @@ the problem is in the demos or in cloning them.
 
     state_policy_check.py --demos DIR [--train 50] [--episodes 20] [--target delta|absolute]
 
+`--planner-videos N` splits the policy as ATM / SAMTM do, in state space: a "planner" MLP trained
+on N demos without their actions (the first N of the demos, the policy's among them) predicts the
+TCP's and the fingers' future (the next `--planner-horizon` steps, relative to now: the state-space
+analogue of the gripper points' tracks), and the policy MLP, trained on the `--train` demos only,
+takes the planner's prediction beside its usual inputs, in training and closed loop. It asks
+whether 5 action-labelled demos suffice once a planner learnt from many action-free ones
+carries the motion, the paper's claim, with perception taken out.
+
 `--target absolute` regresses the position part as a target point (TCP position + the stored
 delta x 0.1 m, the controller's scale) and converts it back to a delta in closed loop: the same
 demos, a target that does not depend on the velocity profile.
@@ -106,7 +114,7 @@ def scripted_demos(env, n: int, lift: float, extra: set, noise: float = 0.0):
     import collect
     import scripted
 
-    xs, ys, seed = [], [], 0
+    xs, ys, ps, seed = [], [], [], 0
     while len(xs) < n:
         inner = noisy_actions(env, noise, seed) if noise > 0 else env
         rec = collect.StepLog(inner, 5, states=True)
@@ -118,10 +126,20 @@ def scripted_demos(env, n: int, lift: float, extra: set, noise: float = 0.0):
             p = np.stack(rec.proprio)
             xs.append(np.stack([features(p[i], p[max(i - 1, 0)], s0, i, extra) for i in range(len(p))]))
             ys.append(np.stack(rec.actions).astype(np.float32))
+            ps.append(p.astype(np.float32))
         except RuntimeError:
             pass
         seed += 1
-    return xs, ys
+    return xs, ys, ps
+
+
+def future_motion(p: np.ndarray, horizon: int) -> np.ndarray:
+    """(n, 9) proprio -> (n, horizon * 4): the TCP position's (x 10, in 0.1 m) and the finger
+    width's (x 25) change from step t to t+1..t+horizon, the last step repeated at the end."""
+    idx = np.minimum(np.arange(len(p))[:, None] + np.arange(1, horizon + 1)[None], len(p) - 1)
+    now = np.concatenate([p[:, :3] * 10, p[:, 7:8] * 25], 1)
+    fut = np.concatenate([p[idx][..., :3] * 10, p[idx][..., 7:8] * 25], 2)
+    return (fut - now[:, None]).reshape(len(p), -1).astype(np.float32)
 
 
 def chunked(y: np.ndarray, k: int) -> np.ndarray:
@@ -199,8 +217,14 @@ def main(argv=None) -> int:
     ap.add_argument("--hidden", type=int, default=256, help="MLP width")
     ap.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
     ap.add_argument("--min-std", type=float, default=0.1, help="action std floor (as samtm-train)")
+    ap.add_argument("--planner-videos", type=int, default=0,
+                    help="with --scripted-lift: train a state-space planner on this many demos without "
+                         "actions and feed its predicted future to the policy (see the module docs)")
+    ap.add_argument("--planner-horizon", type=int, default=8, help="planner steps predicted")
     ap.add_argument("--json", default=None, help="write the summary here")
     a = ap.parse_args(argv)
+    if a.planner_videos and a.scripted_lift is None:
+        raise SystemExit("--planner-videos needs --scripted-lift (the proprio sequences are made in memory)")
 
     import torch
 
@@ -208,8 +232,36 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     env = scene.make_env(TASK, "pd_ee_delta_pose", render=False)
     extra = set(a.extra)
+    planner = None
     if a.scripted_lift is not None:
-        xs, ys = scripted_demos(env, a.train + a.val, a.scripted_lift, extra, a.noise)
+        n_demos = max(a.train + a.val, a.planner_videos + a.val)
+        xs, ys, ps = scripted_demos(env, n_demos, a.scripted_lift, extra, a.noise)
+        if a.planner_videos:
+            # The planner: the first `planner_videos` demos without actions; the last `val` held out.
+            hz = a.planner_horizon
+            fx = np.concatenate(xs[: a.planner_videos])
+            fy = np.concatenate([future_motion(p, hz) for p in ps[: a.planner_videos]])
+            vx = np.concatenate(xs[n_demos - a.val:])
+            vy = np.concatenate([future_motion(p, hz) for p in ps[n_demos - a.val:]])
+            pxm, pxs = fx.mean(0), np.maximum(fx.std(0), 1e-3)
+            pym, pys = fy.mean(0), np.maximum(fy.std(0), 1e-3)
+            pnet, pval, pmean, ploss, psecs = fit_mlp(
+                torch.tensor((fx - pxm) / pxs), torch.tensor((fy - pym) / pys),
+                torch.tensor((vx - pxm) / pxs), torch.tensor((vy - pym) / pys), a.steps, a.batch, a.hidden, a.weight_decay)
+            print(f"planner: {a.planner_videos} videos, {len(fx)} frames, {psecs:.0f} s: validation MSE {pval:.4f} "
+                  f"(standing still {pmean:.4f})", flush=True)
+
+            def planner(x):
+                with torch.no_grad():
+                    out = pnet(torch.tensor((x - pxm) / pxs))
+                return out.numpy() * pys + pym
+
+            # The policy's demos are the first `train`; validation the held-out last `val`.
+            keep = list(range(a.train)) + list(range(n_demos - a.val, n_demos))
+            xs = [np.concatenate([xs[i], planner(xs[i])], 1).astype(np.float32) for i in keep]
+            ys = [ys[i] for i in keep]
+        else:
+            xs, ys = xs[: a.train + a.val], ys[: a.train + a.val]
     else:
         files = sorted(glob.glob(os.path.join(a.demos or ".", "*.safetensors")))
         if len(files) < a.train + a.val:
@@ -246,6 +298,8 @@ def main(argv=None) -> int:
         for t in range(a.horizon):
             p = collect.proprio_of(u)
             x = features(p, prev, s0, t, extra)
+            if planner is not None:
+                x = np.concatenate([x, planner(x[None])[0]]).astype(np.float32)
             prev = p
             with torch.no_grad():
                 y = (net(norm_x(x[None]))[0].numpy() * ysd + ym).reshape(a.chunk, -1)
@@ -265,7 +319,8 @@ def main(argv=None) -> int:
         print(f"seed {seed}: {'success at step ' + str(success_step) if success_step else 'failure'}, "
               f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
     n_ok = sum(r["success"] for r in results)
-    summary = {"demos": a.train, "noise": a.noise, "steps": a.steps, "hidden": a.hidden,
+    summary = {"demos": a.train, "planner_videos": a.planner_videos, "planner_horizon": a.planner_horizon,
+               "noise": a.noise, "steps": a.steps, "hidden": a.hidden,
                "weight_decay": a.weight_decay, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}
     print(f"state policy ({a.target} targets, extra inputs {sorted(extra)}, chunk {a.chunk}, {a.train} demos): {n_ok}/{a.episodes} successes at horizon {a.horizon}")
