@@ -111,3 +111,76 @@ fn served_act_actions_equal_lerobot_select_action() {
         );
     }
 }
+
+/// An untrained LeRobot-format folder (written by samtm, no Python needed) served by a real
+/// process: two cameras of different sizes and roles, LeRobot's default chunk of 100 with
+/// `n_action_steps` 25, so the model runs every 25 steps and the steps between take the
+/// newest chunk's rows; views in the wrong order are refused with a message naming the role.
+#[test]
+fn an_act_folder_is_served_with_chunk_execution_and_checked_views() {
+    let config = r#"{
+      "type": "act", "n_obs_steps": 1,
+      "input_features": {
+        "observation.images.wrist": {"type": "VISUAL", "shape": [3, 48, 64]},
+        "observation.images.top": {"type": "VISUAL", "shape": [3, 64, 80]},
+        "observation.state": {"type": "STATE", "shape": [5]}
+      },
+      "output_features": {"action": {"type": "ACTION", "shape": [4]}},
+      "chunk_size": 100, "n_action_steps": 25,
+      "normalization_mapping": {"VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"},
+      "vision_backbone": "resnet18", "pretrained_backbone_weights": null,
+      "replace_final_stride_with_dilation": false, "pre_norm": true,
+      "dim_model": 16, "n_heads": 2, "dim_feedforward": 32, "feedforward_activation": "gelu",
+      "n_encoder_layers": 1, "n_decoder_layers": 1, "use_vae": true, "latent_dim": 4,
+      "temporal_ensemble_coeff": null
+    }"#;
+    let dir = tempfile::tempdir().unwrap();
+    samtm_models::act::ActPolicy::write_untrained(dir.path(), config, 9).unwrap();
+    let domain = unique_domain("actu");
+    let _service = ServiceProcess::spawn_with(SERVICE, dir.path(), &domain, "actu", &[]);
+    let mut client = connect(&domain, "actu").unwrap();
+    let top = vec![90u8; 64 * 80 * 3];
+    let wrist = vec![160u8; 48 * 64 * 3];
+    let view = |role, width, height, rgb| View {
+        role,
+        width,
+        height,
+        rgb,
+        segmentation: None,
+    };
+    let external_first = [
+        view(samtm_shm_schemas::ViewRole::External, 80, 64, &top[..]),
+        view(samtm_shm_schemas::ViewRole::Wrist, 64, 48, &wrist[..]),
+    ];
+    let wrist_first = [external_first[1], external_first[0]];
+    let state = [0.1f32, -0.2, 0.3, 0.0, 0.5];
+    fn obs<'a>(views: &'a [View<'a>], proprio: &'a [f32]) -> Observation<'a> {
+        Observation {
+            views,
+            proprio,
+            task: Default::default(),
+            want_tracks: false,
+        }
+    }
+    client.start_episode(EpisodeOptions::default());
+    let mut chunk0 = Vec::new();
+    for t in 0..30 {
+        let r = client.step(&obs(&external_first, &state)).unwrap();
+        assert_eq!(r.model_ran, t % 25 == 0, "step {t}");
+        assert_eq!(r.chunk_len, 100);
+        assert!(r.action.iter().all(|v| v.is_finite()));
+        if t == 0 {
+            chunk0 = r.chunk.clone();
+        }
+        if t < 25 {
+            // Chunk execution: step t takes row t of the chunk predicted at step 0.
+            assert_eq!(r.action, chunk0[t * 4..(t + 1) * 4], "step {t}");
+        }
+    }
+    client.start_episode(EpisodeOptions::default());
+    let err = client
+        .step(&obs(&wrist_first, &state))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("Wrist") && err.contains("External"), "{err}");
+}
