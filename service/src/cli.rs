@@ -7,9 +7,10 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
 
-use crate::candle_engine::CandleEngine;
 use crate::config::{ServiceConfig, WaitMode};
+use crate::engine::Engine;
 use crate::repository::{Loader, ReloadRequested, Repository};
+use crate::served_model::ServedModel;
 use crate::server::Server;
 
 /// Command line.
@@ -150,16 +151,17 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         "compute threads"
     );
     let warmup_runs = config.warmup_runs;
-    let load = move |dir: &Path| -> anyhow::Result<CandleEngine> {
-        let mut engine = CandleEngine::load(dir, candle_core::Device::Cpu)
+    let load = move |dir: &Path| -> anyhow::Result<ServedModel> {
+        let mut engine = ServedModel::load(dir, candle_core::Device::Cpu)
             .with_context(|| format!("loading checkpoint {}", dir.display()))?;
+        tracing::info!(dir = %dir.display(), model = %engine.spec().description, "model loaded");
         let _span = tracing::info_span!("warmup", runs = warmup_runs).entered();
         crate::warmup::warm_up(&mut engine, warmup_runs).context("warm-up")?;
         Ok(engine)
     };
     if let Some(root) = &args.models {
         let reload = reload_on_sighup()?;
-        let loader: Arc<Loader<CandleEngine>> =
+        let loader: Arc<Loader<ServedModel>> =
             Arc::new(move |dir: &Path| load(dir).map_err(|e| format!("{e:#}")));
         let repository = Repository::open(root, args.default_model.as_deref(), loader, reload)?;
         Server::new(config, repository)?.serve()?;
@@ -168,18 +170,7 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             .checkpoint
             .as_deref()
             .context("--checkpoint or --models is required")?;
-        if samtm_models::act::ActConfig::is_lerobot_dir(dir) {
-            // A LeRobot policy folder (config.json with a "type"), served unchanged.
-            let mut engine = crate::act_engine::ActEngine::load(dir, candle_core::Device::Cpu)
-                .with_context(|| format!("loading LeRobot policy {}", dir.display()))?;
-            tracing::info!(model = %crate::engine::Engine::spec(&engine).description, "LeRobot policy loaded");
-            let _span = tracing::info_span!("warmup", runs = warmup_runs).entered();
-            crate::warmup::warm_up(&mut engine, warmup_runs).context("warm-up")?;
-            drop(_span);
-            Server::new(config, engine)?.serve()?;
-        } else {
-            Server::new(config, load(dir)?)?.serve()?;
-        }
+        Server::new(config, load(dir)?)?.serve()?;
     }
     Ok(())
 }

@@ -25,6 +25,7 @@ pub mod priority;
 pub mod query_points;
 pub mod refusal;
 pub mod repository;
+pub mod served_model;
 pub mod server;
 pub mod session;
 pub mod tensor_io;

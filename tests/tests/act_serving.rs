@@ -112,13 +112,9 @@ fn served_act_actions_equal_lerobot_select_action() {
     }
 }
 
-/// An untrained LeRobot-format folder (written by samtm, no Python needed) served by a real
-/// process: two cameras of different sizes and roles, LeRobot's default chunk of 100 with
-/// `n_action_steps` 25, so the model runs every 25 steps and the steps between take the
-/// newest chunk's rows; views in the wrong order are refused with a message naming the role.
-#[test]
-fn an_act_folder_is_served_with_chunk_execution_and_checked_views() {
-    let config = r#"{
+/// Two cameras of different sizes (the wrist one first in the config), chunk 100 executed 25
+/// steps at a time.
+const UNTRAINED_CONFIG: &str = r#"{
       "type": "act", "n_obs_steps": 1,
       "input_features": {
         "observation.images.wrist": {"type": "VISUAL", "shape": [3, 48, 64]},
@@ -134,6 +130,14 @@ fn an_act_folder_is_served_with_chunk_execution_and_checked_views() {
       "n_encoder_layers": 1, "n_decoder_layers": 1, "use_vae": true, "latent_dim": 4,
       "temporal_ensemble_coeff": null
     }"#;
+
+/// An untrained LeRobot-format folder (written by samtm, no Python needed) served by a real
+/// process: two cameras of different sizes and roles, LeRobot's default chunk of 100 with
+/// `n_action_steps` 25, so the model runs every 25 steps and the steps between take the
+/// newest chunk's rows; views in the wrong order are refused with a message naming the role.
+#[test]
+fn an_act_folder_is_served_with_chunk_execution_and_checked_views() {
+    let config = UNTRAINED_CONFIG;
     let dir = tempfile::tempdir().unwrap();
     samtm_models::act::ActPolicy::write_untrained(dir.path(), config, 9).unwrap();
     let domain = unique_domain("actu");
@@ -183,4 +187,61 @@ fn an_act_folder_is_served_with_chunk_execution_and_checked_views() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("Wrist") && err.contains("External"), "{err}");
+}
+
+/// LeRobot folders in a model repository (`serve --models`): a client picks one by name and
+/// gets that policy's chunks.
+#[test]
+fn act_folders_are_served_from_a_model_repository() {
+    let root = tempfile::tempdir().unwrap();
+    for (name, seed) in [("act_a", 1), ("act_b", 2)] {
+        samtm_models::act::ActPolicy::write_untrained(
+            &root.path().join(name),
+            UNTRAINED_CONFIG,
+            seed,
+        )
+        .unwrap();
+    }
+    let domain = unique_domain("actr");
+    let _service =
+        ServiceProcess::spawn_serving(SERVICE, "--models", root.path(), &domain, "actr", &[]);
+    let top = vec![90u8; 64 * 80 * 3];
+    let wrist = vec![160u8; 48 * 64 * 3];
+    let views = [
+        View {
+            role: samtm_shm_schemas::ViewRole::External,
+            width: 80,
+            height: 64,
+            rgb: &top,
+            segmentation: None,
+        },
+        View {
+            role: samtm_shm_schemas::ViewRole::Wrist,
+            width: 64,
+            height: 48,
+            rgb: &wrist,
+            segmentation: None,
+        },
+    ];
+    let state = [0.1f32, -0.2, 0.3, 0.0, 0.5];
+    let obs = Observation {
+        views: &views,
+        proprio: &state,
+        task: Default::default(),
+        want_tracks: false,
+    };
+    let mut chunks = Vec::new();
+    for name in ["act_a", "act_b", "act_a"] {
+        let mut client = connect(&domain, "actr").unwrap();
+        client.start_episode(EpisodeOptions {
+            model: samtm_client::ModelName::new(name),
+            ..Default::default()
+        });
+        chunks.push(client.step(&obs).unwrap().chunk);
+    }
+    assert_eq!(chunks[0], chunks[2], "the same model gives the same chunk");
+    assert_ne!(
+        chunks[0], chunks[1],
+        "two models, one chunk: the name was not honoured"
+    );
 }
