@@ -133,6 +133,13 @@ def scripted_demos(env, n: int, lift: float, extra: set, noise: float = 0.0):
     return xs, ys, ps
 
 
+def policy_input(x: np.ndarray, plan: np.ndarray, plan_only: bool) -> np.ndarray:
+    """The policy's input beside a plan: all features, or (plan_only) the plan, the TCP
+    orientation (features 3:7) and whatever follows the scene (the velocity with `velocity`)."""
+    kept = np.concatenate([x[:, 3:7], x[:, 13:]], 1) if plan_only else x
+    return np.concatenate([kept, plan], 1).astype(np.float32)
+
+
 def future_motion(p: np.ndarray, horizon: int) -> np.ndarray:
     """(n, 9) proprio -> (n, horizon * 4): the TCP position's (x 10, in 0.1 m) and the finger
     width's (x 25) change from step t to t+1..t+horizon, the last step repeated at the end."""
@@ -221,6 +228,12 @@ def main(argv=None) -> int:
                     help="with --scripted-lift: train a state-space planner on this many demos without "
                          "actions and feed its predicted future to the policy (see the module docs)")
     ap.add_argument("--planner-horizon", type=int, default=8, help="planner steps predicted")
+    ap.add_argument("--plan-only", action="store_true",
+                    help="with --planner-videos: the policy sees the planner's prediction, the TCP orientation "
+                         "and the velocity, not the TCP position or the scene (an inverse model of the plan)")
+    ap.add_argument("--demo-cache", default=None,
+                    help="with --scripted-lift: keep the in-memory demos in this .npz (made once, reused "
+                         "when its lift, count, noise and extra inputs match)")
     ap.add_argument("--json", default=None, help="write the summary here")
     a = ap.parse_args(argv)
     if a.planner_videos and a.scripted_lift is None:
@@ -235,7 +248,22 @@ def main(argv=None) -> int:
     planner = None
     if a.scripted_lift is not None:
         n_demos = max(a.train + a.val, a.planner_videos + a.val)
-        xs, ys, ps = scripted_demos(env, n_demos, a.scripted_lift, extra, a.noise)
+        key = f"lift={a.scripted_lift} noise={a.noise} extra={sorted(extra)}"
+        cached = None
+        if a.demo_cache and os.path.exists(a.demo_cache):
+            z = np.load(a.demo_cache, allow_pickle=False)
+            if str(z["key"]) == key and int(z["n"]) >= n_demos:
+                cut = lambda name: np.split(z[name], z["ends"][:-1])[:n_demos]  # noqa: E731
+                cached = (cut("x"), cut("y"), cut("p"))
+        if cached is None:
+            xs, ys, ps = scripted_demos(env, n_demos, a.scripted_lift, extra, a.noise)
+            if a.demo_cache:
+                tmp = a.demo_cache + ".tmp.npz"
+                np.savez(tmp, key=key, n=n_demos, ends=np.cumsum([len(x) for x in xs]),
+                         x=np.concatenate(xs), y=np.concatenate(ys), p=np.concatenate(ps))
+                os.replace(tmp, a.demo_cache)
+        else:
+            xs, ys, ps = cached
         if a.planner_videos:
             # The planner: the first `planner_videos` demos without actions; the last `val` held out.
             hz = a.planner_horizon
@@ -258,7 +286,7 @@ def main(argv=None) -> int:
 
             # The policy's demos are the first `train`; validation the held-out last `val`.
             keep = list(range(a.train)) + list(range(n_demos - a.val, n_demos))
-            xs = [np.concatenate([xs[i], planner(xs[i])], 1).astype(np.float32) for i in keep]
+            xs = [policy_input(xs[i], planner(xs[i]), a.plan_only) for i in keep]
             ys = [ys[i] for i in keep]
         else:
             xs, ys = xs[: a.train + a.val], ys[: a.train + a.val]
@@ -299,7 +327,7 @@ def main(argv=None) -> int:
             p = collect.proprio_of(u)
             x = features(p, prev, s0, t, extra)
             if planner is not None:
-                x = np.concatenate([x, planner(x[None])[0]]).astype(np.float32)
+                x = policy_input(x[None], planner(x[None]), a.plan_only)[0]
             prev = p
             with torch.no_grad():
                 y = (net(norm_x(x[None]))[0].numpy() * ysd + ym).reshape(a.chunk, -1)
@@ -320,6 +348,7 @@ def main(argv=None) -> int:
               f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
     n_ok = sum(r["success"] for r in results)
     summary = {"demos": a.train, "planner_videos": a.planner_videos, "planner_horizon": a.planner_horizon,
+               "plan_only": a.plan_only,
                "noise": a.noise, "steps": a.steps, "hidden": a.hidden,
                "weight_decay": a.weight_decay, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}

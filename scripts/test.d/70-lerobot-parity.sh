@@ -18,14 +18,15 @@ if [ -z "$PY" ] || ! "$PY" -c "import lerobot" 2>/dev/null; then
 fi
 dir="$(mktemp -d)"
 trap 'rm -rf "$dir"' EXIT
-OMP_NUM_THREADS=2 "$PY" tools/lerobot/make_act_parity.py --out "$dir" --legacy 2>&1 | grep -v -i warning
+OMP_NUM_THREADS=2 "$PY" tools/lerobot/make_act_parity.py --out "$dir" --legacy 2>&1 | { grep -v -i warning || true; }
 export SAMTM_ACT_PARITY_DIR="$dir"
-cargo test -q -p samtm-models --test act_parity -- --nocapture
-cargo test -q -p samtm-tests --test act_serving -- --nocapture
+# --workspace: the features `cargo test --workspace` built with (-p alone would rebuild candle).
+cargo test -q --workspace --test act_parity --test act_serving -- --nocapture
 # The Python client, unchanged, against the same folders.
 py="$(integrations/maniskill/setup --python-only | tail -n 1)"
 "$py" -m pip install -q --no-deps --force-reinstall ./client/python
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 svc="${SAMTM_SERVICE_BIN:-$target/debug/samtm-service}"
 [ -n "${SAMTM_SERVICE_BIN:-}" ] || cargo build -q -p samtm-service --bin samtm-service
+svc="$(realpath "$svc")"
 (cd client/python && SAMTM_SERVICE_BIN="$svc" "$py" -m pytest -q -p no:cacheprovider tests/test_act.py)
