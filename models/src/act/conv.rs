@@ -1,4 +1,5 @@
-//! The backbone's convolutions for inference: im2col into a (C*k*k, OH*OW) matrix filled in
+//! The backbone's convolutions for inference: the 3x3 stride-1 ones by Winograd's F(2x2, 3x3)
+//! (`winograd`), the others by im2col into a (C*k*k, OH*OW) matrix filled in
 //! parallel (one row per tap, contiguous writes), one multi-threaded GEMM per image straight
 //! into the NCHW output, and the bias, residual and ReLU in one pass after it. candle's own
 //! conv2d spent 41 % of an ACT forward pass at 480x640 in its single-threaded unfold
@@ -7,10 +8,14 @@
 use candle_core::{Device, Storage, Tensor};
 use rayon::prelude::*;
 
+use super::winograd::Winograd;
 use crate::error::{ModelError, Result};
 
 thread_local! {
     static COLS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The Winograd path's transformed input and product, reused likewise.
+    static WINOGRAD: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// A k x k convolution with a bias (the folded frozen batch norm).
@@ -24,6 +29,8 @@ pub(crate) struct Conv {
     k: usize,
     stride: usize,
     pad: usize,
+    /// The Winograd form, for the 3x3 / stride 1 / padding 1 convolutions.
+    winograd: Option<Winograd>,
 }
 
 /// Runs `f` on the f32 contents of a contiguous CPU tensor.
@@ -48,14 +55,37 @@ fn out_side(n: usize, k: usize, stride: usize, pad: usize) -> usize {
     (n + 2 * pad).saturating_sub(k) / stride + 1
 }
 
-/// dst (m x n, row stride n) = a (m x k, row-major) * b (k x n, row-major), on `threads`.
+/// dst (m x n, row stride n) = a (m x k, row-major) * b (k x n, row-major), on all threads.
 fn gemm_rows(dst: &mut [f32], a: &[f32], b: &[f32], (m, k, n): (usize, usize, usize)) {
+    gemm_strided(dst, n, a, k, b, n, (m, k, n));
+}
+
+/// dst (m x n, row stride `dst_rs`) = a (m x k, row stride `a_rs`) * b (k x n, row stride
+/// `b_rs`), columns contiguous, on all of rayon's threads.
+pub(crate) fn gemm_strided(
+    dst: &mut [f32],
+    dst_rs: usize,
+    a: &[f32],
+    a_rs: usize,
+    b: &[f32],
+    b_rs: usize,
+    (m, k, n): (usize, usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let fits = |len: usize, rows: usize, rs: usize, cols: usize| {
+        rs >= cols && (rows - 1) * rs + cols <= len
+    };
     assert!(
-        dst.len() == m * n && a.len() == m * k && b.len() == k * n,
-        "conv gemm shapes"
+        fits(dst.len(), m, dst_rs, n)
+            && (k == 0 || (fits(a.len(), m, a_rs, k) && fits(b.len(), k, b_rs, n))),
+        "conv gemm: ({m}x{k}) x ({k}x{n}) does not fit its buffers"
     );
-    if m == 0 || n == 0 || k == 0 {
-        dst.fill(0.0);
+    if k == 0 {
+        for r in 0..m {
+            dst[r * dst_rs..r * dst_rs + n].fill(0.0);
+        }
         return;
     }
     let threads = rayon::current_num_threads();
@@ -65,9 +95,10 @@ fn gemm_rows(dst: &mut [f32], a: &[f32], b: &[f32], (m, k, n): (usize, usize, us
         gemm::Parallelism::None
     };
     let s = |v: usize| v as isize;
-    // SAFETY: dst holds m x n elements (row stride n, column stride 1), a holds m x k (row
-    // stride k) and b k x n (row stride n), all checked above; dst is a distinct &mut slice,
-    // so it aliases neither input; read_dst is false, so its prior contents are not read.
+    // SAFETY: every element the strides address lies inside its slice (checked above: the
+    // last row starts at (rows - 1) * stride and has `cols` contiguous elements); dst is a
+    // distinct &mut slice, so it aliases neither input; read_dst is false, so its prior
+    // contents are not read.
     #[allow(unsafe_code)]
     unsafe {
         gemm::gemm(
@@ -76,14 +107,14 @@ fn gemm_rows(dst: &mut [f32], a: &[f32], b: &[f32], (m, k, n): (usize, usize, us
             k,
             dst.as_mut_ptr(),
             1,
-            s(n),
+            s(dst_rs),
             false,
             a.as_ptr(),
             1,
-            s(k),
+            s(a_rs),
             b.as_ptr(),
             1,
-            s(n),
+            s(b_rs),
             0.0f32,
             1.0f32,
             false,
@@ -103,14 +134,18 @@ impl Conv {
                 reason: format!("backbone conv {:?} stride {stride}", weight.dims()),
             });
         }
+        let weight: Vec<f32> = weight.flatten_all()?.to_vec1()?;
+        let winograd =
+            (k == 3 && stride == 1 && pad == 1).then(|| Winograd::new(&weight, out_c, in_c));
         Ok(Self {
-            weight: weight.flatten_all()?.to_vec1()?,
+            weight,
             bias: bias.flatten_all()?.to_vec1()?,
             out_c,
             in_c,
             k,
             stride,
             pad,
+            winograd,
         })
     }
 
@@ -186,7 +221,11 @@ impl Conv {
             // 480x640: fresh pages cost 12 % of a forward pass in clearing).
             COLS.with(|cell| {
                 let mut cols = cell.borrow_mut();
-                let need = if direct { 0 } else { kk * p };
+                let need = if direct || self.winograd.is_some() {
+                    0
+                } else {
+                    kk * p
+                };
                 if cols.len() < need {
                     cols.resize(need, 0.0);
                 }
@@ -194,7 +233,12 @@ impl Conv {
                 for i in 0..b {
                     let img = &xs[i * c * h * w..(i + 1) * c * h * w];
                     let dst = &mut out[i * m * p..(i + 1) * m * p];
-                    if direct {
+                    if let Some(wino) = &self.winograd {
+                        WINOGRAD.with(|cell| {
+                            let (v, mm) = &mut *cell.borrow_mut();
+                            wino.forward_image(img, (h, w), dst, v, mm);
+                        });
+                    } else if direct {
                         gemm_rows(dst, &self.weight, img, (m, kk, p));
                     } else {
                         self.unfold(img, (h, w), (oh, ow), cols);
@@ -282,6 +326,8 @@ mod tests {
         for (c, o, k, s, p, h, w) in [
             (3, 8, 7, 2, 3, 19, 23),
             (4, 6, 3, 1, 1, 9, 7),
+            (32, 8, 3, 1, 1, 12, 10),
+            (3, 5, 3, 1, 1, 1, 2),
             (4, 6, 3, 2, 1, 9, 8),
             (5, 3, 1, 2, 0, 7, 9),
             (5, 3, 1, 1, 0, 4, 4),

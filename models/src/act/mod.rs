@@ -16,6 +16,7 @@ mod normalize;
 mod resnet;
 mod transformer;
 mod untrained;
+mod winograd;
 
 use std::path::Path;
 
