@@ -90,6 +90,9 @@ fn an_untrained_folder_loads_and_predicts() {
         ..obs[0]
     }];
     assert!(policy.predict_chunks(&bad, &mut out).is_err());
+    // An empty batch gives no chunks, not a panic.
+    policy.predict_chunks(&[], &mut out).unwrap();
+    assert!(out.is_empty());
 }
 
 #[test]

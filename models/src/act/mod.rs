@@ -341,6 +341,10 @@ impl ActPolicy {
     /// Predicts one de-normalised chunk per observation: `out` gets B x chunk x A values.
     pub fn predict_chunks(&self, obs: &[ActObservation<'_>], out: &mut Vec<f32>) -> Result<()> {
         self.check(obs)?;
+        out.clear();
+        if obs.is_empty() {
+            return Ok(());
+        }
         let c = &self.config;
         let b = obs.len();
         let d = c.dim_model;
