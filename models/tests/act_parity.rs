@@ -2,7 +2,7 @@
 //! (tools/lerobot/make_act_parity.py), loaded by samtm, must give LeRobot's de-normalised
 //! chunks within 1e-4 on the same inputs. The checkpoints are made at test time by
 //! scripts/test.d/70-lerobot-parity.sh, which sets `SAMTM_ACT_PARITY_DIR` (ResNet-18 alone
-//! is 44 MB, too large to commit); without it this test says so and checks nothing.
+//! is 44 MB, too large to commit); the test is ignored elsewhere and fails without it.
 //! The ensembled / queued `select_action` outputs are checked by the service's test.
 
 use std::path::{Path, PathBuf};
@@ -101,11 +101,10 @@ fn check_dir(dir: &Path) -> f32 {
 }
 
 #[test]
+#[ignore = "needs LeRobot's fixtures: scripts/test.d/70-lerobot-parity.sh runs it with SAMTM_ACT_PARITY_DIR"]
 fn act_chunks_match_lerobot() {
-    let Some(dirs) = parity_dirs() else {
-        println!("SAMTM_ACT_PARITY_DIR not set: LeRobot parity not checked here (scripts/test.d/70-lerobot-parity.sh runs it)");
-        return;
-    };
+    let dirs = parity_dirs()
+        .expect("SAMTM_ACT_PARITY_DIR is not set (scripts/test.d/70-lerobot-parity.sh sets it)");
     for dir in dirs {
         let worst = check_dir(&dir);
         assert!(

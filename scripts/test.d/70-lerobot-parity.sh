@@ -21,7 +21,7 @@ trap 'rm -rf "$dir"' EXIT
 OMP_NUM_THREADS=2 "$PY" tools/lerobot/make_act_parity.py --out "$dir" --legacy 2>&1 | { grep -v -i warning || true; }
 export SAMTM_ACT_PARITY_DIR="$dir"
 # --workspace: the features `cargo test --workspace` built with (-p alone would rebuild candle).
-cargo test -q --workspace --test act_parity --test act_serving -- --nocapture
+cargo test -q --workspace --test act_parity --test act_serving -- --include-ignored --nocapture
 # The Python client, unchanged, against the same folders.
 py="$(integrations/maniskill/setup --python-only | tail -n 1)"
 "$py" -m pip install -q --no-deps --force-reinstall ./client/python

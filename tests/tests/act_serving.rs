@@ -3,8 +3,8 @@
 //! (`temporal_ensemble_coeff`, the model every step) and with chunk execution
 //! (`n_action_steps` < chunk: the model every n steps, the queue's rows between), within 1e-4.
 //! The folders and LeRobot's outputs come from tools/lerobot/make_act_parity.py, made at test
-//! time by scripts/test.d/70-lerobot-parity.sh (`SAMTM_ACT_PARITY_DIR`); without it this test
-//! says so and checks nothing.
+//! time by scripts/test.d/70-lerobot-parity.sh (`SAMTM_ACT_PARITY_DIR`), which runs the
+//! ignored parity test; the other tests here need no Python.
 #![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 
 use std::path::{Path, PathBuf};
@@ -97,11 +97,10 @@ fn serve_and_compare(dir: &Path) -> f32 {
 }
 
 #[test]
+#[ignore = "needs LeRobot's fixtures: scripts/test.d/70-lerobot-parity.sh runs it with SAMTM_ACT_PARITY_DIR"]
 fn served_act_actions_equal_lerobot_select_action() {
-    let Some(dirs) = fixtures() else {
-        println!("SAMTM_ACT_PARITY_DIR not set: served ACT parity not checked here (scripts/test.d/70-lerobot-parity.sh runs it)");
-        return;
-    };
+    let dirs = fixtures()
+        .expect("SAMTM_ACT_PARITY_DIR is not set (scripts/test.d/70-lerobot-parity.sh sets it)");
     for dir in dirs {
         let worst = serve_and_compare(&dir);
         assert!(
