@@ -396,7 +396,6 @@ impl ActPolicy {
             .forward(&y.reshape((b * c.chunk, d))?)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        out.clear();
         out.extend_from_slice(&actions);
         self.norm.action.unnormalize(out);
         Ok(())
