@@ -203,10 +203,26 @@ impl Conv {
         residual: Option<&Tensor>,
         relu: bool,
     ) -> Result<Tensor> {
-        let (b, c, h, w) = x.dims4()?;
-        if c != self.in_c {
+        let dims = x.dims4()?;
+        with_slice(x, |xs| self.forward_slice(xs, dims, residual, relu))
+    }
+
+    /// [`Conv::forward`] on the f32 values of a (B, C, H, W) input held by the caller (the
+    /// backbone's normalised images, written once into a buffer reused from step to step).
+    pub(crate) fn forward_slice(
+        &self,
+        xs: &[f32],
+        (b, c, h, w): (usize, usize, usize, usize),
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        if c != self.in_c || xs.len() != b * c * h * w {
             return Err(ModelError::InvalidConfig {
-                reason: format!("backbone conv takes {} channels, got {c}", self.in_c),
+                reason: format!(
+                    "backbone conv takes {} channels, got {c} ({} values for {b}x{c}x{h}x{w})",
+                    self.in_c,
+                    xs.len()
+                ),
             });
         }
         let (oh, ow) = (
@@ -216,7 +232,7 @@ impl Conv {
         let (p, kk, m) = (oh * ow, c * self.k * self.k, self.out_c);
         let mut out = vec![0f32; b * m * p];
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
-        with_slice(x, |xs| {
+        {
             // The unfolded matrix is reused from call to call (up to 44 MB per image at
             // 480x640: fresh pages cost 12 % of a forward pass in clearing).
             COLS.with(|cell| {
@@ -246,8 +262,7 @@ impl Conv {
                     }
                 }
             });
-            Ok(())
-        })?;
+        }
         let finish = |res: Option<&[f32]>, out: &mut Vec<f32>| {
             out.par_chunks_mut(p).enumerate().for_each(|(row, vals)| {
                 let bias = self.bias[row % m];

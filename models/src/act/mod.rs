@@ -72,6 +72,9 @@ pub struct ActPolicy {
     pos_1d: Tensor,
     /// 2-D position embeddings by feature-map size (h, w).
     camera_pos: std::sync::Mutex<Vec<((usize, usize), Tensor)>>,
+    /// The normalised images of the current batch (reused: no allocation per step once the
+    /// largest batch has been seen).
+    input: std::sync::Mutex<Vec<f32>>,
     encoder: Vec<EncoderLayer>,
     encoder_norm: Option<LayerNorm>,
     decoder: Vec<DecoderLayer>,
@@ -228,6 +231,7 @@ impl ActPolicy {
             env_proj,
             pos_1d,
             camera_pos: std::sync::Mutex::new(Vec::new()),
+            input: std::sync::Mutex::new(Vec::new()),
             encoder,
             encoder_norm,
             decoder,
@@ -295,17 +299,18 @@ impl ActPolicy {
         Ok(())
     }
 
-    /// Camera `i`'s images of the batch as normalised (B, 3, H, W) f32, written into `scratch`.
-    fn camera_tensor(
+    /// Camera `i`'s images of the batch, normalised, as (B, 3, H, W) f32 values written into
+    /// `scratch` (read straight from the caller's RGB8, the service's shared memory); returns
+    /// the dims.
+    fn normalise_camera(
         &self,
         i: usize,
         obs: &[ActObservation<'_>],
         scratch: &mut Vec<f32>,
-    ) -> Result<Tensor> {
+    ) -> (usize, usize, usize, usize) {
         let norm = &self.norm.cameras[i];
         let (h, w) = (obs[0].images[i].height, obs[0].images[i].width);
         let hw = h * w;
-        scratch.clear();
         scratch.resize(obs.len() * 3 * hw, 0.0);
         for (b, o) in obs.iter().enumerate() {
             let img = o.images[i].rgb;
@@ -317,11 +322,7 @@ impl ActPolicy {
                 }
             }
         }
-        Ok(Tensor::from_slice(
-            scratch,
-            (obs.len(), 3, h, w),
-            &self.device,
-        )?)
+        (obs.len(), 3, h, w)
     }
 
     /// The image position embedding for an (h, w) feature map, computed once per size.
@@ -368,10 +369,15 @@ impl ActPolicy {
             tokens.push(proj.forward(&x)?.reshape((b, 1, d))?);
         }
         if let (Some(backbone), Some(image_proj)) = (&self.backbone, &self.image_proj) {
-            let mut scratch = Vec::new();
+            // The normalised images: one buffer, reused from step to step.
+            let mut scratch = self
+                .input
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
             for i in 0..c.cameras.len() {
-                let images = self.camera_tensor(i, obs, &mut scratch)?;
-                let features = backbone.forward(&images)?;
+                let dims = self.normalise_camera(i, obs, &mut scratch);
+                let features =
+                    backbone.forward_slice(&scratch[..dims.0 * 3 * dims.2 * dims.3], dims)?;
                 let t = image_proj.tokens(&features)?;
                 let (_, _, fh, fw) = features.dims4()?;
                 tokens.push(t);

@@ -119,9 +119,10 @@ impl ResNet {
         Ok(Self { stem, stages })
     }
 
-    /// The feature map of `layer4`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.stem.forward(x, None, true)?;
+    /// The feature map of `layer4` for images held by the caller as (B, 3, H, W) f32 values:
+    /// the stem reads them in place (no tensor copy of the input).
+    pub fn forward_slice(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Result<Tensor> {
+        let y = self.stem.conv.forward_slice(x, dims, None, true)?;
         let mut y = max_pool_3s2p1(&y)?;
         for stage in &self.stages {
             for block in stage {
