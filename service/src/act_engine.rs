@@ -202,20 +202,11 @@ impl Engine for ActEngine {
         // tensor per camera), else one per session.
         let same = inputs.windows(2).all(|w| sizes(&w[0]) == sizes(&w[1]));
         if same {
-            let n = inputs.len() * per;
-            let mut buf = std::mem::take(&mut out.chunks);
-            let r = self.run_group(inputs, &mut buf[..n]);
-            out.chunks = buf;
-            r?;
+            self.run_group(inputs, &mut out.chunks[..inputs.len() * per])?;
         } else {
             for (b, input) in inputs.iter().enumerate() {
-                let mut buf = std::mem::take(&mut out.chunks);
-                let r = self.run_group(
-                    std::slice::from_ref(input),
-                    &mut buf[b * per..(b + 1) * per],
-                );
-                out.chunks = buf;
-                r?;
+                let dst = &mut out.chunks[b * per..(b + 1) * per];
+                self.run_group(std::slice::from_ref(input), dst)?;
             }
         }
         Ok(EngineTimings {

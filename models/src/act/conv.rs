@@ -336,6 +336,17 @@ mod tests {
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn conv_matches_candle_for_every_backbone_shape() {
         for (c, o, k, s, p, h, w) in [
@@ -363,14 +374,7 @@ mod tests {
                 (conv.forward(&x, Some(&res), true).unwrap(), want_res),
             ] {
                 assert_eq!(got.dims(), want.dims());
-                let d = (got - want)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .max_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let d = max_abs_diff(&got, &want);
                 assert!(d < 1e-5, "c{c} o{o} k{k} s{s} p{p}: {d}");
             }
         }
@@ -388,14 +392,7 @@ mod tests {
             .unwrap();
         let got = max_pool_3s2p1(&x).unwrap();
         assert_eq!(got.dims(), want.dims());
-        let d = (got - want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&got, &want);
         assert_eq!(d, 0.0);
     }
 }
