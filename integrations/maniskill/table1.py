@@ -167,6 +167,8 @@ class Experiment:
             cmd.append("--head-track-norm")
         if self.a.spatial_token_norm:
             cmd.append("--spatial-token-norm")
+        if self.a.head_plan and variant != "bc":  # BC has no plan: it keeps the CLS head
+            cmd.append("--head-plan")
         if not self.a.policy_regularise:
             cmd.append("--no-augment")
         for flag, value in (("--hue-jitter", self.a.hue_jitter), ("--colour-jitter", self.a.colour_jitter)):
@@ -181,6 +183,7 @@ class Experiment:
         mark_done(out, {"variant": variant, "demos": demos, "steps": steps, "val_episodes": val_episodes,
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
                         "spatial_token_norm": self.a.spatial_token_norm,
+                        "head_plan": self.a.head_plan and variant != "bc",
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -246,13 +249,16 @@ class Experiment:
         ]
 
 
-def schedule(stages, jobs: int, until: str | None, only: str | None) -> None:
+def schedule(stages, jobs: int, until: str | None, only: str | None, skip=()) -> None:
     """Runs the stages up to `until` (or just `only`, whatever it needs), at most `jobs` at a
     time, each once the stages it needs are done; `results` last. With one job this is the
-    list order (every stage's needs come before it in the list)."""
+    list order (every stage's needs come before it in the list). Stages in `skip` are left
+    out (a stage that needs one of them waits on it, and the run stops with that error unless
+    it is done)."""
     from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
     names = [s[0] for s in stages]
+    stages = [st for st in stages if st[0] not in skip]
     if only:
         stages = [(n, f, fn, []) for n, f, fn, _ in stages if n == only]
     elif until:
@@ -293,6 +299,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default=os.path.join(REPO, "docs", "results", "table1"))
     p.add_argument("--until", default=None, help="stop after this stage")
     p.add_argument("--only", default=None, help="run just this stage (if not done)")
+    p.add_argument("--skip", default=None,
+                   help="comma-separated stages left out of this run (e.g. the sanity stages, when their "
+                        "results come from another run); a stage that needs a skipped one must find it done")
     p.add_argument("--jobs", type=int, default=1,
                    help="stages run side by side, each on one compute thread (2 on a 2-core machine: "
                         "about 1.7x the throughput of one stage on 2 threads)")
@@ -329,6 +338,10 @@ def parser() -> argparse.ArgumentParser:
                    help="a BatchNorm on the policies' spatial token (samtm-train --spatial-token-norm): it removes the "
                         "constant offset that drowns the images, but SAMTM-50 and BC-50 still ignored them with it "
                         "(findings.md, session 10), so off by default")
+    p.add_argument("--head-plan", action=argparse.BooleanOptionalAction, default=False,
+                   help="SAMTM's and ATM's heads read the plan, not the scene (samtm-train --head-plan: the tracks' "
+                        "displacement, the proprio change and orientation, no images or TCP position); BC keeps its "
+                        "CLS head. The state-space analogue: 9/20 from 5 demos against 1/20 (findings.md, session 14)")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,
                    help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
                         "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "
@@ -370,7 +383,8 @@ def main(argv=None) -> int:
     except BlockingIOError:
         raise SystemExit(f"another table1 driver is running on {exp.data}")
     stage_names = [s[0] for s in exp.stages()]
-    for name in (args.only, args.until):
+    skip = [n for n in (args.skip or "").split(",") if n]
+    for name in (args.only, args.until, *skip):
         if name is not None and name not in stage_names:
             p.error(f"unknown stage {name}; stages: {', '.join(stage_names)}")
     if args.jobs > 1:
@@ -378,7 +392,7 @@ def main(argv=None) -> int:
     # The whole workspace, as the README builds it: `-p samtm-train -p samtm-service` alone
     # unifies other dependency features and rebuilds candle and the tokenizer (minutes).
     run(["cargo", "build", "--release", "-q", "--workspace"])
-    schedule(exp.stages(), args.jobs, args.until, args.only)
+    schedule(exp.stages(), args.jobs, args.until, args.only, skip)
     return 0
 
 

@@ -185,11 +185,23 @@ pub struct PolicyConfig {
     /// trained policy ignored them (findings.md, session 10).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub spatial_token_norm: bool,
+    /// The head reads the plan instead of the scene (samtm's addition): the tracks'
+    /// displacement from their first step (no absolute image positions), the proprio without
+    /// its position (the first [`PLAN_HIDDEN_POSITION_DIMS`] values, the TCP's x, y, z) and the
+    /// proprio change; not the CLS output (images, history). An inverse model of the planned
+    /// motion, which generalises across object positions where cloning 5 demos does not
+    /// (findings.md, session 14). Needs `head_proprio`; BC has no plan to read.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_plan: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
 /// TCP by about a tenth of its normalised spread, so the change is brought to unit size.
 pub const HEAD_VELOCITY_SCALE: f64 = 10.0;
+
+/// Leading proprio values a `head_plan` head does not read: the TCP position (x, y, z), which
+/// locates the arm in the scene; its change is read.
+pub const PLAN_HIDDEN_POSITION_DIMS: usize = 3;
 
 impl PolicyConfig {
     /// Query points of view `v`.
@@ -217,12 +229,16 @@ impl PolicyConfig {
     }
     /// Input width of the action head.
     pub fn head_input_dim(&self) -> usize {
+        let tracks = self.total_points() * self.horizon * 2;
+        if self.head_plan {
+            return tracks + 2 * self.proprio_dim() - PLAN_HIDDEN_POSITION_DIMS;
+        }
         let proprio = if self.head_proprio {
             2 * self.proprio_dim()
         } else {
             0
         };
-        self.temporal_width + self.total_points() * self.horizon * 2 + proprio
+        self.temporal_width + tracks + proprio
     }
     /// How many frames before a query step that step's answer depends on: the window's
     /// earlier steps (consecutive frames, as training builds its windows), and with
@@ -296,6 +312,16 @@ impl PolicyConfig {
         }
         if self.proprio_dims.contains(&0) {
             return invalid("policy.proprio_dims entries must be > 0".into());
+        }
+        if self.head_plan
+            && (!self.head_proprio
+                || self.zero_tracks
+                || self.proprio_dim() < PLAN_HIDDEN_POSITION_DIMS)
+        {
+            return invalid(format!(
+                "policy.head_plan needs head_proprio, predicted tracks (not zero_tracks: BC has \
+                 no plan) and at least {PLAN_HIDDEN_POSITION_DIMS} proprio values"
+            ));
         }
         if !(0.0..1.0).contains(&self.dropout) || !(0.0..1.0).contains(&self.drop_path) {
             return invalid("policy.dropout and drop_path must be in [0, 1)".into());

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE};
+use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE, PLAN_HIDDEN_POSITION_DIMS};
 use crate::error::{expect_dims, ModelError, Result};
 use crate::history::PolicyHistory;
 use crate::nn::{block_causal_mask, sincos_1d, ChannelNorm, Dense, VitDims, VitStack};
@@ -354,11 +354,23 @@ impl TrackPolicy {
             tokens.push(enc.forward(p)?.unsqueeze(1)?);
         }
         let tokens = Tensor::cat(&tokens, 1)?;
+        Ok((tokens, self.head_tracks(tracks, b)?))
+    }
+
+    /// The head's track input (B, sum T*N_v*2) from the per-view (B, T, N_v, 2) tracks: as
+    /// they are, or with `head_plan` their displacement from the first step.
+    fn head_tracks(&self, tracks: &[Tensor], b: usize) -> Result<Tensor> {
         let flat: Vec<Tensor> = tracks
             .iter()
-            .map(|tr| tr.reshape((b, ())))
+            .map(|tr| {
+                if self.cfg.head_plan {
+                    tr.broadcast_sub(&tr.narrow(1, 0, 1)?)?.reshape((b, ()))
+                } else {
+                    tr.reshape((b, ()))
+                }
+            })
             .collect::<candle_core::Result<_>>()?;
-        Ok((tokens, Tensor::cat(&flat, 1)?))
+        Ok(Tensor::cat(&flat, 1)?)
     }
 
     /// The temporal transformer's input tokens of one step in inference mode (B,
@@ -397,16 +409,16 @@ impl TrackPolicy {
         Ok(y.reshape((b, s, per, tw))?.i((.., .., 0, ..))?)
     }
 
-    /// Head: (R, tw) CLS outputs, (R, sum T*N_v*2) tracks and, with `head_proprio`, the
-    /// (R, 2P) proprio features -> (R, k, A).
+    /// Head: (R, tw) CLS outputs (none with `head_plan`), (R, sum T*N_v*2) tracks and, with
+    /// `head_proprio`, the (R, 2P) proprio features -> (R, k, A).
     fn head(
         &self,
-        cls: &Tensor,
+        cls: Option<&Tensor>,
         tracks_flat: &Tensor,
         proprio: Option<&Tensor>,
         train: bool,
     ) -> Result<Tensor> {
-        let r = cls.dim(0)?;
+        let r = tracks_flat.dim(0)?;
         let normed;
         let tracks_flat = match &self.head_track_norm {
             Some(norm) => {
@@ -419,10 +431,20 @@ impl TrackPolicy {
             }
             None => tracks_flat,
         };
-        let x = match proprio {
-            Some(p) => Tensor::cat(&[cls, tracks_flat, p], 1)?,
-            None => Tensor::cat(&[cls, tracks_flat], 1)?,
+        let plan_proprio;
+        let proprio = match proprio {
+            Some(p) if self.cfg.head_plan => {
+                let keep = p.dim(1)? - PLAN_HIDDEN_POSITION_DIMS;
+                plan_proprio = p.narrow(1, PLAN_HIDDEN_POSITION_DIMS, keep)?;
+                Some(&plan_proprio)
+            }
+            other => other,
         };
+        let mut parts: Vec<&Tensor> = Vec::with_capacity(3);
+        parts.extend(cls);
+        parts.push(tracks_flat);
+        parts.extend(proprio);
+        let x = Tensor::cat(&parts, 1)?;
         let x = self.head[0].forward(&x)?.relu()?;
         let x = self.head[1].forward(&x)?.relu()?;
         let x = self.head[2].forward(&x)?;
@@ -464,6 +486,22 @@ impl TrackPolicy {
             }
             None => None,
         };
+        // A plan head reads no CLS output: the temporal part is skipped.
+        let cls = if self.cfg.head_plan {
+            None
+        } else {
+            Some(self.temporal_cls(&updated, b)?)
+        };
+        let actions = self.head(cls.as_ref(), &tracks_flat, proprio_features.as_ref(), false)?;
+        for (h, u) in histories.iter_mut().zip(updated) {
+            *h = u;
+        }
+        Ok(actions)
+    }
+
+    /// The temporal transformer's newest action-CLS output of every session (B, tw), run once
+    /// per group of histories of the same length.
+    fn temporal_cls(&self, updated: &[PolicyHistory], b: usize) -> Result<Tensor> {
         let mut groups: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
         for (i, h) in updated.iter().enumerate() {
             groups.entry(h.len()).or_default().push(i);
@@ -483,12 +521,7 @@ impl TrackPolicy {
             }
         }
         let cls_rows: Vec<Tensor> = cls_rows.into_iter().flatten().collect();
-        let cls = Tensor::stack(&cls_rows, 0)?;
-        let actions = self.head(&cls, &tracks_flat, proprio_features.as_ref(), false)?;
-        for (h, u) in histories.iter_mut().zip(updated) {
-            *h = u;
-        }
-        Ok(actions)
+        Ok(Tensor::stack(&cls_rows, 0)?)
     }
 
     /// Adds this step's frame to every session's history without the temporal part or the
@@ -590,18 +623,25 @@ impl TrackPolicy {
             task: &task,
         };
         let tracks = self.check_step(&step, b * w)?;
-        let (tokens, tracks_flat) = self.encode_step(&step, &tracks, train)?;
-        let per = cfg.tokens_per_step();
-        let tokens = tokens.reshape((b, w, per, cfg.temporal_width))?;
-        let cls = self
-            .temporal(&tokens, train)?
-            .reshape((b * w, cfg.temporal_width))?;
+        // A plan head reads neither the images nor the history: the spatial and temporal
+        // parts are skipped (their weights get no gradient).
+        let (cls, tracks_flat) = if cfg.head_plan {
+            (None, self.head_tracks(&tracks, b * w)?)
+        } else {
+            let (tokens, tracks_flat) = self.encode_step(&step, &tracks, train)?;
+            let per = cfg.tokens_per_step();
+            let tokens = tokens.reshape((b, w, per, cfg.temporal_width))?;
+            let cls = self
+                .temporal(&tokens, train)?
+                .reshape((b * w, cfg.temporal_width))?;
+            (Some(cls), tracks_flat)
+        };
         let proprio_features = if cfg.head_proprio {
             Some(self.window_proprio_features(x, &proprio, b, w)?)
         } else {
             None
         };
-        let out = self.head(&cls, &tracks_flat, proprio_features.as_ref(), train)?;
+        let out = self.head(cls.as_ref(), &tracks_flat, proprio_features.as_ref(), train)?;
         Ok(out.reshape((b, w, cfg.chunk, cfg.action_dim))?)
     }
 
@@ -785,5 +825,120 @@ mod tests {
             .to_vec1::<f32>()
             .expect("v")[0];
         assert!(diff > 1e-3, "eval mode used the batch statistics ({diff})");
+    }
+    /// Random step inputs for `c` (B = `b`): images, tracks, proprio, task.
+    fn random_step(c: &PolicyConfig, b: usize) -> (Vec<Tensor>, Vec<Tensor>, Vec<Tensor>, Tensor) {
+        let dev = Device::Cpu;
+        let images = (0..c.num_views)
+            .map(|_| {
+                Tensor::rand(0f32, 255f32, (b, 3, c.image_size, c.image_size), &dev).expect("img")
+            })
+            .collect();
+        let tracks = (0..c.num_views)
+            .map(|v| {
+                Tensor::rand(0f32, 1f32, (b, c.horizon, c.points_of_view(v), 2), &dev)
+                    .expect("tracks")
+            })
+            .collect();
+        let proprio = c
+            .proprio_dims
+            .iter()
+            .map(|&d| Tensor::randn(0f32, 1f32, (b, d), &dev).expect("proprio"))
+            .collect();
+        let task = Tensor::zeros((b, c.task_dim), DType::F32, &dev).expect("task");
+        (images, tracks, proprio, task)
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("diff")
+    }
+
+    /// A plan head reads what the tracks say about the motion and nothing that locates the
+    /// scene: its actions do not change with the images, with a shift of every track (the
+    /// same displacement) or with the TCP position, and do change with the displacement and
+    /// the orientation. The training path (which skips the images) gives the serving path's
+    /// actions.
+    #[test]
+    fn plan_head_reads_the_motion_not_the_scene() {
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+        cfg.policy.head_proprio = true;
+        cfg.policy.head_plan = true;
+        cfg.policy.head_track_norm = true;
+        let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+        let p = &ck.policy;
+        let c = p.config().clone();
+        let b = 3;
+        let (images, tracks, proprio, task) = random_step(&c, b);
+        let act = |images: &[Tensor], tracks: &[Tensor], proprio: &[Tensor]| -> Tensor {
+            let x = PolicyStepInput {
+                images,
+                tracks,
+                proprio,
+                task: &task,
+            };
+            let mut h = vec![PolicyHistory::new(); b];
+            p.step(&x, &mut h).expect("step")
+        };
+        let base = act(&images, &tracks, &proprio);
+        let (other_images, _, _, _) = random_step(&c, b);
+        assert!(max_abs_diff(&base, &act(&other_images, &tracks, &proprio)) < 1e-5);
+        let shifted: Vec<Tensor> = tracks.iter().map(|t| (t + 0.2).expect("shift")).collect();
+        assert!(max_abs_diff(&base, &act(&images, &shifted, &proprio)) < 1e-4);
+        let offset = |dims: std::ops::Range<usize>| -> Vec<Tensor> {
+            let mut g0 = proprio[0].to_vec2::<f32>().expect("p");
+            for row in &mut g0 {
+                for v in &mut row[dims.clone()] {
+                    *v += 0.7;
+                }
+            }
+            let mut out = proprio.clone();
+            out[0] = Tensor::new(g0, &Device::Cpu).expect("p0");
+            out
+        };
+        let moved_tcp = offset(0..PLAN_HIDDEN_POSITION_DIMS);
+        assert!(max_abs_diff(&base, &act(&images, &tracks, &moved_tcp)) < 1e-5);
+        let turned = offset(PLAN_HIDDEN_POSITION_DIMS..PLAN_HIDDEN_POSITION_DIMS + 2);
+        assert!(max_abs_diff(&base, &act(&images, &tracks, &turned)) > 1e-4);
+        let scaled: Vec<Tensor> = tracks.iter().map(|t| (t * 1.5).expect("scale")).collect();
+        assert!(max_abs_diff(&base, &act(&images, &scaled, &proprio)) > 1e-4);
+
+        // The training path over a window of one step, the step before = the step itself
+        // (an episode start), gives the serving path's first chunk.
+        let unsq = |v: &[Tensor]| -> Vec<Tensor> {
+            v.iter()
+                .map(|t| t.unsqueeze(1).expect("unsqueeze"))
+                .collect()
+        };
+        let window = PolicyWindowInput {
+            images: &unsq(&images),
+            tracks: &unsq(&tracks),
+            proprio: &unsq(&proprio),
+            prev_proprio: &proprio,
+            task: &task,
+        };
+        let trained = p.forward_window(&window, false).expect("window");
+        let trained = trained.squeeze(1).expect("squeeze");
+        assert!(max_abs_diff(&base, &trained) < 1e-5);
+    }
+
+    #[test]
+    fn plan_head_is_refused_for_bc_and_without_head_proprio() {
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Bc);
+        cfg.policy.head_proprio = true;
+        cfg.policy.head_plan = true;
+        assert!(cfg.policy.validate().is_err(), "BC has no plan");
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+        cfg.policy.head_plan = true;
+        assert!(
+            cfg.policy.validate().is_err(),
+            "the plan head needs head_proprio"
+        );
+        cfg.policy.head_proprio = true;
+        assert!(cfg.policy.validate().is_ok());
     }
 }

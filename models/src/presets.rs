@@ -112,6 +112,7 @@ impl Preset {
                 head_proprio: false,
                 head_track_norm: false,
                 spatial_token_norm: false,
+                head_plan: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -145,6 +146,7 @@ impl Preset {
                 head_proprio: false,
                 head_track_norm: false,
                 spatial_token_norm: false,
+                head_plan: false,
             },
         };
         if variant == Variant::Bc {

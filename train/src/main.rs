@@ -246,6 +246,11 @@ struct PolicyCmd {
     /// constant offset drowns the images; docs/training.md).
     #[arg(long)]
     spatial_token_norm: bool,
+    /// The head reads the plan, not the scene: the predicted tracks' displacement, the proprio
+    /// change and the proprio without the TCP position; not the images (needs --head-proprio;
+    /// not for BC, which has no plan; docs/training.md).
+    #[arg(long)]
+    head_plan: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -337,6 +342,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.oracle_tracks = cmd.oracle_tracks;
     args.head_track_norm = cmd.head_track_norm;
     args.spatial_token_norm = cmd.spatial_token_norm;
+    args.head_plan = cmd.head_plan;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

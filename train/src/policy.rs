@@ -70,6 +70,10 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::spatial_token_norm` (a BatchNorm on the spatial token).
     #[serde(default)]
     pub spatial_token_norm: bool,
+    /// Sets `PolicyConfig::head_plan` (the head reads the tracks' displacement, the proprio
+    /// change and the proprio without the TCP position; not the images).
+    #[serde(default)]
+    pub head_plan: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -102,6 +106,7 @@ impl PolicyArgs {
             track_samplings: 1,
             head_track_norm: false,
             spatial_token_norm: false,
+            head_plan: false,
             oracle_tracks: false,
             train,
         }
@@ -219,6 +224,7 @@ fn resolve_config(
     policy.head_proprio |= args.head_proprio;
     policy.head_track_norm |= args.head_track_norm;
     policy.spatial_token_norm |= args.spatial_token_norm;
+    policy.head_plan |= args.head_plan;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

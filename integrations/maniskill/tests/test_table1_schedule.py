@@ -130,3 +130,17 @@ def test_results_report_every_run_named_after_its_demo_count(tmp_path):
     assert [n for n, _ in runs] == ["atm10", "bc50", "bc245", "samtm245"]
     assert dict(runs)["samtm245"] == "SAMTM, 245 demos"
     assert [table1_results.demos_of(n) for n in ("bc", "samtm245")] == [5, 245]
+
+
+def test_skipped_stages_do_not_run_and_their_dependents_are_refused():
+    events = []
+    table1.schedule(stages(events), 2, None, None, skip=("bc50", "eval-bc50"))
+    starts = {n for kind, n in events if kind == "start"}
+    assert starts == {"collect", "planner", "policy", "results"}
+    events = []
+    try:
+        table1.schedule(stages(events), 1, None, None, skip=("planner",))
+    except SystemExit as e:
+        assert "policy" in str(e)
+    else:
+        raise AssertionError("policy ran without its planner")

@@ -333,6 +333,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_proprio: false,
         head_track_norm: false,
         spatial_token_norm: false,
+        head_plan: false,
     }
 }
 
