@@ -145,6 +145,10 @@ class Experiment:
                "--max-val-samples", "256", "--quiet"]
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
+            # A run stored with fewer steps than asked for is continued to them (a warm restart
+            # of its cosine schedule); its other stored arguments still win.
+            if stored_steps(out) < self.a.planner_steps:
+                cmd += ["--extend-to", str(self.a.planner_steps)]
         t0 = time.time()
         run(cmd, self.path("logs", f"planner-{variant}.log"), env=TRAIN_ENV)
         mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "last_run_s": round(time.time() - t0)})
@@ -169,6 +173,8 @@ class Experiment:
             cmd.append("--spatial-token-norm")
         if self.a.head_plan and variant != "bc":  # BC has no plan: it keeps the CLS head
             cmd.append("--head-plan")
+            if self.a.head_plan_summary:
+                cmd.append("--head-plan-summary")
         if not self.a.policy_regularise:
             cmd.append("--no-augment")
         for flag, value in (("--hue-jitter", self.a.hue_jitter), ("--colour-jitter", self.a.colour_jitter)):
@@ -184,6 +190,7 @@ class Experiment:
                         "head_proprio": self.a.head_proprio, "head_track_norm": self.a.head_track_norm,
                         "spatial_token_norm": self.a.spatial_token_norm,
                         "head_plan": self.a.head_plan and variant != "bc",
+                        "head_plan_summary": self.a.head_plan and self.a.head_plan_summary and variant != "bc",
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -247,6 +254,15 @@ class Experiment:
             ("eval-bc", self.path("eval", "bc"), ev("bc", a.episodes), ["bc"]),
             ("results", None, self.results, []),
         ]
+
+
+def stored_steps(run: str) -> int:
+    """The step count a training run in `run` was started with (its latest snapshot's stored
+    arguments)."""
+    with open(os.path.join(run, "training", "latest")) as f:
+        snapshot = f.read().strip()
+    with open(os.path.join(run, "training", snapshot, "state.json")) as f:
+        return int(json.load(f)["args"]["train"]["steps"])
 
 
 def schedule(stages, jobs: int, until: str | None, only: str | None, skip=()) -> None:
@@ -342,6 +358,10 @@ def parser() -> argparse.ArgumentParser:
                    help="SAMTM's and ATM's heads read the plan, not the scene (samtm-train --head-plan: the tracks' "
                         "displacement, the proprio change and orientation, no images or TCP position); BC keeps its "
                         "CLS head. The state-space analogue: 9/20 from 5 demos against 1/20 (findings.md, session 14)")
+    p.add_argument("--head-plan-summary", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --head-plan: the head reads per group of query points (SAMTM's gripper, tool and cube "
+                        "quotas, one group per grid view) the mean displacement and the spread's change "
+                        "(samtm-train --head-plan-summary) instead of every point's displacement")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,
                    help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
                         "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "

@@ -193,6 +193,15 @@ pub struct PolicyConfig {
     /// (findings.md, session 14). Needs `head_proprio`; BC has no plan to read.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_plan: bool,
+    /// With `head_plan`: sizes of consecutive groups of query points (over all views, in view
+    /// order; a group never spans two views), e.g. SAMTM's gripper, tool and cube quotas and
+    /// the wrist grid. Set, the head reads per group and step the mean displacement (2
+    /// values) and the change of the group's spread (1: the rms distance to its centroid), 3T
+    /// values per group, in place of every point's displacement: a compact plan (the
+    /// per-point one is 2,048 inputs for about 400 training frames from 5 demos). Empty: per
+    /// point.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub head_plan_groups: Vec<usize>,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
@@ -229,7 +238,7 @@ impl PolicyConfig {
     }
     /// Input width of the action head.
     pub fn head_input_dim(&self) -> usize {
-        let tracks = self.total_points() * self.horizon * 2;
+        let tracks = self.head_track_dim();
         if self.head_plan {
             return tracks + 2 * self.proprio_dim() - PLAN_HIDDEN_POSITION_DIMS;
         }
@@ -239,6 +248,15 @@ impl PolicyConfig {
             0
         };
         self.temporal_width + tracks + proprio
+    }
+    /// Width of the head's track input: every point's T x 2 coordinates, or with
+    /// `head_plan_groups` 3T values per group.
+    pub fn head_track_dim(&self) -> usize {
+        if self.head_plan && !self.head_plan_groups.is_empty() {
+            self.head_plan_groups.len() * self.horizon * 3
+        } else {
+            self.total_points() * self.horizon * 2
+        }
     }
     /// How many frames before a query step that step's answer depends on: the window's
     /// earlier steps (consecutive frames, as training builds its windows), and with
@@ -251,6 +269,41 @@ impl PolicyConfig {
     /// Proprio values over all groups.
     pub fn proprio_dim(&self) -> usize {
         self.proprio_dims.iter().sum()
+    }
+    /// `head_plan_groups` with `head_plan`, each group > 0 and inside one view, covering
+    /// every point.
+    fn validate_plan_groups(&self) -> Result<()> {
+        let groups = &self.head_plan_groups;
+        if !self.head_plan {
+            return invalid("policy.head_plan_groups needs head_plan".into());
+        }
+        let mut ends = Vec::new();
+        let mut at = 0;
+        for &n in groups {
+            if n == 0 {
+                return invalid("policy.head_plan_groups entries must be > 0".into());
+            }
+            at += n;
+            ends.push(at);
+        }
+        let mut view_end = 0;
+        for n in self.points_per_view() {
+            view_end += n;
+            if !ends.contains(&view_end) {
+                return invalid(format!(
+                    "policy.head_plan_groups {groups:?} must cover the views' points {:?} \
+                     with groups inside one view",
+                    self.points_per_view()
+                ));
+            }
+        }
+        if at != self.total_points() {
+            return invalid(format!(
+                "policy.head_plan_groups {groups:?} sum to {at}, the views have {} points",
+                self.total_points()
+            ));
+        }
+        Ok(())
     }
     /// Checks the dimension rules.
     pub fn validate(&self) -> Result<()> {
@@ -322,6 +375,9 @@ impl PolicyConfig {
                 "policy.head_plan needs head_proprio, predicted tracks (not zero_tracks: BC has \
                  no plan) and at least {PLAN_HIDDEN_POSITION_DIMS} proprio values"
             ));
+        }
+        if !self.head_plan_groups.is_empty() {
+            self.validate_plan_groups()?;
         }
         if !(0.0..1.0).contains(&self.dropout) || !(0.0..1.0).contains(&self.drop_path) {
             return invalid("policy.dropout and drop_path must be in [0, 1)".into());

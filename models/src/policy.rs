@@ -191,7 +191,7 @@ impl TrackPolicy {
         ];
         let head_track_norm = if cfg.head_track_norm {
             Some(ChannelNorm::new(
-                cfg.total_points() * cfg.horizon * 2,
+                cfg.head_track_dim(),
                 vb.pp("policy_head").pp("track_norm"),
             )?)
         } else {
@@ -357,9 +357,13 @@ impl TrackPolicy {
         Ok((tokens, self.head_tracks(tracks, b)?))
     }
 
-    /// The head's track input (B, sum T*N_v*2) from the per-view (B, T, N_v, 2) tracks: as
-    /// they are, or with `head_plan` their displacement from the first step.
+    /// The head's track input (B, head_track_dim) from the per-view (B, T, N_v, 2) tracks: as
+    /// they are, or with `head_plan` their displacement from the first step (per point, or
+    /// per group of `head_plan_groups`).
     fn head_tracks(&self, tracks: &[Tensor], b: usize) -> Result<Tensor> {
+        if self.cfg.head_plan && !self.cfg.head_plan_groups.is_empty() {
+            return self.plan_summary(tracks, b);
+        }
         let flat: Vec<Tensor> = tracks
             .iter()
             .map(|tr| {
@@ -407,6 +411,39 @@ impl TrackPolicy {
         };
         let y = self.temporal.forward(&x, mask.as_ref(), train)?;
         Ok(y.reshape((b, s, per, tw))?.i((.., .., 0, ..))?)
+    }
+
+    /// Per group of `head_plan_groups` (B, 3T): the group's mean displacement from the first
+    /// step (T x 2) and the change of its spread (T), all groups side by side.
+    fn plan_summary(&self, tracks: &[Tensor], b: usize) -> Result<Tensor> {
+        let t = self.cfg.horizon;
+        let mut parts = Vec::with_capacity(2 * self.cfg.head_plan_groups.len());
+        let mut groups = self.cfg.head_plan_groups.iter();
+        for tr in tracks {
+            let n = tr.dim(2)?;
+            let mut start = 0;
+            while start < n {
+                let size = *groups.next().ok_or_else(|| ModelError::BadInput {
+                    name: "policy tracks (head_plan_groups)",
+                    expected: format!("{} points in all", self.cfg.total_points()),
+                    found: tr.dims().to_vec(),
+                })?;
+                let pos = tr.narrow(2, start, size)?; // (B, T, n, 2)
+                let centroid = pos.mean_keepdim(2)?; // (B, T, 1, 2)
+                let moved = centroid.broadcast_sub(&centroid.narrow(1, 0, 1)?)?;
+                let spread = pos
+                    .broadcast_sub(&centroid)?
+                    .sqr()?
+                    .sum(3)?
+                    .mean(2)?
+                    .sqrt()?; // (B, T)
+                let spread = spread.broadcast_sub(&spread.narrow(1, 0, 1)?)?;
+                parts.push(moved.reshape((b, t * 2))?);
+                parts.push(spread);
+                start += size;
+            }
+        }
+        Ok(Tensor::cat(&parts, 1)?)
     }
 
     /// Head: (R, tw) CLS outputs (none with `head_plan`), (R, sum T*N_v*2) tracks and, with
@@ -865,10 +902,22 @@ mod tests {
     /// actions.
     #[test]
     fn plan_head_reads_the_motion_not_the_scene() {
+        check_plan_head(Vec::new());
+    }
+
+    /// The same with the per-group summary (SAMTM's quotas on the external view, the grid on
+    /// the wrist view).
+    #[test]
+    fn grouped_plan_head_reads_the_motion_not_the_scene() {
+        check_plan_head(vec![16, 8, 8, 32]);
+    }
+
+    fn check_plan_head(groups: Vec<usize>) {
         let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
         cfg.policy.head_proprio = true;
         cfg.policy.head_plan = true;
         cfg.policy.head_track_norm = true;
+        cfg.policy.head_plan_groups = groups;
         let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
         let p = &ck.policy;
         let c = p.config().clone();
@@ -940,5 +989,12 @@ mod tests {
         );
         cfg.policy.head_proprio = true;
         assert!(cfg.policy.validate().is_ok());
+        cfg.policy.head_plan_groups = vec![16, 8, 8, 32];
+        assert!(cfg.policy.validate().is_ok());
+        assert_eq!(cfg.policy.head_track_dim(), 4 * 3 * cfg.policy.horizon);
+        cfg.policy.head_plan_groups = vec![16, 24, 24];
+        assert!(cfg.policy.validate().is_err(), "a group spans two views");
+        cfg.policy.head_plan_groups = vec![16, 8, 8, 16];
+        assert!(cfg.policy.validate().is_err(), "points left out");
     }
 }

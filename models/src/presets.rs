@@ -113,6 +113,7 @@ impl Preset {
                 head_track_norm: false,
                 spatial_token_norm: false,
                 head_plan: false,
+                head_plan_groups: Vec::new(),
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -147,6 +148,7 @@ impl Preset {
                 head_track_norm: false,
                 spatial_token_norm: false,
                 head_plan: false,
+                head_plan_groups: Vec::new(),
             },
         };
         if variant == Variant::Bc {

@@ -96,6 +96,10 @@ struct LoopOpts {
     /// Continue the run in --out from its latest snapshot (its stored arguments win).
     #[arg(long)]
     resume: bool,
+    /// With --resume: continue the stored run to N steps in all (more than it had; the cosine
+    /// schedule is laid over N, a warm restart). Every other stored argument still wins.
+    #[arg(long, requires = "resume")]
+    extend_to: Option<u64>,
     /// No progress bar (for logs); progress goes to the tracing log at DEBUG.
     #[arg(long)]
     quiet: bool,
@@ -136,6 +140,7 @@ impl LoopOpts {
             resume: self.resume,
             quiet: self.quiet,
             stop_at: None,
+            extend_to: self.extend_to,
         }
     }
 
@@ -251,6 +256,11 @@ struct PolicyCmd {
     /// not for BC, which has no plan; docs/training.md).
     #[arg(long)]
     head_plan: bool,
+    /// With --head-plan: the head reads per group of query points (SAMTM's class quotas on a
+    /// mask view, one group per grid view) the mean displacement and the spread's change, 3
+    /// values per step and group, instead of every point's displacement.
+    #[arg(long, requires = "head_plan")]
+    head_plan_summary: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -343,6 +353,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_track_norm = cmd.head_track_norm;
     args.spatial_token_norm = cmd.spatial_token_norm;
     args.head_plan = cmd.head_plan;
+    args.head_plan_summary = cmd.head_plan_summary;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

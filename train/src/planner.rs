@@ -437,6 +437,8 @@ pub fn train_planner(
     } else {
         args
     };
+    let mut args = args;
+    args.train = opts.extended(args.train)?;
     args.config.validate()?;
     let device = Device::Cpu;
     let mut task = PlannerTask::new(args.clone(), device)?;

@@ -74,6 +74,10 @@ pub struct PolicyArgs {
     /// change and the proprio without the TCP position; not the images).
     #[serde(default)]
     pub head_plan: bool,
+    /// With `head_plan`: the head reads per group of query points (the sampling's class quotas
+    /// per mask view, one group per grid view) their mean displacement and spread change.
+    #[serde(default)]
+    pub head_plan_summary: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -107,6 +111,7 @@ impl PolicyArgs {
             head_track_norm: false,
             spatial_token_norm: false,
             head_plan: false,
+            head_plan_summary: false,
             oracle_tracks: false,
             train,
         }
@@ -204,6 +209,21 @@ fn canonical_proprio(cfg: &CheckpointConfig, ep: &Episode, t: usize) -> Option<V
     Some(row)
 }
 
+/// The groups of query points a plan summary averages over, in view order: the class quotas
+/// on a view sampled from masks, the whole grid on a grid view.
+fn plan_groups(cfg: &CheckpointConfig) -> Vec<usize> {
+    let s = &cfg.sampling;
+    let mut groups = Vec::new();
+    for view in &cfg.views {
+        if s.mode == SamplingMode::Masks && !s.grid_roles.contains(&view.role) {
+            groups.extend(s.quotas.iter().map(|q| q.count as usize));
+        } else {
+            groups.push(s.points_per_view as usize);
+        }
+    }
+    groups
+}
+
 /// The checkpoint config of the policy run: the planner's config with the variant's policy
 /// dimensions and sampling, checked against the data (normalisation is filled in later).
 fn resolve_config(
@@ -237,6 +257,9 @@ fn resolve_config(
         Variant::Atm | Variant::Bc => SamplingConfig::atm_grid(),
     };
     policy.num_points = cfg.sampling.points_per_view as usize;
+    if args.head_plan_summary {
+        policy.head_plan_groups = plan_groups(&cfg);
+    }
     let ep = &set.episodes[0];
     let proprio_dim = ep.proprio_dim();
     let groups = policy.proprio_dim();
@@ -808,6 +831,8 @@ pub fn train_policy(
     } else {
         args
     };
+    let mut args = args;
+    args.train = opts.extended(args.train)?;
     let mut task = PolicyTask::new(args.clone(), Device::Cpu)?;
     let varmap = task.varmap.clone();
     let run = train_loop::run_task(&mut task, &varmap, &args.train, &args, out, opts)?;

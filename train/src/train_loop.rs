@@ -71,6 +71,26 @@ pub struct RunOptions {
     pub quiet: bool,
     /// Stop after this step (with a snapshot), as if interrupted; `None` runs to the end.
     pub stop_at: Option<u64>,
+    /// With `resume`: continue the stored run to this many steps instead of its own (more
+    /// than it had; the cosine schedule is then laid over the new total, a warm restart).
+    pub extend_to: Option<u64>,
+}
+
+impl RunOptions {
+    /// The loop config of a resumed run with `extend_to` applied: refused when it is fewer
+    /// steps than the stored run's.
+    pub fn extended(&self, mut cfg: LoopConfig) -> Result<LoopConfig, TrainError> {
+        if let Some(n) = self.extend_to {
+            if n < cfg.steps {
+                return Err(TrainError::Config(format!(
+                    "--extend-to {n} is fewer steps than the stored run's {}",
+                    cfg.steps
+                )));
+            }
+            cfg.steps = n;
+        }
+        Ok(cfg)
+    }
 }
 
 /// What a finished run reports.
@@ -116,10 +136,12 @@ pub fn run<T: Task, A: Serialize + DeserializeOwned + Clone>(
     out: &Path,
     opts: RunOptions,
 ) -> Result<RunSummary, TrainError> {
+    // `extend_to` is already in `cfg` (`RunOptions::extended`).
     let RunOptions {
         resume,
         quiet,
         stop_at,
+        extend_to: _,
     } = opts;
     let run_dir = RunDir::new(out)?;
     let adamw = AdamWConfig {

@@ -17,6 +17,7 @@ const QUIET: RunOptions = RunOptions {
     resume: false,
     quiet: true,
     stop_at: None,
+    extend_to: None,
 };
 
 fn loop_cfg(steps: u64, lr: f64) -> LoopConfig {
@@ -204,6 +205,26 @@ fn resume_continues_exactly_where_the_run_stopped() {
     assert_eq!(losses(&full.run.history), losses(&resumed.run.history));
     assert_eq!(full.val_track_mse, resumed.val_track_mse);
     assert!(part_dir.join("training/latest").is_file());
+
+    // --extend-to continues the finished run past its own steps; fewer steps are refused.
+    let fewer = RunOptions {
+        resume: true,
+        extend_to: Some(6),
+        ..quiet
+    };
+    assert!(train_planner(args(), &part_dir, fewer).is_err());
+    let longer = RunOptions {
+        resume: true,
+        extend_to: Some(18),
+        ..quiet
+    };
+    let extended = train_planner(args(), &part_dir, longer).unwrap();
+    assert_eq!(extended.run.steps, 18);
+    let trained: Vec<u64> = extended.run.history.train.iter().map(|p| p.step).collect();
+    assert!(
+        trained.iter().any(|&s| s > 12) && trained.contains(&12),
+        "the extended run's history {trained:?} continues the stored one"
+    );
 }
 
 /// Issue 12 item 8: with proprio = (0, 0, phase) the action (square 1's next displacement) is

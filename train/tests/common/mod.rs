@@ -334,6 +334,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_track_norm: false,
         spatial_token_norm: false,
         head_plan: false,
+        head_plan_groups: Vec::new(),
     }
 }
 
