@@ -199,7 +199,8 @@ pub struct PolicyConfig {
     /// values) and the change of the group's spread (1: the rms distance to its centroid), 3T
     /// values per group, in place of every point's displacement: a compact plan (the
     /// per-point one is 2,048 inputs for about 400 training frames from 5 demos). Empty: per
-    /// point.
+    /// point. The groups are index ranges: a frame whose sampler redistributed a missing
+    /// class's quota (rare on PullCubeTool's external view) mixes classes in a group.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub head_plan_groups: Vec<usize>,
 }

@@ -446,7 +446,7 @@ impl TrackPolicy {
         Ok(Tensor::cat(&parts, 1)?)
     }
 
-    /// Head: (R, tw) CLS outputs (none with `head_plan`), (R, sum T*N_v*2) tracks and, with
+    /// Head: (R, tw) CLS outputs (none with `head_plan`), (R, head_track_dim) tracks and, with
     /// `head_proprio`, the (R, 2P) proprio features -> (R, k, A).
     fn head(
         &self,
