@@ -502,7 +502,7 @@ impl TrackPolicy {
             return Err(count_error("policy histories", b, histories.len()));
         }
         let tracks = self.check_step(x, b)?;
-        let (tokens, tracks_flat) = self.encode_step(x, &tracks, false)?;
+        let (tokens, tracks_flat) = self.serving_step_parts(x, &tracks, b)?;
         // (B, P) proprio now, for the head and the next step's change.
         let proprio_now = self.proprio_now(x)?;
         let updated = self.pushed_histories(histories, &tokens, proprio_now.as_ref())?;
@@ -534,6 +534,24 @@ impl TrackPolicy {
             *h = u;
         }
         Ok(actions)
+    }
+
+    /// A served step's history tokens (B, tokens_per_step, tw) and the head's track input. A
+    /// plan head reads neither the images nor the history's tokens: its tokens are zeros (the
+    /// history keeps the proprio it does read) and the image encoders and the spatial
+    /// transformer are skipped, as in training.
+    fn serving_step_parts(
+        &self,
+        x: &PolicyStepInput,
+        tracks: &[Tensor],
+        b: usize,
+    ) -> Result<(Tensor, Tensor)> {
+        if self.cfg.head_plan {
+            let shape = (b, self.cfg.tokens_per_step(), self.cfg.temporal_width);
+            let tokens = Tensor::zeros(shape, DType::F32, x.task.device())?;
+            return Ok((tokens, self.head_tracks(tracks, b)?));
+        }
+        self.encode_step(x, tracks, false)
     }
 
     /// The temporal transformer's newest action-CLS output of every session (B, tw), run once
@@ -571,7 +589,7 @@ impl TrackPolicy {
             return Err(count_error("policy histories", b, histories.len()));
         }
         let tracks = self.check_step(x, b)?;
-        let (tokens, _) = self.encode_step(x, &tracks, false)?;
+        let (tokens, _) = self.serving_step_parts(x, &tracks, b)?;
         let proprio_now = self.proprio_now(x)?;
         let updated = self.pushed_histories(histories, &tokens, proprio_now.as_ref())?;
         for (h, u) in histories.iter_mut().zip(updated) {
