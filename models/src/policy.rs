@@ -824,25 +824,7 @@ mod tests {
         let ck = Checkpoint::init_with_config(cfg, 3, &Device::Cpu).expect("init");
         let p = &ck.policy;
         let c = p.config().clone();
-        let b = 6;
-        let dev = Device::Cpu;
-        let images: Vec<Tensor> = (0..c.num_views)
-            .map(|_| {
-                Tensor::rand(0f32, 255f32, (b, 3, c.image_size, c.image_size), &dev).expect("img")
-            })
-            .collect();
-        let tracks: Vec<Tensor> = (0..c.num_views)
-            .map(|v| {
-                Tensor::rand(0f32, 1f32, (b, c.horizon, c.points_of_view(v), 2), &dev)
-                    .expect("tracks")
-            })
-            .collect();
-        let proprio: Vec<Tensor> = c
-            .proprio_dims
-            .iter()
-            .map(|&d| Tensor::randn(0f32, 1f32, (b, d), &dev).expect("proprio"))
-            .collect();
-        let task = Tensor::zeros((b, c.task_dim), DType::F32, &dev).expect("task");
+        let (images, tracks, proprio, task) = random_step(&c, 6);
         let x = PolicyStepInput {
             images: &images,
             tracks: &tracks,
