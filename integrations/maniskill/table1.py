@@ -143,6 +143,10 @@ class Experiment:
                "--batch", str(self.a.planner_batch), "--lr", str(self.a.planner_lr),
                "--warmup", "100", "--val-every", "500", "--checkpoint-every", "100",
                "--max-val-samples", "256", "--quiet"]
+        if self.a.planner_dims:
+            cmd += ["--dims", self.a.planner_dims]
+        if not self.a.planner_regularise:
+            cmd.append("--no-augment")
         if os.path.exists(os.path.join(out, "training", "latest")):
             cmd.append("--resume")
             # A run stored with fewer steps than asked for is continued to them (a warm restart
@@ -151,7 +155,8 @@ class Experiment:
                 cmd += ["--extend-to", str(self.a.planner_steps)]
         t0 = time.time()
         run(cmd, self.path("logs", f"planner-{variant}.log"), env=TRAIN_ENV)
-        mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "last_run_s": round(time.time() - t0)})
+        mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "dims": self.a.planner_dims,
+                        "regularise": self.a.planner_regularise, "last_run_s": round(time.time() - t0)})
 
     def policy(self, name: str, variant: str, demos: int, steps: int, val_episodes: int) -> None:
         out = self.path("policies", name)
@@ -331,6 +336,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--planner-steps", type=int, default=3000)
     p.add_argument("--planner-batch", type=int, default=32)
     p.add_argument("--planner-lr", type=float, default=5e-4)
+    p.add_argument("--planner-dims", default=None,
+                   help="planner dimensions JSON (samtm-train planner --dims) instead of samtm-small's")
+    p.add_argument("--planner-regularise", action=argparse.BooleanOptionalAction, default=True,
+                   help="--no-planner-regularise trains the planners without augmentation (and, with "
+                        "--planner-dims, whatever dropout and mask_ratio the file sets): session 16 measured "
+                        "them underfitting, validation no worse than training")
     p.add_argument("--policy-steps", type=int, default=1300)
     p.add_argument("--policy-batch", type=int, default=16,
                    help="windows per policy step (16 windows x 2 steps: the 32 frames per step of earlier runs)")

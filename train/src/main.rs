@@ -329,6 +329,25 @@ fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
         fmt(report.val_still_mse),
         fmt(report.val_recon_mse)
     );
+    let part = |name: &str| fmt(report.run.final_val_part(name));
+    println!(
+        "planner: moving points: track MSE {} (standing still: {}); displacement from the first step {} (no motion: {}); first-step MSE {}",
+        part("moving_track_mse"),
+        part("moving_still_track_mse"),
+        part("moving_displacement_mse"),
+        part("moving_no_motion_displacement_mse"),
+        part("start_track_mse")
+    );
+    if let Some(val) = &report.run.final_val {
+        for (name, mse) in &val.parts {
+            if let Some(group) = name.strip_prefix("group_displacement_mse:") {
+                println!(
+                    "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {})",
+                    part(&format!("group_no_motion_displacement_mse:{group}"))
+                );
+            }
+        }
+    }
     println!("wrote {}", cmd.out.display());
     Ok(())
 }

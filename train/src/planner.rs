@@ -80,6 +80,9 @@ struct HostBatch {
     points: Vec<f32>,
     tracks: Vec<f32>,
     weights: Vec<f32>,
+    /// Per sample: its view; per point: its class label (0 = grid).
+    views: Vec<u8>,
+    labels: Vec<u8>,
     len: usize,
 }
 
@@ -224,6 +227,8 @@ impl PlannerTask {
         aug.apply_image(0, &mut self.rgb, size, size);
         let points_start = batch.points.len();
         batch.points.extend_from_slice(&self.q.xy);
+        batch.labels.extend_from_slice(&self.q.labels);
+        batch.views.push(s.view);
         // Points are normalised, so the shift in pixels of the network image applies as is.
         aug.apply_points(0, &mut batch.points[points_start..], size, size);
         aug.apply_points(0, &mut batch.tracks[track_start..], size, size);
@@ -279,6 +284,94 @@ fn moving_weights(batch: &HostBatch, horizon: usize, min_travel: f32) -> Vec<f32
     out
 }
 
+/// Error of a group's mean displacement from its first step (what a plan-summary policy head
+/// reads), per (view, class label) of the query points, beside the "no motion" baseline.
+#[derive(Debug, Default)]
+struct GroupDisplacement {
+    /// (view, label) -> (squared error, squared true displacement, samples)
+    sums: std::collections::BTreeMap<(u8, u8), (f64, f64, usize)>,
+}
+
+impl GroupDisplacement {
+    /// `pred` is the batch's (B, T, N, 2) prediction, flattened like `batch.tracks`.
+    fn add(&mut self, batch: &HostBatch, pred: &[f32], horizon: usize) {
+        let n = batch.weights.len() / batch.len.max(1);
+        for b in 0..batch.len {
+            let labels = &batch.labels[b * n..(b + 1) * n];
+            let mut seen: Vec<u8> = labels.to_vec();
+            seen.sort_unstable();
+            seen.dedup();
+            for label in seen {
+                let members: Vec<usize> = (0..n)
+                    .filter(|&p| labels[p] == label && batch.weights[b * n + p] > 0.0)
+                    .collect();
+                if members.is_empty() {
+                    continue;
+                }
+                let k = members.len() as f64;
+                let mean = |v: &[f32], t: usize, c: usize| -> f64 {
+                    members
+                        .iter()
+                        .map(|&p| {
+                            let at = |t: usize| f64::from(v[((b * horizon + t) * n + p) * 2 + c]);
+                            at(t) - at(0)
+                        })
+                        .sum::<f64>()
+                        / k
+                };
+                let (mut se, mut zero) = (0f64, 0f64);
+                for t in 0..horizon {
+                    for c in 0..2 {
+                        let truth = mean(&batch.tracks, t, c);
+                        se += (mean(pred, t, c) - truth).powi(2);
+                        zero += truth.powi(2);
+                    }
+                }
+                let e = self.sums.entry((batch.views[b], label)).or_default();
+                let denom = (2 * horizon) as f64;
+                e.0 += se / denom;
+                e.1 += zero / denom;
+                e.2 += 1;
+            }
+        }
+    }
+
+    fn parts(&self, name: impl Fn(u8, u8) -> String) -> Vec<(String, f64)> {
+        let mut out = Vec::new();
+        for (&(view, label), &(se, zero, count)) in &self.sums {
+            let c = count.max(1) as f64;
+            let group = name(view, label);
+            out.push((format!("group_displacement_mse:{group}"), se / c));
+            out.push((
+                format!("group_no_motion_displacement_mse:{group}"),
+                zero / c,
+            ));
+        }
+        out
+    }
+}
+
+impl PlannerTask {
+    /// "view/class" for a validation group (the grid's label is 0).
+    fn group_name(&self, view: u8, label: u8) -> String {
+        let cfg = &self.args.config;
+        let view_name = cfg
+            .views
+            .get(usize::from(view))
+            .map_or_else(|| format!("view{view}"), |v| v.name.clone());
+        let class = if label == 0 {
+            "grid".to_string()
+        } else {
+            cfg.sampling
+                .quotas
+                .iter()
+                .find(|q| q.label == label)
+                .map_or_else(|| format!("label{label}"), |q| q.name.clone())
+        };
+        format!("{view_name}/{class}")
+    }
+}
+
 impl Task for PlannerTask {
     fn kind(&self) -> &'static str {
         "planner"
@@ -328,6 +421,10 @@ impl Task for PlannerTask {
         // The same two errors on the moving points only (ground truth travels > 2 px over the
         // horizon): most points of a scene stand still, which flatters "points stand still".
         let (mut moving, mut moving_still, mut moving_w) = (0f64, 0f64, 0f64);
+        // What a plan-head policy reads: the displacement from the track's first step (the
+        // start's own error cancels), on the moving points; its "still" baseline is zero motion.
+        let (mut moving_disp, mut moving_disp_still, mut start) = (0f64, 0f64, 0f64);
+        let mut groups = GroupDisplacement::default();
         let val = self.val.clone();
         let none = SampleAugment::none(1);
         for chunk in val.chunks(self.args.batch.max(1)) {
@@ -354,7 +451,31 @@ impl Task for PlannerTask {
                 moving_still += w_sum
                     * f64::from(Self::track_mse(&still_pred, &tracks, &mwt)?.to_scalar::<f32>()?);
                 moving_w += w_sum;
+                let disp = |t: &Tensor| -> candle_core::Result<Tensor> {
+                    t.broadcast_sub(&t.narrow(1, 0, 1)?)
+                };
+                let true_disp = disp(&tracks)?;
+                moving_disp += w_sum
+                    * f64::from(
+                        Self::track_mse(&disp(&out.tracks)?, &true_disp, &mwt)?
+                            .to_scalar::<f32>()?,
+                    );
+                moving_disp_still += w_sum
+                    * f64::from(
+                        Self::track_mse(&true_disp.zeros_like()?, &true_disp, &mwt)?
+                            .to_scalar::<f32>()?,
+                    );
             }
+            start += k * f64::from(
+                Self::track_mse(
+                    &out.tracks.narrow(1, 0, 1)?,
+                    &tracks.narrow(1, 0, 1)?,
+                    &weights,
+                )?
+                .to_scalar::<f32>()?,
+            );
+            let pred = out.tracks.flatten_all()?.to_vec1::<f32>()?;
+            groups.add(&batch, &pred, horizon);
             if let Some(r) = &out.recon {
                 let e = (r - self.planner.target_patches(&image)?)?
                     .sqr()?
@@ -365,9 +486,10 @@ impl Task for PlannerTask {
         }
         let n = n.max(1) as f64;
         let (track, still, recon) = (track / n, still / n, recon / n);
+        let group_parts = groups.parts(|view, label| self.group_name(view, label));
         Ok(Some(ValLoss {
             loss: self.args.track_weight * track + self.args.recon_weight * recon,
-            parts: vec![
+            parts: [
                 ("track_mse".into(), track),
                 ("recon_mse".into(), recon),
                 ("still_track_mse".into(), still),
@@ -376,7 +498,19 @@ impl Task for PlannerTask {
                     "moving_still_track_mse".into(),
                     moving_still / moving_w.max(1e-12),
                 ),
-            ],
+                ("start_track_mse".into(), start / n),
+                (
+                    "moving_displacement_mse".into(),
+                    moving_disp / moving_w.max(1e-12),
+                ),
+                (
+                    "moving_no_motion_displacement_mse".into(),
+                    moving_disp_still / moving_w.max(1e-12),
+                ),
+            ]
+            .into_iter()
+            .chain(group_parts)
+            .collect(),
         }))
     }
 
@@ -450,4 +584,49 @@ pub fn train_planner(
         val_recon_mse: run.final_val_part("recon_mse"),
         run,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The metric is about a group's mean motion: two gripper points whose errors cancel give a
+    /// perfect group, a point without ground truth (weight 0) is left out, and the baseline is the
+    /// true mean displacement's square.
+    #[test]
+    fn group_displacement_scores_the_mean_motion_of_each_class() {
+        // One sample, horizon 2, points: gripper (1), gripper (1), grid (0), gripper without
+        // ground truth; layout (B, T, N, 2).
+        let at0 = [0.5f32, 0.5, 0.3, 0.3, 0.7, 0.7, 0.1, 0.1];
+        let truth_t1 = [0.6f32, 0.5, 0.4, 0.3, 0.7, 0.7, 0.1, 0.1];
+        let pred_t1 = [0.7f32, 0.5, 0.3, 0.3, 0.7, 0.7, 0.9, 0.9];
+        let batch = HostBatch {
+            tracks: [at0, truth_t1].concat(),
+            weights: vec![1.0, 1.0, 1.0, 0.0],
+            views: vec![0],
+            labels: vec![1, 1, 0, 1],
+            len: 1,
+            ..HostBatch::default()
+        };
+        let mut groups = GroupDisplacement::default();
+        groups.add(&batch, &[at0, pred_t1].concat(), 2);
+        let parts: std::collections::HashMap<_, _> = groups
+            .parts(|view, label| format!("{view}/{label}"))
+            .into_iter()
+            .collect();
+        let get = |k: &str| parts.get(k).copied().unwrap_or(f64::NAN);
+        assert!(get("group_displacement_mse:0/1").abs() < 1e-12);
+        // The true mean motion: +0.1 in x at t = 1, over 2 steps x 2 coordinates.
+        assert!((get("group_no_motion_displacement_mse:0/1") - 0.01 / 4.0).abs() < 1e-9);
+        assert_eq!(get("group_no_motion_displacement_mse:0/0"), 0.0);
+        // A wrong mean motion is scored.
+        let mut wrong = GroupDisplacement::default();
+        wrong.add(&batch, &[at0, at0].concat(), 2);
+        let parts = wrong.parts(|view, label| format!("{view}/{label}"));
+        let mse = parts
+            .iter()
+            .find(|p| p.0 == "group_displacement_mse:0/1")
+            .map(|p| p.1);
+        assert!(mse.is_some_and(|m| (m - 0.01 / 4.0).abs() < 1e-9));
+    }
 }
