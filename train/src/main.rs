@@ -62,8 +62,33 @@ enum Command {
     Planner(PlannerCmd),
     /// Train the track-guided policy (Eq. 2) with a frozen planner.
     Policy(PolicyCmd),
+    /// Score a trained planner on its run's validation samples (no training): track errors,
+    /// moving points, and per group of points the mean displacement a plan-summary head reads.
+    ScorePlanner(ScorePlannerCmd),
     /// Training samples per second, candle vs the PyTorch reference, same batch.
     Bench(samtm_train::bench::BenchArgs),
+}
+
+#[derive(Args, Debug)]
+struct ScorePlannerCmd {
+    /// A planner folder written by `samtm-train planner` (with its training/ snapshots).
+    #[arg(long)]
+    planner: PathBuf,
+    /// The episode folder, where it is no longer the one the run stored.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Score these episodes (file-name order, `A..B`, B excluded) instead of the run's
+    /// validation split, e.g. `0..8` for the policies' demos.
+    #[arg(long, value_parser = parse_range)]
+    episodes: Option<std::ops::Range<usize>>,
+}
+
+fn parse_range(s: &str) -> Result<std::ops::Range<usize>, String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("{s:?}: expected A..B"))?;
+    let num = |x: &str| x.trim().parse::<usize>().map_err(|e| format!("{s:?}: {e}"));
+    Ok(num(a)?..num(b)?)
 }
 
 /// Options of the shared training loop.
@@ -243,6 +268,10 @@ struct PolicyCmd {
     /// planner) instead of the planner's; the served checkpoint still runs its planner.
     #[arg(long)]
     oracle_tracks: bool,
+    /// The training demos get their query points' ground-truth tracks, the validation demos
+    /// the planner's (as served): the head learns from clean plans, is scored on predicted ones.
+    #[arg(long, conflicts_with = "oracle_tracks")]
+    oracle_tracks_in_training: bool,
     /// A BatchNorm on the head's track input (the tracks' spread is small in 0..1 image
     /// coordinates; docs/training.md).
     #[arg(long)]
@@ -329,24 +358,8 @@ fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
         fmt(report.val_still_mse),
         fmt(report.val_recon_mse)
     );
-    let part = |name: &str| fmt(report.run.final_val_part(name));
-    println!(
-        "planner: moving points: track MSE {} (standing still: {}); displacement from the first step {} (no motion: {}); first-step MSE {}",
-        part("moving_track_mse"),
-        part("moving_still_track_mse"),
-        part("moving_displacement_mse"),
-        part("moving_no_motion_displacement_mse"),
-        part("start_track_mse")
-    );
     if let Some(val) = &report.run.final_val {
-        for (name, mse) in &val.parts {
-            if let Some(group) = name.strip_prefix("group_displacement_mse:") {
-                println!(
-                    "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {})",
-                    part(&format!("group_no_motion_displacement_mse:{group}"))
-                );
-            }
-        }
+        print_planner_validation(val);
     }
     println!("wrote {}", cmd.out.display());
     Ok(())
@@ -369,6 +382,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_proprio = cmd.head_proprio;
     args.track_samplings = cmd.track_samplings;
     args.oracle_tracks = cmd.oracle_tracks;
+    args.oracle_tracks_in_training = cmd.oracle_tracks_in_training;
     args.head_track_norm = cmd.head_track_norm;
     args.spatial_token_norm = cmd.spatial_token_norm;
     args.head_plan = cmd.head_plan;
@@ -398,6 +412,36 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The planner's validation figures beyond the headline: moving points, first step, groups.
+fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
+    let get = |name: &str| val.parts.iter().find(|p| p.0 == name).map(|p| p.1);
+    let part = |name: &str| fmt(get(name));
+    println!(
+        "planner: all points: track MSE {} (standing still: {}); first-step MSE {}",
+        part("track_mse"),
+        part("still_track_mse"),
+        part("start_track_mse")
+    );
+    println!(
+        "planner: moving points: track MSE {} (standing still: {}); displacement from the first step {} (no motion: {})",
+        part("moving_track_mse"),
+        part("moving_still_track_mse"),
+        part("moving_displacement_mse"),
+        part("moving_no_motion_displacement_mse"),
+    );
+    for (name, mse) in &val.parts {
+        if let Some(group) = name.strip_prefix("group_displacement_mse:") {
+            let base = get(&format!("group_no_motion_displacement_mse:{group}"));
+            let share = base.filter(|b| *b > 0.0).map(|b| 1.0 - mse / b);
+            println!(
+                "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {}; motion predicted: {})",
+                fmt(base),
+                share.map_or_else(|| "n/a".into(), |s| format!("{:.0} %", 100.0 * s))
+            );
+        }
+    }
+}
+
 fn fmt(v: Option<f64>) -> String {
     v.map_or_else(
         || "n/a (no validation episodes)".into(),
@@ -420,6 +464,12 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Planner(cmd) => run_planner(cmd),
         Command::Policy(cmd) => run_policy(cmd),
+        Command::ScorePlanner(cmd) => {
+            let val = samtm_train::planner::score_planner(&cmd.planner, cmd.data, cmd.episodes)?;
+            println!("planner {}:", cmd.planner.display());
+            print_planner_validation(&val);
+            Ok(())
+        }
         Command::Bench(args) => Ok(samtm_train::bench::run(&args)?),
     }
 }

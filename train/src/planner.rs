@@ -586,6 +586,52 @@ pub fn train_planner(
     })
 }
 
+/// Scores a trained planner folder on the validation samples of the run that trained it (its
+/// stored arguments: the same split, sampling and seeds), without training: what
+/// [`PlannerTask::validate`] reports at the end of a run. `data` replaces the stored data folder
+/// (the episodes moved); the split needs the same episode files. `episodes` scores these
+/// episode indices (file-name order) instead of the run's validation split, e.g. the policies'
+/// few action-labelled demos, which the planner may have trained on.
+pub fn score_planner(
+    dir: &Path,
+    data: Option<PathBuf>,
+    episodes: Option<std::ops::Range<usize>>,
+) -> Result<ValLoss, TrainError> {
+    let _span = tracing::info_span!("score_planner", dir = %dir.display()).entered();
+    let mut args: PlannerArgs = crate::resume::stored_args(dir, "planner")?.ok_or_else(|| {
+        TrainError::Config(format!(
+            "{} has no training snapshot (training/latest): its validation split is unknown",
+            dir.display()
+        ))
+    })?;
+    if let Some(data) = data {
+        args.data = data;
+    }
+    // The exported weights, not the stored run's initialisation.
+    args.config = CheckpointConfig::read(dir)?;
+    args.init = Some(dir.to_path_buf());
+    let max_samples = args.max_val_samples;
+    let mut task = PlannerTask::new(args, Device::Cpu)?;
+    if let Some(range) = episodes {
+        if range.is_empty() || range.end > task.set.len() {
+            return Err(TrainError::Config(format!(
+                "episodes {range:?}: the folder has {} episodes",
+                task.set.len()
+            )));
+        }
+        let chosen: Vec<usize> = range.collect();
+        let total = samples_of(&task.set, &chosen, 1).len();
+        task.val = samples_of(&task.set, &chosen, total.div_ceil(max_samples.max(1)));
+        task.val.truncate(max_samples);
+    }
+    task.validate()?.ok_or_else(|| {
+        TrainError::Config(format!(
+            "{}: the run has no validation episodes",
+            dir.display()
+        ))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

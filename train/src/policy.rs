@@ -83,6 +83,11 @@ pub struct PolicyArgs {
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
     #[serde(default)]
     pub oracle_tracks: bool,
+    /// The training demos get the ground-truth tracks of their query points, the validation
+    /// demos the frozen planner's (as served): the head learns the inverse model from clean
+    /// plans and is scored on the planner's.
+    #[serde(default)]
+    pub oracle_tracks_in_training: bool,
     pub train: LoopConfig,
 }
 
@@ -113,6 +118,7 @@ impl PolicyArgs {
             head_plan: false,
             head_plan_summary: false,
             oracle_tracks: false,
+            oracle_tracks_in_training: false,
             train,
         }
     }
@@ -390,7 +396,7 @@ impl PolicyTask {
                     &mut queries,
                     args.train.seed,
                     samplings,
-                    args.oracle_tracks,
+                    args.oracle_tracks || (args.oracle_tracks_in_training && !val_eps.contains(&e)),
                     &device,
                 )?
             };

@@ -17,7 +17,9 @@ pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option
     let Some(snapshot) = run_dir.latest()? else {
         return Ok(None);
     };
-    let state: TrainState<A> = RunDir::read_state(&snapshot)?;
+    // The kind first, so that another kind of run is named as such (its arguments would not
+    // parse as this kind's).
+    let state: TrainState<serde_json::Value> = RunDir::read_state(&snapshot)?;
     if state.kind != kind {
         return Err(TrainError::Config(format!(
             "{} holds a {} run, not a {kind} run",
@@ -26,5 +28,8 @@ pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option
         )));
     }
     tracing::info!(step = state.step, "resuming with the stored arguments");
-    Ok(Some(state.args))
+    let path = snapshot.join(crate::run_dir::STATE_FILE);
+    serde_json::from_value(state.args)
+        .map(Some)
+        .map_err(|source| TrainError::Json { path, source })
 }

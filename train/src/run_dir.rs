@@ -20,7 +20,7 @@ use crate::rng::RngState;
 
 const MODEL_FILE: &str = "model.safetensors";
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-const STATE_FILE: &str = "state.json";
+pub(crate) const STATE_FILE: &str = "state.json";
 const LATEST_FILE: &str = "latest";
 
 /// What `state.json` holds.

@@ -9,7 +9,7 @@ mod common;
 
 use samtm_models::{Checkpoint, Variant};
 use samtm_train::augment::AugmentConfig;
-use samtm_train::planner::{train_planner, PlannerArgs};
+use samtm_train::planner::{score_planner, train_planner, PlannerArgs};
 use samtm_train::policy::{train_policy, PolicyArgs};
 use samtm_train::train_loop::{LoopConfig, RunOptions};
 
@@ -93,6 +93,20 @@ fn planner_and_policy_learn_the_synthetic_task() {
     assert!(planner_dir.join("planner.safetensors").is_file());
     assert!(planner_dir.join("loss.png").is_file());
 
+    // Scoring the folder afterwards repeats the run's final validation (same split and seeds)
+    // and reports the per-group figures.
+    let scored = score_planner(&planner_dir, None, None).unwrap();
+    let part = |name: &str| scored.parts.iter().find(|p| p.0 == name).map(|p| p.1);
+    let rescored = part("track_mse").unwrap();
+    assert!(
+        (rescored - track).abs() <= 1e-6 * track.max(1e-12),
+        "score {rescored} vs the run's {track}"
+    );
+    assert!(scored
+        .parts
+        .iter()
+        .any(|p| p.0.starts_with("group_displacement_mse:")));
+
     // Policy (samtm variant, frozen planner): the first 12 demos, 2 held out.
     let policy_dir = tmp.path().join("policy");
     let (_, mse, base) = train_small_policy(
@@ -107,6 +121,11 @@ fn planner_and_policy_learn_the_synthetic_task() {
         mse < 0.5 * base,
         "action MSE {mse} not below half of {base}"
     );
+    // A policy run is not a planner run: refused, naming what the folder holds.
+    let err = score_planner(&policy_dir, None, None)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("policy run"), "{err}");
 
     // The same with the head reading the proprio and its change, both BatchNorms (the head's
     // tracks, the spatial token) and three cached query samplings per frame (one drawn per
