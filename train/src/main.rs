@@ -427,7 +427,7 @@ fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
         part("moving_track_mse"),
         part("moving_still_track_mse"),
         part("moving_displacement_mse"),
-        part("moving_no_motion_displacement_mse"),
+        part("moving_still_track_mse"),
     );
     for (name, mse) in &val.parts {
         if let Some(group) = name.strip_prefix("group_displacement_mse:") {

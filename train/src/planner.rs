@@ -422,8 +422,9 @@ impl Task for PlannerTask {
         // horizon): most points of a scene stand still, which flatters "points stand still".
         let (mut moving, mut moving_still, mut moving_w) = (0f64, 0f64, 0f64);
         // What a plan-head policy reads: the displacement from the track's first step (the
-        // start's own error cancels), on the moving points; its "still" baseline is zero motion.
-        let (mut moving_disp, mut moving_disp_still, mut start) = (0f64, 0f64, 0f64);
+        // start's own error cancels), on the moving points. Its "no motion" baseline is
+        // `moving_still_track_mse`: a true track starts exactly at its query point.
+        let (mut moving_disp, mut start) = (0f64, 0f64);
         let mut groups = GroupDisplacement::default();
         let val = self.val.clone();
         let none = SampleAugment::none(1);
@@ -454,15 +455,9 @@ impl Task for PlannerTask {
                 let disp = |t: &Tensor| -> candle_core::Result<Tensor> {
                     t.broadcast_sub(&t.narrow(1, 0, 1)?)
                 };
-                let true_disp = disp(&tracks)?;
                 moving_disp += w_sum
                     * f64::from(
-                        Self::track_mse(&disp(&out.tracks)?, &true_disp, &mwt)?
-                            .to_scalar::<f32>()?,
-                    );
-                moving_disp_still += w_sum
-                    * f64::from(
-                        Self::track_mse(&true_disp.zeros_like()?, &true_disp, &mwt)?
+                        Self::track_mse(&disp(&out.tracks)?, &disp(&tracks)?, &mwt)?
                             .to_scalar::<f32>()?,
                     );
             }
@@ -502,10 +497,6 @@ impl Task for PlannerTask {
                 (
                     "moving_displacement_mse".into(),
                     moving_disp / moving_w.max(1e-12),
-                ),
-                (
-                    "moving_no_motion_displacement_mse".into(),
-                    moving_disp_still / moving_w.max(1e-12),
                 ),
             ]
             .into_iter()
