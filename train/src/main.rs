@@ -414,8 +414,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
 
 /// The planner's validation figures beyond the headline: moving points, first step, groups.
 fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
-    let get = |name: &str| val.parts.iter().find(|p| p.0 == name).map(|p| p.1);
-    let part = |name: &str| fmt(get(name));
+    let part = |name: &str| fmt(val.part(name));
     println!(
         "planner: all points: track MSE {} (standing still: {}); first-step MSE {}",
         part("track_mse"),
@@ -431,7 +430,7 @@ fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
     );
     for (name, mse) in &val.parts {
         if let Some(group) = name.strip_prefix("group_displacement_mse:") {
-            let base = get(&format!("group_no_motion_displacement_mse:{group}"));
+            let base = val.part(&format!("group_no_motion_displacement_mse:{group}"));
             let share = base.filter(|b| *b > 0.0).map(|b| 1.0 - mse / b);
             println!(
                 "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {}; motion predicted: {})",

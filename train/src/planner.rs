@@ -120,6 +120,17 @@ pub struct PlannerReport {
     pub val_recon_mse: Option<f64>,
 }
 
+/// At most `max` samples of `episodes`, evenly strided over all their steps (validation).
+fn spread_samples(set: &EpisodeSet, episodes: &[usize], max: usize) -> Vec<Sample> {
+    if episodes.is_empty() {
+        return Vec::new();
+    }
+    let total = samples_of(set, episodes, 1).len();
+    let mut out = samples_of(set, episodes, total.div_ceil(max.max(1)));
+    out.truncate(max);
+    out
+}
+
 fn samples_of(set: &EpisodeSet, episodes: &[usize], stride: usize) -> Vec<Sample> {
     let mut out = Vec::new();
     for &e in episodes {
@@ -144,13 +155,7 @@ impl PlannerTask {
         check_sampling(&args.config, &set)?;
         let split = split_episodes(set.len(), args.val_fraction, args.train.seed);
         let train = samples_of(&set, &split.train, 1);
-        let mut val = Vec::new();
-        if !split.val.is_empty() {
-            let total = samples_of(&set, &split.val, 1).len();
-            let stride = total.div_ceil(args.max_val_samples.max(1));
-            val = samples_of(&set, &split.val, stride);
-            val.truncate(args.max_val_samples);
-        }
+        let val = spread_samples(&set, &split.val, args.max_val_samples);
         if train.is_empty() {
             return Err(TrainError::Config("no training samples".into()));
         }
@@ -611,9 +616,7 @@ pub fn score_planner(
             )));
         }
         let chosen: Vec<usize> = range.collect();
-        let total = samples_of(&task.set, &chosen, 1).len();
-        task.val = samples_of(&task.set, &chosen, total.div_ceil(max_samples.max(1)));
-        task.val.truncate(max_samples);
+        task.val = spread_samples(&task.set, &chosen, max_samples);
     }
     task.validate()?.ok_or_else(|| {
         TrainError::Config(format!(

@@ -50,6 +50,13 @@ pub struct ValLoss {
     pub parts: Vec<(String, f64)>,
 }
 
+impl ValLoss {
+    /// A named part (`track_mse`, `action_mse`, ...).
+    pub fn part(&self, name: &str) -> Option<f64> {
+        self.parts.iter().find(|p| p.0 == name).map(|p| p.1)
+    }
+}
+
 /// What a trainer provides to the loop.
 pub trait Task {
     /// `planner` or `policy`.
@@ -106,9 +113,7 @@ pub struct RunSummary {
 impl RunSummary {
     /// A named part of the final validation loss (`track_mse`, `action_mse`, ...).
     pub fn final_val_part(&self, name: &str) -> Option<f64> {
-        self.final_val
-            .as_ref()
-            .and_then(|v| v.parts.iter().find(|p| p.0 == name).map(|p| p.1))
+        self.final_val.as_ref().and_then(|v| v.part(name))
     }
 }
 

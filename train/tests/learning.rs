@@ -96,8 +96,7 @@ fn planner_and_policy_learn_the_synthetic_task() {
     // Scoring the folder afterwards repeats the run's final validation (same split and seeds)
     // and reports the per-group figures.
     let scored = score_planner(&planner_dir, None, None).unwrap();
-    let part = |name: &str| scored.parts.iter().find(|p| p.0 == name).map(|p| p.1);
-    let rescored = part("track_mse").unwrap();
+    let rescored = scored.part("track_mse").unwrap();
     assert!(
         (rescored - track).abs() <= 1e-6 * track.max(1e-12),
         "score {rescored} vs the run's {track}"
