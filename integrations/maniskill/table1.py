@@ -231,6 +231,25 @@ class Experiment:
         run([sys.executable, os.path.join(HERE, "table1_results.py"), "--data", self.data,
              "--out", os.path.abspath(self.a.results), "--horizon", str(self.a.horizon)])
 
+    def reopen_short_planners(self) -> None:
+        """A planner finished with fewer steps than --planner-steps asks for is not done: its
+        done.json goes, so that its stage continues it (`planner` adds --extend-to). Policies
+        already trained on the shorter planner are named, not deleted."""
+        for variant in ("samtm", "atm"):
+            out = self.path("planners", variant)
+            if not done(out):
+                continue
+            with open(os.path.join(out, "done.json")) as f:
+                steps = int(json.load(f).get("steps", 0))
+            if steps >= self.a.planner_steps:
+                continue
+            os.remove(os.path.join(out, "done.json"))
+            log(f"planner-{variant}: done with {steps} steps; continuing to {self.a.planner_steps}")
+            stale = [n for n in os.listdir(self.path("policies")) if done(self.path("policies", n))] \
+                if os.path.isdir(self.path("policies")) else []
+            if stale:
+                log(f"  policies done on the shorter planners (delete them to retrain): {', '.join(sorted(stale))}")
+
     # -- order --------------------------------------------------------------------------------
     def stages(self):
         """(name, folder with done.json or None, function, stages it needs), in run order."""
@@ -423,6 +442,7 @@ def main(argv=None) -> int:
     # The whole workspace, as the README builds it: `-p samtm-train -p samtm-service` alone
     # unifies other dependency features and rebuilds candle and the tokenizer (minutes).
     run(["cargo", "build", "--release", "-q", "--workspace"])
+    exp.reopen_short_planners()
     schedule(exp.stages(), args.jobs, args.until, args.only, skip)
     return 0
 

@@ -32,8 +32,38 @@ trait Elem:
 
 impl Elem for f32 {
     fn erf(self) -> Self {
-        candle_core::cpu::erf::erf_f32(self)
+        erf_f32_rational(self)
     }
+}
+
+/// erf for f32 as x P(x^2) / Q(x^2) on |x| <= 4 (erf(4) = 1 - 1.5e-8), fitted here by
+/// iteratively reweighted least squares; maximum absolute error 4e-7 in f32 arithmetic
+/// (`erf_f32_rational_is_close_to_erf`). No branches and no calls, so GELU's loops vectorise;
+/// candle's `erf_f32` (libm) was 5-12 % of a planner training step. Q has positive coefficients
+/// only, so it has no pole for x^2 >= 0.
+#[inline(always)]
+fn erf_f32_rational(x: f32) -> f32 {
+    const P: [f32; 6] = [
+        std::f32::consts::FRAC_2_SQRT_PI, // erf'(0)
+        0.194_368_8,
+        0.053_214_71,
+        0.003_921_373,
+        0.000_285_895_2,
+        1.985_672_5e-6,
+    ];
+    const Q: [f32; 6] = [
+        1.0,
+        0.505_586_74,
+        0.115_695,
+        0.015_280_752,
+        0.001_195_811_1,
+        3.748_038_2e-5,
+    ];
+    let a = x.abs().min(4.0);
+    let y = a * a;
+    let p = ((((P[5] * y + P[4]) * y + P[3]) * y + P[2]) * y + P[1]) * y + P[0];
+    let q = ((((Q[5] * y + Q[4]) * y + Q[3]) * y + Q[2]) * y + Q[1]) * y + Q[0];
+    (a * p / q).min(1.0).copysign(x)
 }
 
 impl Elem for f64 {
@@ -1490,6 +1520,206 @@ pub fn matmul_frozen_input(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Dense layer y = x W^T + b over the last dim of x, as one graph node. Composed from candle ops
+// it was five (reshape, transpose, matmul, broadcast add, reshape), and candle's backward gives
+// every node a zero-filled gradient buffer plus an add, and sums the bias gradient with a
+// strided reduction: together about a fifth of a planner training step. Here the bias is added
+// while the output rows are in cache, and the backward is two GEMMs and one pass of column sums.
+
+struct Linear {
+    bias: bool,
+}
+
+fn linear_fwd<T: Elem + 'static>(
+    x: (&CpuStorage, &Layout),
+    w: (&CpuStorage, &Layout),
+    b: Option<(&CpuStorage, &Layout)>,
+) -> candle_core::Result<Vec<T>> {
+    let (rows, k) = rows_of(x.1)?;
+    let w_dims = w.1.dims();
+    if w_dims.len() != 2 || w_dims[1] != k {
+        candle_core::bail!("linear: weight {w_dims:?} for inputs of {k}");
+    }
+    let n = w_dims[0];
+    let (xs, ws) = (values::<T>(x.0, x.1)?, values::<T>(w.0, w.1)?);
+    let bias = match b {
+        Some((s, l)) => Some(values::<T>(s, l)?),
+        None => None,
+    };
+    if bias.as_ref().is_some_and(|b| b.len() != n) {
+        candle_core::bail!(
+            "linear: a bias of {} values for {n} outputs",
+            b.map_or(0, |b| b.1.shape().elem_count())
+        );
+    }
+    let mut out = vec![T::zero(); rows * n];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let wt = MatRef::rows(&ws, n, k).t();
+    out.par_chunks_mut(MATMUL_ROWS_PER_TASK * n)
+        .zip(xs.par_chunks(MATMUL_ROWS_PER_TASK * k))
+        .for_each(|(o, xr)| {
+            matmul_into(o, MatRef::rows(xr, xr.len() / k, k), wt, T::one());
+            if let Some(b) = &bias {
+                for row in o.chunks_exact_mut(n) {
+                    row.iter_mut().zip(b.iter()).for_each(|(y, &bi)| *y += bi);
+                }
+            }
+        });
+    Ok(out)
+}
+
+fn linear_shape(x: &Layout, w: &Layout) -> Shape {
+    let mut shape = x.dims().to_vec();
+    if let (Some(last), Some(&n)) = (shape.last_mut(), w.dims().first()) {
+        *last = n;
+    }
+    Shape::from(shape)
+}
+
+/// The backward of [`Linear`]: dx = dY W, dW = dY^T X, db = the column sums of dY.
+fn linear_bwd(
+    x: &Tensor,
+    w: &Tensor,
+    grad: &Tensor,
+    bias: bool,
+) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
+    let (n, k) = w.dims2()?;
+    let rows = x.elem_count() / k.max(1);
+    let g = grad.reshape((rows, n))?;
+    let dx = g.matmul(w)?.reshape(x.shape())?;
+    let dw = g.t()?.matmul(&x.reshape((rows, k))?)?;
+    let db = if bias {
+        Some(g.apply_op1_no_bwd(&ColumnSums)?)
+    } else {
+        None
+    };
+    Ok((dx, dw, db))
+}
+
+impl CustomOp2 for Linear {
+    fn name(&self) -> &'static str {
+        "samtm-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        Ok((
+            dispatch!(
+                CustomOp2::name(self),
+                s1,
+                linear_fwd((s1, l1), (s2, l2), None)
+            )?,
+            linear_shape(l1, l2),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = linear_bwd(x, w, grad, false)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp3 for Linear {
+    fn name(&self) -> &'static str {
+        "samtm-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        Ok((
+            dispatch!(
+                CustomOp3::name(self),
+                s1,
+                linear_fwd((s1, l1), (s2, l2), Some((s3, l3)))
+            )?,
+            linear_shape(l1, l2),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = linear_bwd(x, w, grad, self.bias)?;
+        Ok((Some(dx), Some(dw), db))
+    }
+}
+
+/// Sums over the rows of a (rows, N) matrix: N values. Each task sums a block of rows into
+/// its own N accumulators (row after row, so the loop runs along memory); the blocks' sums
+/// are then added.
+struct ColumnSums;
+
+fn column_sums<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T>> {
+    let (rows, n) = rows_of(l)?;
+    let g = values::<T>(s, l)?;
+    let per = rows_per_task(n) * 4;
+    let partial: Vec<Vec<T>> = g
+        .par_chunks(per * n)
+        .map(|block| {
+            let mut acc = vec![T::zero(); n];
+            for row in block.chunks_exact(n) {
+                acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v);
+            }
+            acc
+        })
+        .collect();
+    let mut out = vec![T::zero(); n];
+    for p in &partial {
+        out.iter_mut().zip(p).for_each(|(o, &v)| *o += v);
+    }
+    debug_assert!(rows == 0 || !partial.is_empty());
+    Ok(out)
+}
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "samtm-column-sums"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let n = l.dims().last().copied().unwrap_or(1);
+        Ok((
+            dispatch!(self.name(), s, column_sums(s, l))?,
+            Shape::from(n),
+        ))
+    }
+}
+
+/// `x W^T (+ b)` over the last dim of `x` (..., K), W (N, K), b (N): one node with an
+/// analytic backward for all three.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    Ok(match b {
+        Some(b) => x.apply_op3(w, b, Linear { bias: true })?,
+        None => x.apply_op2(w, Linear { bias: false })?,
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
 // The policy's first conv (k7, s2, p3, no bias) on raw frames, unfolded one image at a time into
 // a scratch buffer that stays in cache, weight gradient only (the frames need none). Unfolding
 // the whole batch first wrote a (B x 4096 x 147) tensor per step (154 MB at B = 64) and read it
@@ -1869,6 +2099,66 @@ mod tests {
         check_grads(&[randn(&[9, 4], 15)], |t| {
             gelu_erf(&t[0].t().unwrap()).unwrap()
         });
+    }
+
+    #[test]
+    fn erf_f32_rational_is_close_to_erf() {
+        let mut worst = 0f64;
+        for i in -120_000..=120_000 {
+            let x = i as f32 * 5e-5;
+            let exact = candle_core::cpu::erf::erf_f64(x as f64);
+            worst = worst.max((erf_f32_rational(x) as f64 - exact).abs());
+        }
+        assert!(worst <= 5e-7, "max error {worst}");
+        assert_eq!(erf_f32_rational(1e9), 1.0);
+        assert_eq!(erf_f32_rational(-1e9), -1.0);
+        assert_eq!(erf_f32_rational(0.0), 0.0);
+    }
+
+    #[test]
+    fn linear_matches_candle_and_finite_differences() {
+        let x = randn(&[2, 3, 4], 40);
+        let w = randn(&[5, 4], 41);
+        let b = randn(&[5], 42);
+        let theirs = x
+            .reshape((6, 4))
+            .unwrap()
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b)
+            .unwrap()
+            .reshape((2, 3, 5))
+            .unwrap();
+        assert_close(&linear(&x, &w, Some(&b)).unwrap(), &theirs, 1e-12);
+        check_grads(&[x.clone(), w.clone(), b], |t| {
+            linear(&t[0], &t[1], Some(&t[2])).unwrap()
+        });
+        check_grads(&[x, w.clone()], |t| linear(&t[0], &t[1], None).unwrap());
+        // A strided input (a transpose of the leading dims).
+        check_grads(&[randn(&[3, 2, 4], 43), w], |t| {
+            linear(&t[0].transpose(0, 1).unwrap(), &t[1], None).unwrap()
+        });
+    }
+
+    #[test]
+    fn linear_f32_sums_the_bias_gradient_over_every_task() {
+        // Enough rows for several GEMM and column-sum tasks.
+        let f = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+        let x = Var::from_tensor(&f(randn(&[2100, 24], 44))).unwrap();
+        let w = Var::from_tensor(&f(randn(&[16, 24], 45))).unwrap();
+        let b = Var::from_tensor(&f(randn(&[16], 46))).unwrap();
+        let y = linear(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        let theirs = x
+            .as_tensor()
+            .matmul(&w.as_tensor().t().unwrap())
+            .unwrap()
+            .broadcast_add(b.as_tensor())
+            .unwrap();
+        assert_close(&y, &theirs, 1e-4);
+        let r = f(randn(&[2100, 16], 47));
+        let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let db = g.get(b.as_tensor()).unwrap();
+        assert_close(db, &r.sum(0).unwrap(), 1e-3);
     }
 
     #[test]

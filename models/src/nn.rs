@@ -10,7 +10,8 @@ use candle_nn::{Init, VarBuilder};
 use crate::error::Result;
 use crate::kernels;
 
-/// Linear layer `y = x W^T + b` over the last dim; any leading dims are flattened into one GEMM.
+/// Linear layer `y = x W^T + b` over the last dim, one fused node (`kernels::linear`): any
+/// leading dims are one GEMM.
 #[derive(Debug, Clone)]
 pub(crate) struct Dense {
     weight: Tensor,
@@ -60,19 +61,7 @@ impl Dense {
     }
 
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims().to_vec();
-        let in_dim = dims.last().copied().unwrap_or(0);
-        let rows: usize = dims[..dims.len().saturating_sub(1)].iter().product();
-        let x2 = x.reshape((rows, in_dim))?;
-        let mut y = x2.matmul(&self.weight.t()?)?;
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
-        }
-        let mut out_dims = dims;
-        if let Some(last) = out_dims.last_mut() {
-            *last = self.weight.dim(0)?;
-        }
-        Ok(y.reshape(out_dims)?)
+        kernels::linear(x, &self.weight, self.bias.as_ref())
     }
 }
 

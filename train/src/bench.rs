@@ -42,6 +42,25 @@ pub struct BenchArgs {
     /// Torch threads for the baseline (candle uses every core).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Planner dimensions (a JSON file as `samtm-train planner --dims` takes) instead of the
+    /// preset's, e.g. the Table 1 planner `docs/results/table1/planner_wide_noreg.json`.
+    #[arg(long)]
+    pub planner_dims: Option<PathBuf>,
+    /// Policy dimensions (a JSON file as `samtm-train policy --dims` takes) instead of the
+    /// preset's.
+    #[arg(long)]
+    pub policy_dims: Option<PathBuf>,
+}
+
+fn read_dims<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| TrainError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// One measured network.
@@ -235,12 +254,25 @@ fn to_json<T: serde::Serialize>(v: &T) -> Result<String, TrainError> {
 /// `samtm-train bench`.
 pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
     let preset: Preset = args.preset.parse()?;
-    let planner = preset.planner();
-    let mut policy = preset.policy(Variant::Samtm);
+    let planner = match &args.planner_dims {
+        Some(p) => read_dims(p)?,
+        None => preset.planner(),
+    };
+    let mut policy = match &args.policy_dims {
+        Some(p) => read_dims(p)?,
+        None => preset.policy(Variant::Samtm),
+    };
     let window = args.window.clamp(1, policy.window);
     policy.window = policy.window.max(window);
     println!(
-        "samtm-train bench: preset {preset}, planner batch {}, policy batch {} windows x {window} steps, {} iterations after {} warm-up, {} CPU threads (candle), {} (torch)",
+        "samtm-train bench: preset {preset}{}, planner batch {}, policy batch {} windows x {window} steps, {} iterations after {} warm-up, {} CPU threads (candle), {} (torch)",
+        match (&args.planner_dims, &args.policy_dims) {
+            (None, None) => String::new(),
+            _ => format!(
+                " (planner {} x {}, policy spatial {} x {})",
+                planner.width, planner.depth, policy.spatial_width, policy.spatial_depth
+            ),
+        },
         args.batch,
         args.policy_batch,
         args.iters,
