@@ -1,6 +1,7 @@
-//! Fused CPU kernels with analytic backward passes: layer norm, softmax over the last dim,
-//! exact (erf) GELU, batch norm over rows (+ ReLU), dropout and whole scaled dot-product
-//! attention, as candle `CustomOp`s.
+//! Fused CPU kernels with analytic backward passes: dense layers, layer norm, softmax over the
+//! last dim, exact (erf) GELU, batch norm over rows (+ ReLU), dropout, whole scaled dot-product
+//! attention, and the two networks' first layers on raw frames (the planner's patch embedding,
+//! the policy's k7 s2 conv), as candle `CustomOp`s.
 //!
 //! candle 0.11's fused layer norm and softmax have no backward pass, so a training graph had to
 //! use composed versions (a dozen element-wise ops, each a serial loop with its own buffer and
@@ -10,6 +11,8 @@
 //! run in f64); inputs may be strided (they are gathered once).
 
 use std::borrow::Cow;
+use std::cell::Cell;
+use std::thread::LocalKey;
 
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Shape, Tensor,
@@ -28,11 +31,31 @@ trait Elem:
     WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync + 'static
 {
     fn erf(self) -> Self;
+    /// This thread's reusable scratch vector of this type (see [`with_scratch`]).
+    fn scratch() -> &'static LocalKey<Cell<Vec<Self>>>;
+}
+
+thread_local! {
+    static SCRATCH_F32: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    static SCRATCH_F64: Cell<Vec<f64>> = const { Cell::new(Vec::new()) };
+}
+
+/// Runs `f` with this thread's scratch vector, kept from call to call: an unfolding buffer is
+/// allocated once per thread instead of once per step (2.4 MB per frame for the policy's first
+/// conv). The vector is taken out for the call, so a nested call gets an empty one of its own.
+fn with_scratch<T: Elem, R>(f: impl FnOnce(&mut Vec<T>) -> R) -> R {
+    let mut v = T::scratch().with(Cell::take);
+    let r = f(&mut v);
+    T::scratch().with(|c| c.set(v));
+    r
 }
 
 impl Elem for f32 {
     fn erf(self) -> Self {
         erf_f32_rational(self)
+    }
+    fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
+        &SCRATCH_F32
     }
 }
 
@@ -69,6 +92,9 @@ fn erf_f32_rational(x: f32) -> f32 {
 impl Elem for f64 {
     fn erf(self) -> Self {
         candle_core::cpu::erf::erf_f64(self)
+    }
+    fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
+        &SCRATCH_F64
     }
 }
 
@@ -1435,89 +1461,8 @@ pub fn attention_seeded(
     Ok(q.apply_op3(k, v, op)?)
 }
 
-// ---------------------------------------------------------------------------------------------
-// y = x W^T for an input that needs no gradient (unfolded image patches). candle's backward
-// computes the gradient of every argument of a node whether or not it is tracked: for the
-// policy's first conv that was a (64 x 4096 x 147) input gradient per step, zero-filled, added
-// and thrown away, most of a training step. This op gives the weight its gradient and the
-// input none.
-
-struct FrozenInputMatmul;
-
 /// Rows per parallel GEMM task.
 const MATMUL_ROWS_PER_TASK: usize = 1024;
-
-fn frozen_matmul_fwd<T: Elem + 'static>(
-    s1: &CpuStorage,
-    l1: &Layout,
-    s2: &CpuStorage,
-    l2: &Layout,
-) -> candle_core::Result<Vec<T>> {
-    let (rows, k) = rows_of(l1)?;
-    let w_dims = l2.dims();
-    if w_dims.len() != 2 || w_dims[1] != k {
-        candle_core::bail!("frozen-input matmul: weight {w_dims:?} for inputs of {k}");
-    }
-    let n = w_dims[0];
-    let (x, w) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
-    let mut out = vec![T::zero(); rows * n];
-    if out.is_empty() {
-        return Ok(out);
-    }
-    let wt = MatRef::rows(&w, n, k).t();
-    out.par_chunks_mut(MATMUL_ROWS_PER_TASK * n)
-        .zip(x.par_chunks(MATMUL_ROWS_PER_TASK * k))
-        .for_each(|(o, xs)| {
-            matmul_into(o, MatRef::rows(xs, xs.len() / k, k), wt, T::one());
-        });
-    Ok(out)
-}
-
-impl CustomOp2 for FrozenInputMatmul {
-    fn name(&self) -> &'static str {
-        "samtm-frozen-input-matmul"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let mut shape = l1.dims().to_vec();
-        if let (Some(last), Some(&n)) = (shape.last_mut(), l2.dims().first()) {
-            *last = n;
-        }
-        Ok((
-            dispatch!(self.name(), s1, frozen_matmul_fwd(s1, l1, s2, l2))?,
-            Shape::from(shape),
-        ))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n, k) = w.dims2()?;
-        let rows = x.elem_count() / k.max(1);
-        // dW = dY^T X, one GEMM over all rows; no gradient for x.
-        let dw = grad
-            .reshape((rows, n))?
-            .t()?
-            .matmul(&x.reshape((rows, k))?)?;
-        Ok((None, Some(dw)))
-    }
-}
-
-/// `x W^T` over the last dim of `x` (..., K), W (N, K), where `x` is data that needs no
-/// gradient: the backward computes W's gradient only.
-pub fn matmul_frozen_input(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    Ok(x.apply_op2(w, FrozenInputMatmul)?)
-}
 
 // ---------------------------------------------------------------------------------------------
 // Dense layer y = x W^T + b over the last dim of x, as one graph node. Composed from candle ops
@@ -1720,6 +1665,193 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
+// The planner's patch embedding on raw frames: y[b, patch] = W (scale * x_patch + shift), with
+// the patches (row-major, each channel-major: (c, i, j), the Conv2d weight layout) gathered one
+// row of patches at a time into this thread's scratch and multiplied there. Composed from
+// candle ops it was an affine pass and an unfolding copy of every frame (each the size of the
+// f32 frames) before the GEMM, per step. Weight gradient only: the frames need none.
+
+struct PatchEmbed {
+    patch: usize,
+    scale: f64,
+    shift: f64,
+}
+
+/// (B, C, H, W, D, K) of a patch embedding of `images` by `w` (D, K = C p p).
+fn patch_dims(op: &PatchEmbed, images: &Layout, w: &Layout) -> candle_core::Result<[usize; 6]> {
+    let p = op.patch;
+    let (b, c, h, wd) = match images.dims() {
+        &[b, c, h, w] if p > 0 && h % p == 0 && w % p == 0 => (b, c, h, w),
+        d => candle_core::bail!(
+            "patch embedding: images must be (B, C, H, W) in {p}-pixel patches, got {d:?}"
+        ),
+    };
+    match w.dims() {
+        &[d, k] if k == c * p * p => Ok([b, c, h, wd, d, k]),
+        d => candle_core::bail!("patch embedding: weight {d:?} for {c}-channel {p}x{p} patches"),
+    }
+}
+
+/// Row `py` of `img`'s patches (C, H, W), scaled and shifted, into `out` (W/p rows of C p p).
+fn gather_patch_row<T: Elem>(
+    img: &[T],
+    (c, h, w): (usize, usize, usize),
+    (p, py): (usize, usize),
+    (scale, shift): (T, T),
+    out: &mut Vec<T>,
+) {
+    out.clear();
+    for px in 0..w / p {
+        for ci in 0..c {
+            for i in 0..p {
+                let at = ci * h * w + (py * p + i) * w + px * p;
+                out.extend(img[at..at + p].iter().map(|&v| v * scale + shift));
+            }
+        }
+    }
+}
+
+fn patch_embed_fwd<T: Elem + 'static>(
+    op: &PatchEmbed,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let [b, c, h, w, d, k] = patch_dims(op, l1, l2)?;
+    let (x, wt) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let (p, per_row) = (op.patch, w / op.patch);
+    let affine = (
+        T::from(op.scale).unwrap_or_else(T::one),
+        T::from(op.shift).unwrap_or_else(T::zero),
+    );
+    let tokens = (h / p) * per_row;
+    let mut out = vec![T::zero(); b * tokens * d];
+    if out.is_empty() {
+        return Ok(out);
+    }
+    let wmat = MatRef::rows(&wt, d, k).t();
+    out.par_chunks_mut(tokens * d)
+        .enumerate()
+        .for_each(|(i, o)| {
+            let img = &x[i * c * h * w..(i + 1) * c * h * w];
+            with_scratch(|cols| {
+                for (py, rows) in o.chunks_exact_mut(per_row * d).enumerate() {
+                    gather_patch_row(img, (c, h, w), (p, py), affine, cols);
+                    matmul_into(rows, MatRef::rows(cols, per_row, k), wmat, T::one());
+                }
+            })
+        });
+    Ok(out)
+}
+
+/// The gathered patches themselves, (B * P, K): what the weight gradient multiplies.
+fn patch_unfold<T: Elem>(
+    op: &PatchEmbed,
+    s: &CpuStorage,
+    l: &Layout,
+    k: usize,
+) -> candle_core::Result<Vec<T>> {
+    let (b, c, h, w) = l.shape().dims4()?;
+    if k != c * op.patch * op.patch {
+        candle_core::bail!("patch unfolding: {k} values per patch for {c} channels");
+    }
+    let x = values::<T>(s, l)?;
+    let p = op.patch;
+    let affine = (
+        T::from(op.scale).unwrap_or_else(T::one),
+        T::from(op.shift).unwrap_or_else(T::zero),
+    );
+    let row = (w / p) * k;
+    let mut out = vec![T::zero(); b * (h / p) * row];
+    out.par_chunks_mut((h / p) * row)
+        .enumerate()
+        .for_each(|(i, o)| {
+            let img = &x[i * c * h * w..(i + 1) * c * h * w];
+            let mut cols = Vec::with_capacity(row);
+            for (py, dst) in o.chunks_exact_mut(row).enumerate() {
+                gather_patch_row(img, (c, h, w), (p, py), affine, &mut cols);
+                dst.copy_from_slice(&cols);
+            }
+        });
+    Ok(out)
+}
+
+/// [`patch_unfold`] as a graph-free op (for the backward pass).
+struct PatchUnfold<'a>(&'a PatchEmbed, usize);
+
+impl CustomOp1 for PatchUnfold<'_> {
+    fn name(&self) -> &'static str {
+        "samtm-patch-unfold"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, _, h, w) = l.shape().dims4()?;
+        let rows = b * (h / self.0.patch) * (w / self.0.patch);
+        Ok((
+            dispatch!(self.name(), s, patch_unfold(self.0, s, l, self.1))?,
+            Shape::from((rows, self.1)),
+        ))
+    }
+}
+
+impl CustomOp2 for PatchEmbed {
+    fn name(&self) -> &'static str {
+        "samtm-patch-embed"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let [b, _, h, w, d, _] = patch_dims(self, l1, l2)?;
+        let tokens = (h / self.patch) * (w / self.patch);
+        Ok((
+            dispatch!(self.name(), s1, patch_embed_fwd(self, s1, l1, s2, l2))?,
+            Shape::from((b, tokens, d)),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        images: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (d, k) = w.dims2()?;
+        let cols = images.apply_op1_no_bwd(&PatchUnfold(self, k))?;
+        let rows = cols.dim(0)?;
+        // dW = dY^T X over all patches of all frames; no gradient for the frames.
+        let dw = grad.reshape((rows, d))?.t()?.matmul(&cols)?;
+        Ok((None, Some(dw)))
+    }
+}
+
+/// Patch embedding of raw frames `images` (B, C, H, W): (B, (H/p)(W/p), D) tokens, patches
+/// row-major, each `W (scale * patch + shift)` with the patch channel-major and W (D, C p p).
+/// The frames get no gradient.
+pub fn patch_embed(
+    images: &Tensor,
+    w: &Tensor,
+    patch: usize,
+    scale: f64,
+    shift: f64,
+) -> Result<Tensor> {
+    Ok(images.apply_op2(
+        w,
+        PatchEmbed {
+            patch,
+            scale,
+            shift,
+        },
+    )?)
+}
+
+// ---------------------------------------------------------------------------------------------
 // The policy's first conv (k7, s2, p3, no bias) on raw frames, unfolded one image at a time into
 // a scratch buffer that stays in cache, weight gradient only (the frames need none). Unfolding
 // the whole batch first wrote a (B x 4096 x 147) tensor per step (154 MB at B = 64) and read it
@@ -1808,9 +1940,8 @@ fn conv_fwd<T: Elem>(
         return Ok(out);
     }
     let wmat = MatRef::rows(&wt, m, k).t();
-    out.par_chunks_mut(p * m)
-        .enumerate()
-        .for_each_init(Vec::new, |cols, (i, o)| {
+    out.par_chunks_mut(p * m).enumerate().for_each(|(i, o)| {
+        with_scratch(|cols| {
             unfold_k7s2p3(
                 &x[i * c * h * w..(i + 1) * c * h * w],
                 (c, h, w),
@@ -1818,7 +1949,8 @@ fn conv_fwd<T: Elem>(
                 cols,
             );
             matmul_into(o, MatRef::rows(cols, p, k), wmat, T::one());
-        });
+        })
+    });
     Ok(out)
 }
 
@@ -2388,25 +2520,34 @@ mod tests {
     }
 
     #[test]
-    fn frozen_input_matmul_matches_matmul_and_gives_the_weight_its_gradient() {
-        let x = randn(&[3, 700, 5], 46); // several row tasks
-        let w = Var::from_tensor(&randn(&[4, 5], 47)).unwrap();
-        let ours = matmul_frozen_input(&x, w.as_tensor()).unwrap();
-        let theirs = x
-            .reshape((2100, 5))
+    fn patch_embed_matches_the_unfolded_matmul_and_gives_the_weight_its_gradient() {
+        // 3 frames of 3 x 8 x 12 in 4-pixel patches: 2 x 3 patches of 48 values each.
+        let x = randn(&[3, 3, 8, 12], 46);
+        let w = Var::from_tensor(&randn(&[5, 48], 47)).unwrap();
+        let ours = patch_embed(&x, w.as_tensor(), 4, 0.5, -1.0).unwrap();
+        let unfolded = x
+            .affine(0.5, -1.0)
             .unwrap()
+            .reshape((3, 3, 2, 4, 3, 4))
+            .unwrap()
+            .permute((0, 2, 4, 1, 3, 5))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .reshape((18, 48))
+            .unwrap();
+        let theirs = unfolded
             .matmul(&w.as_tensor().t().unwrap())
             .unwrap()
-            .reshape((3, 700, 4))
+            .reshape((3, 6, 5))
             .unwrap();
         assert_close(&ours, &theirs, 1e-12);
-        let x = randn(&[2, 3, 5], 48);
-        check_grads(&[randn(&[4, 5], 49)], |t| {
-            matmul_frozen_input(&x, &t[0]).unwrap()
+        check_grads(&[randn(&[5, 48], 48)], |t| {
+            patch_embed(&x, &t[0], 4, 0.5, -1.0).unwrap()
         });
-        // The input, even a variable, gets no gradient.
+        // The frames, even a variable, get no gradient.
         let xv = Var::from_tensor(&x).unwrap();
-        let g = matmul_frozen_input(xv.as_tensor(), w.as_tensor())
+        let g = patch_embed(xv.as_tensor(), w.as_tensor(), 4, 0.5, -1.0)
             .unwrap()
             .sum_all()
             .unwrap()
@@ -2414,6 +2555,8 @@ mod tests {
             .unwrap();
         assert!(g.get(xv.as_tensor()).is_none());
         assert!(g.get(w.as_tensor()).is_some());
+        // Frames that do not split into patches are refused.
+        assert!(patch_embed(&randn(&[1, 3, 9, 12], 49), w.as_tensor(), 4, 1.0, 0.0).is_err());
     }
 
     #[test]

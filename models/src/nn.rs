@@ -46,12 +46,6 @@ impl Dense {
         &self.weight
     }
 
-    /// `forward` for an input that needs no gradient (image patches): the backward skips the
-    /// input's gradient, which candle would otherwise compute and discard.
-    pub(crate) fn forward_frozen_input(&self, x: &Tensor) -> Result<Tensor> {
-        self.add_bias(&kernels::matmul_frozen_input(x, &self.weight)?)
-    }
-
     /// `y + b` when the layer has a bias (for outputs computed by a fused kernel).
     pub(crate) fn add_bias(&self, y: &Tensor) -> Result<Tensor> {
         Ok(match &self.bias {

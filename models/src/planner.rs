@@ -6,6 +6,7 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::config::PlannerConfig;
 use crate::error::{expect_dims, ModelError, Result};
+use crate::kernels;
 use crate::nn::{sincos_2d, Buffers, Dense, MqaLayer};
 
 /// What one planner pass returns.
@@ -165,8 +166,15 @@ impl TrackPlanner {
             .reshape((b, tpp * n, d))?;
 
         // Image tokens (B, P, D).
-        let patches = self.unfold_patches(image)?;
-        let mut img_tokens = self.img_proj.forward_frozen_input(&patches)?;
+        // Straight from the raw frames (0..255 -> [-1, 1] inside the kernel): no normalised copy
+        // and no unfolded copy of the frames per step.
+        let mut img_tokens = self.img_proj.add_bias(&kernels::patch_embed(
+            image,
+            self.img_proj.weight(),
+            cfg.patch_size,
+            2.0 / 255.0,
+            -1.0,
+        )?)?;
         let patch_mask = if train && cfg.mask_ratio > 0.0 {
             let np = img_tokens.dim(1)?;
             let m = Tensor::rand(0f32, 1f32, (b, np), image.device())?
@@ -206,21 +214,6 @@ impl TrackPlanner {
             recon,
             patch_mask,
         })
-    }
-
-    /// (B, 3, H, W) 0..255 -> (B, P, 3*p*p) patches in [-1, 1], channel-major inside a patch
-    /// (the Conv2d weight layout).
-    fn unfold_patches(&self, image: &Tensor) -> Result<Tensor> {
-        let b = image.dim(0)?;
-        let p = self.cfg.patch_size;
-        let side = self.cfg.image_size / p;
-        let x = image.affine(2.0 / 255.0, -1.0)?;
-        let x = x
-            .reshape((b, 3, side, p, side, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((b, side * side, 3 * p * p))?;
-        Ok(x)
     }
 
     /// Reference patches for the reconstruction loss: (B, P, p*p*3) in [-1, 1], per-token order
