@@ -1,11 +1,14 @@
 //! The real engine: a samtm-models checkpoint (planner + policy) on candle. Per batch: resize
-//! the views into one tensor per view, run the planner once over all views of all sessions
-//! (views share the point count), then the policy once for the batch, then denormalise.
+//! the views, straight from the request's shared memory, into the network's input tensor (one
+//! per batch size, kept from step to step and written in place: the payload is read once and
+//! written once, as f32 in 0..255, and the networks' first layers read it there), run the
+//! planner once over all views of all sessions (views share the point count), then the policy
+//! once for the batch, then denormalise.
 
 use std::path::Path;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{CpuStorage, Device, InplaceOp1, Layout, Tensor};
 use samtm_models::{Checkpoint, CheckpointConfig, PolicyHistory};
 use samtm_shm_schemas::validate::TaskRef;
 
@@ -29,7 +32,10 @@ pub struct CandleEngine {
     checkpoint: Checkpoint,
     spec: EngineSpec,
     device: Device,
-    images: Vec<f32>,
+    /// The input tensors (V * B, 3, S, S), index B - 1: allocated once per batch size.
+    images: Vec<Option<Tensor>>,
+    /// (address, length) of every view the last batch's preprocessing read.
+    input_sources: Vec<(usize, usize)>,
     points: Vec<f32>,
     proprio: Vec<f32>,
     task: Vec<f32>,
@@ -105,6 +111,7 @@ impl CandleEngine {
             spec,
             device,
             images: Vec::new(),
+            input_sources: Vec::new(),
             points: Vec::new(),
             proprio: Vec::new(),
             task: Vec::new(),
@@ -116,30 +123,62 @@ impl CandleEngine {
         &self.checkpoint.config
     }
 
+    /// The address ranges (start, length) of the view bytes the last batch's preprocessing
+    /// read, in batch order: where the zero-copy test checks that they lie in the request's
+    /// shared memory.
+    pub fn input_sources(&self) -> &[(usize, usize)] {
+        &self.input_sources
+    }
+
+    /// The batch's input tensor, its views resized into it in place.
+    fn write_images(&mut self, inputs: &[EngineInput<'_>]) -> Result<Tensor, EngineError> {
+        let side = self.checkpoint.config.image_size;
+        let (b, v) = (inputs.len(), self.spec.views.len());
+        if b == 0 {
+            return Err(EngineError::Input("empty batch".into()));
+        }
+        if let Some(i) = inputs.iter().find(|i| i.step.views().count() != v) {
+            return Err(EngineError::Input(format!(
+                "{} views sent, the checkpoint takes {v}",
+                i.step.views().count()
+            )));
+        }
+        self.input_sources.clear();
+        for (vi, view) in inputs.iter().flat_map(|i| i.step.views().enumerate()) {
+            let (w, h) = (view.width as usize, view.height as usize);
+            if w == 0 || h == 0 || view.rgb.len() != w * h * 3 {
+                return Err(EngineError::Input(format!(
+                    "view {vi} has inconsistent sizes"
+                )));
+            }
+            self.input_sources
+                .push((view.rgb.as_ptr() as usize, view.rgb.len()));
+        }
+        if self.images.len() < b {
+            self.images.resize(b, None);
+        }
+        let slot = &mut self.images[b - 1];
+        let images = match slot {
+            Some(t) => t.clone(),
+            None => {
+                let t = Tensor::zeros(
+                    (v * b, 3, side, side),
+                    candle_core::DType::F32,
+                    &self.device,
+                )
+                .map_err(model_err)?;
+                slot.insert(t).clone()
+            }
+        };
+        images
+            .inplace_op1(&ResizeViews { inputs, side })
+            .map_err(model_err)?;
+        Ok(images)
+    }
+
     fn fill_inputs(&mut self, inputs: &[EngineInput<'_>]) -> Result<(), EngineError> {
         let cfg = &self.checkpoint.config;
-        let side = cfg.image_size;
         let (b, v) = (inputs.len(), self.spec.views.len());
-        let plane = 3 * side * side;
-        self.images.resize(v * b * plane, 0.0);
-        for (bi, input) in inputs.iter().enumerate() {
-            for (vi, view) in input.step.views().enumerate() {
-                // view-major: all sessions of view 0, then view 1 (one tensor per view).
-                let at = (vi * b + bi) * plane;
-                let ok = resize_rgb_chw(
-                    view.rgb,
-                    view.width as usize,
-                    view.height as usize,
-                    side,
-                    &mut self.images[at..at + plane],
-                );
-                if !ok {
-                    return Err(EngineError::Input(format!(
-                        "view {vi} has inconsistent sizes"
-                    )));
-                }
-            }
-        }
         let pd = self.spec.proprio_dim;
         self.proprio.resize(b * pd, 0.0);
         for (bi, input) in inputs.iter().enumerate() {
@@ -189,6 +228,47 @@ impl CandleEngine {
     }
 }
 
+/// Resizes every view of a batch into the input tensor's storage, view-major (all sessions of
+/// view 0, then view 1: one slice per view for the policy), straight from the request.
+struct ResizeViews<'a, 'b> {
+    inputs: &'a [EngineInput<'b>],
+    side: usize,
+}
+
+impl InplaceOp1 for ResizeViews<'_, '_> {
+    fn name(&self) -> &'static str {
+        "samtm-resize-views"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::F32(data) = storage else {
+            candle_core::bail!("resize views: the input tensor is not f32");
+        };
+        let plane = 3 * self.side * self.side;
+        let b = self.inputs.len();
+        let start = layout.start_offset();
+        for (bi, input) in self.inputs.iter().enumerate() {
+            for (vi, view) in input.step.views().enumerate() {
+                let at = start + (vi * b + bi) * plane;
+                let out = data.get_mut(at..at + plane).ok_or_else(|| {
+                    candle_core::Error::Msg("resize views: batch too large".into())
+                })?;
+                let ok = resize_rgb_chw(
+                    view.rgb,
+                    view.width as usize,
+                    view.height as usize,
+                    self.side,
+                    out,
+                );
+                if !ok {
+                    candle_core::bail!("view {vi} has inconsistent sizes");
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A batch's network inputs: every view of every session, the planner's tracks, proprio
 /// groups and task embeddings.
 struct Prepared {
@@ -207,12 +287,11 @@ impl CandleEngine {
         inputs: &[EngineInput<'_>],
     ) -> Result<(Prepared, Instant), EngineError> {
         let _pre = tracing::trace_span!("preprocess").entered();
+        let images_all = self.write_images(inputs)?;
         self.fill_inputs(inputs)?;
         let cfg = &self.checkpoint.config;
-        let (b, v, side) = (inputs.len(), self.spec.views.len(), cfg.image_size);
+        let (b, v) = (inputs.len(), self.spec.views.len());
         let p = self.spec.points_per_view;
-        let images_all = Tensor::from_slice(&self.images, (v * b, 3, side, side), &self.device)
-            .map_err(model_err)?;
         let task = Tensor::from_slice(&self.task, (b, cfg.policy.task_dim), &self.device)
             .map_err(model_err)?;
         let mut proprio = Vec::with_capacity(cfg.policy.proprio_dims.len());
