@@ -153,10 +153,12 @@ impl<E: Engine> Executor<E> {
         let (jobs_tx, jobs_rx) = sync_channel::<Job<E::State>>(1);
         let (done_tx, done_rx) = sync_channel::<Job<E::State>>(1);
         let shared = engine.clone();
+        let (ready_tx, ready_rx) = sync_channel::<()>(1);
         let handle = std::thread::Builder::new()
             .name("samtm-model".into())
             .spawn(move || {
                 let waker = waker();
+                let _ = ready_tx.send(());
                 while let Ok(mut job) = jobs_rx.recv() {
                     run_job(&mut *lock(&shared), &mut job);
                     if done_tx.send(job).is_err() {
@@ -167,6 +169,10 @@ impl<E: Engine> Executor<E> {
                     }
                 }
             })?;
+        // The service is ready once its model thread is: its set-up (the waker's ports) is
+        // done before the first request, not at some point while requests are served (on a
+        // loaded machine a new thread can wait long for its first time slice).
+        let _ = ready_rx.recv();
         Ok(Self {
             engine,
             worker: Some(Worker {

@@ -11,6 +11,24 @@ use std::time::{Duration, Instant};
 use samtm_client::{Client, ClientConfig, ClientWait, ConnectError, Observation, View};
 use samtm_shm_schemas::ViewRole;
 
+pub mod alloc_count;
+
+/// An external and a wrist view of `side` pixels.
+pub fn external_and_wrist<'a>(
+    side: u32,
+    rgb: &'a [Vec<u8>; 2],
+    seg: &'a [Vec<u8>; 2],
+) -> [View<'a>; 2] {
+    let view = |role, i: usize| View {
+        role,
+        width: side,
+        height: side,
+        rgb: &rgb[i],
+        segmentation: Some(&seg[i]),
+    };
+    [view(ViewRole::External, 0), view(ViewRole::Wrist, 1)]
+}
+
 /// A domain no other test (or test run) uses.
 pub fn unique_domain(tag: &str) -> String {
     static NEXT: AtomicU32 = AtomicU32::new(0);
