@@ -1502,8 +1502,13 @@ fn linear_fwd<T: Elem + 'static>(
         return Ok(out);
     }
     let wt = MatRef::rows(&ws, n, k).t();
-    out.par_chunks_mut(MATMUL_ROWS_PER_TASK * n)
-        .zip(xs.par_chunks(MATMUL_ROWS_PER_TASK * k))
+    // At least one task per thread (a GEMM of a few thousand rows is a training step's
+    // typical size), at most MATMUL_ROWS_PER_TASK rows each.
+    let per = rows
+        .div_ceil(rayon::current_num_threads().max(1))
+        .clamp(64, MATMUL_ROWS_PER_TASK);
+    out.par_chunks_mut(per * n)
+        .zip(xs.par_chunks(per * k))
         .for_each(|(o, xr)| {
             matmul_into(o, MatRef::rows(xr, xr.len() / k, k), wt, T::one());
             if let Some(b) = &bias {
