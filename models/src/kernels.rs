@@ -1491,11 +1491,8 @@ fn linear_fwd<T: Elem + 'static>(
         Some((s, l)) => Some(values::<T>(s, l)?),
         None => None,
     };
-    if bias.as_ref().is_some_and(|b| b.len() != n) {
-        candle_core::bail!(
-            "linear: a bias of {} values for {n} outputs",
-            b.map_or(0, |b| b.1.shape().elem_count())
-        );
+    if let Some(bv) = bias.as_ref().filter(|b| b.len() != n) {
+        candle_core::bail!("linear: a bias of {} values for {n} outputs", bv.len());
     }
     let mut out = vec![T::zero(); rows * n];
     if out.is_empty() {
@@ -1682,6 +1679,16 @@ struct PatchEmbed {
     shift: f64,
 }
 
+impl PatchEmbed {
+    /// (scale, shift) in the element type.
+    fn affine<T: Elem>(&self) -> (T, T) {
+        (
+            T::from(self.scale).unwrap_or_else(T::one),
+            T::from(self.shift).unwrap_or_else(T::zero),
+        )
+    }
+}
+
 /// (B, C, H, W, D, K) of a patch embedding of `images` by `w` (D, K = C p p).
 fn patch_dims(op: &PatchEmbed, images: &Layout, w: &Layout) -> candle_core::Result<[usize; 6]> {
     let p = op.patch;
@@ -1726,10 +1733,7 @@ fn patch_embed_fwd<T: Elem + 'static>(
     let [b, c, h, w, d, k] = patch_dims(op, l1, l2)?;
     let (x, wt) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
     let (p, per_row) = (op.patch, w / op.patch);
-    let affine = (
-        T::from(op.scale).unwrap_or_else(T::one),
-        T::from(op.shift).unwrap_or_else(T::zero),
-    );
+    let affine = op.affine::<T>();
     let tokens = (h / p) * per_row;
     let mut out = vec![T::zero(); b * tokens * d];
     if out.is_empty() {
@@ -1763,10 +1767,7 @@ fn patch_unfold<T: Elem>(
     }
     let x = values::<T>(s, l)?;
     let p = op.patch;
-    let affine = (
-        T::from(op.scale).unwrap_or_else(T::one),
-        T::from(op.shift).unwrap_or_else(T::zero),
-    );
+    let affine = op.affine::<T>();
     let row = (w / p) * k;
     let mut out = vec![T::zero(); b * (h / p) * row];
     out.par_chunks_mut((h / p) * row)

@@ -18,6 +18,7 @@ use samtm_models::{
 use crate::error::TrainError;
 use crate::model_init::{seeded_varmap, trainable_vars};
 use crate::optim::{AdamW, AdamWConfig};
+use crate::run_dir::read_json;
 
 /// Command-line options of `samtm-train bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -50,17 +51,6 @@ pub struct BenchArgs {
     /// preset's.
     #[arg(long)]
     pub policy_dims: Option<PathBuf>,
-}
-
-fn read_dims<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_str(&text).map_err(|source| TrainError::Json {
-        path: path.to_path_buf(),
-        source,
-    })
 }
 
 /// One measured network.
@@ -255,11 +245,11 @@ fn to_json<T: serde::Serialize>(v: &T) -> Result<String, TrainError> {
 pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
     let preset: Preset = args.preset.parse()?;
     let planner = match &args.planner_dims {
-        Some(p) => read_dims(p)?,
+        Some(p) => read_json(p)?,
         None => preset.planner(),
     };
     let mut policy = match &args.policy_dims {
-        Some(p) => read_dims(p)?,
+        Some(p) => read_json(p)?,
         None => preset.policy(Variant::Samtm),
     };
     let window = args.window.clamp(1, policy.window);

@@ -43,6 +43,15 @@ pub struct RunDir {
     root: PathBuf,
 }
 
+/// A JSON file as `T`; errors name the file.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(io(path))?;
+    serde_json::from_str(&text).map_err(|source| TrainError::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |source| TrainError::Io {
         path: path.to_path_buf(),
@@ -137,9 +146,7 @@ impl RunDir {
 
     /// Reads a snapshot's state.
     pub fn read_state<A: DeserializeOwned>(snapshot: &Path) -> Result<TrainState<A>, TrainError> {
-        let path = snapshot.join(STATE_FILE);
-        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-        serde_json::from_str(&text).map_err(|source| TrainError::Json { path, source })
+        read_json(&snapshot.join(STATE_FILE))
     }
 
     /// Restores the network variables and the optimiser of a snapshot.
