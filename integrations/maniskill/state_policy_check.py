@@ -133,10 +133,13 @@ def scripted_demos(env, n: int, lift: float, extra: set, noise: float = 0.0):
     return xs, ys, ps
 
 
-def policy_input(x: np.ndarray, plan: np.ndarray, plan_only: bool) -> np.ndarray:
+def policy_input(x: np.ndarray, plan: np.ndarray, plan_only: bool, keep_height: bool = False) -> np.ndarray:
     """The policy's input beside a plan: all features, or (plan_only) the plan, the TCP
-    orientation (features 3:7) and whatever follows the scene (the velocity with `velocity`)."""
-    kept = np.concatenate([x[:, 3:7], x[:, 13:]], 1) if plan_only else x
+    orientation (features 3:7) and whatever follows the scene (the velocity with `velocity`);
+    with `keep_height` also the TCP's z (feature 2: the table's height does not move with the
+    scene, so it says how far down the grasp is without saying where the tool lies)."""
+    first = 2 if keep_height else 3
+    kept = np.concatenate([x[:, first:7], x[:, 13:]], 1) if plan_only else x
     return np.concatenate([kept, plan], 1).astype(np.float32)
 
 
@@ -231,6 +234,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plan-only", action="store_true",
                     help="with --planner-videos: the policy sees the planner's prediction, the TCP orientation "
                          "and the velocity, not the TCP position or the scene (an inverse model of the plan)")
+    ap.add_argument("--plan-keep-height", action="store_true",
+                    help="with --plan-only: the policy reads the TCP's height too (not its x, y)")
     ap.add_argument("--demo-cache", default=None,
                     help="with --scripted-lift: keep the in-memory demos in this .npz (made once, reused "
                          "when its lift, count, noise and extra inputs match)")
@@ -286,7 +291,7 @@ def main(argv=None) -> int:
 
             # The policy's demos are the first `train`; validation the held-out last `val`.
             keep = list(range(a.train)) + list(range(n_demos - a.val, n_demos))
-            xs = [policy_input(xs[i], planner(xs[i]), a.plan_only) for i in keep]
+            xs = [policy_input(xs[i], planner(xs[i]), a.plan_only, a.plan_keep_height) for i in keep]
             ys = [ys[i] for i in keep]
         else:
             xs, ys = xs[: a.train + a.val], ys[: a.train + a.val]
@@ -327,7 +332,7 @@ def main(argv=None) -> int:
             p = collect.proprio_of(u)
             x = features(p, prev, s0, t, extra)
             if planner is not None:
-                x = policy_input(x[None], planner(x[None]), a.plan_only)[0]
+                x = policy_input(x[None], planner(x[None]), a.plan_only, a.plan_keep_height)[0]
             prev = p
             with torch.no_grad():
                 y = (net(norm_x(x[None]))[0].numpy() * ysd + ym).reshape(a.chunk, -1)
@@ -348,7 +353,7 @@ def main(argv=None) -> int:
               f"first close at {first_close}, tool lifted {tool_lift * 1000:.0f} mm", flush=True)
     n_ok = sum(r["success"] for r in results)
     summary = {"demos": a.train, "planner_videos": a.planner_videos, "planner_horizon": a.planner_horizon,
-               "plan_only": a.plan_only,
+               "plan_only": a.plan_only, "plan_keep_height": a.plan_keep_height,
                "noise": a.noise, "steps": a.steps, "hidden": a.hidden,
                "weight_decay": a.weight_decay, "target": a.target, "extra": sorted(extra), "chunk": a.chunk, "decay": a.decay, "validation_mse": val, "mean_action_mse": mean_val,
                "success": n_ok, "episodes": a.episodes, "horizon": a.horizon, "episodes_detail": results}

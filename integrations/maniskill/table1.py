@@ -180,6 +180,8 @@ class Experiment:
             cmd.append("--head-plan")
             if self.a.head_plan_summary:
                 cmd.append("--head-plan-summary")
+            if self.a.head_plan_height:
+                cmd.append("--head-plan-height")
         if not self.a.policy_regularise:
             cmd.append("--no-augment")
         for flag, value in (("--hue-jitter", self.a.hue_jitter), ("--colour-jitter", self.a.colour_jitter)):
@@ -196,6 +198,7 @@ class Experiment:
                         "spatial_token_norm": self.a.spatial_token_norm,
                         "head_plan": self.a.head_plan and variant != "bc",
                         "head_plan_summary": self.a.head_plan and self.a.head_plan_summary and variant != "bc",
+                        "head_plan_height": self.a.head_plan and self.a.head_plan_height and variant != "bc",
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -392,6 +395,9 @@ def parser() -> argparse.ArgumentParser:
                    help="with --head-plan: the head reads per group of query points (SAMTM's gripper, tool and cube "
                         "quotas, one group per grid view) the mean displacement and the spread's change "
                         "(samtm-train --head-plan-summary) instead of every point's displacement")
+    p.add_argument("--head-plan-height", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --head-plan: the head reads the TCP's height too, not its x, y (samtm-train "
+                        "--head-plan-height: the table's height is the same in every scene)")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,
                    help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
                         "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "

@@ -264,6 +264,7 @@ def main(argv=None) -> int:
     train = {name: training_of(os.path.join(data, "policies", name)) for name, _ in METHODS + SANITY}
     planners = {v: training_of(os.path.join(data, "planners", v)) for v in ("samtm", "atm")}
 
+    strips = set()  # the rollout strips of this folder's evaluations (not an older run's in `out`)
     for name, res in evals.items():
         if res is None:
             continue
@@ -271,8 +272,12 @@ def main(argv=None) -> int:
             json.dump(res["_episodes"], f, indent=1)
         for kind in ("success", "failure"):
             src = os.path.join(data, "eval", name, f"rollout_{kind}.png")
+            dst = f"rollout_{name}_{kind}.png"
             if os.path.exists(src):
-                shutil.copyfile(src, os.path.join(out, f"rollout_{name}_{kind}.png"))
+                shutil.copyfile(src, os.path.join(out, dst))
+                strips.add(dst)
+            elif os.path.exists(os.path.join(out, dst)):
+                os.remove(os.path.join(out, dst))  # e.g. a success strip from a run that had one
     for group, kind, names in (("policies", "policy", [n for n, _ in METHODS + SANITY]),
                                ("planners", "planner", ["samtm", "atm"])):
         for name in names:
@@ -361,7 +366,7 @@ def main(argv=None) -> int:
     for key, _ in METHODS + SANITY:
         for kind in ("success", "failure"):
             f = f"rollout_{key}_{kind}.png"
-            if os.path.exists(os.path.join(out, f)):
+            if f in strips:
                 md += ["", f"{key}, a {kind}:", "", f"![{key} {kind}]({f})"]
     if os.path.exists(os.path.join(out, "findings.md")):
         md += ["", "Findings and what was tried: [findings.md](findings.md)."]

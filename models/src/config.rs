@@ -203,6 +203,12 @@ pub struct PolicyConfig {
     /// class's quota (rare on PullCubeTool's external view) mixes classes in a group.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub head_plan_groups: Vec<usize>,
+    /// With `head_plan`: the head reads the TCP's height (z) too, not only its change; x and y
+    /// stay hidden. The table does not move with the scene, so the height says how far down
+    /// the grasp is without saying where the tool lies (closed loop the plan-head policies
+    /// closed about 30 mm too high, findings.md, session 17).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_plan_height: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
@@ -210,7 +216,7 @@ pub struct PolicyConfig {
 pub const HEAD_VELOCITY_SCALE: f64 = 10.0;
 
 /// Leading proprio values a `head_plan` head does not read: the TCP position (x, y, z), which
-/// locates the arm in the scene; its change is read.
+/// locates the arm in the scene; its change is read. With `head_plan_height` only x and y.
 pub const PLAN_HIDDEN_POSITION_DIMS: usize = 3;
 
 impl PolicyConfig {
@@ -237,11 +243,19 @@ impl PolicyConfig {
     pub fn tokens_per_step(&self) -> usize {
         2 + usize::from(self.language_token) + self.proprio_dims.len()
     }
+    /// Leading proprio values the head does not read (0 without `head_plan`).
+    pub fn plan_hidden_position_dims(&self) -> usize {
+        match (self.head_plan, self.head_plan_height) {
+            (false, _) => 0,
+            (true, false) => PLAN_HIDDEN_POSITION_DIMS,
+            (true, true) => PLAN_HIDDEN_POSITION_DIMS - 1,
+        }
+    }
     /// Input width of the action head.
     pub fn head_input_dim(&self) -> usize {
         let tracks = self.head_track_dim();
         if self.head_plan {
-            return tracks + 2 * self.proprio_dim() - PLAN_HIDDEN_POSITION_DIMS;
+            return tracks + 2 * self.proprio_dim() - self.plan_hidden_position_dims();
         }
         let proprio = if self.head_proprio {
             2 * self.proprio_dim()
@@ -376,6 +390,9 @@ impl PolicyConfig {
                 "policy.head_plan needs head_proprio, predicted tracks (not zero_tracks: BC has \
                  no plan) and at least {PLAN_HIDDEN_POSITION_DIMS} proprio values"
             ));
+        }
+        if self.head_plan_height && !self.head_plan {
+            return invalid("policy.head_plan_height needs head_plan".into());
         }
         if !self.head_plan_groups.is_empty() {
             self.validate_plan_groups()?;

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE, PLAN_HIDDEN_POSITION_DIMS};
+use crate::config::{PolicyConfig, HEAD_VELOCITY_SCALE};
 use crate::error::{expect_dims, ModelError, Result};
 use crate::history::PolicyHistory;
 use crate::nn::{block_causal_mask, sincos_1d, ChannelNorm, Dense, VitDims, VitStack};
@@ -471,8 +471,8 @@ impl TrackPolicy {
         let plan_proprio;
         let proprio = match proprio {
             Some(p) if self.cfg.head_plan => {
-                let keep = p.dim(1)? - PLAN_HIDDEN_POSITION_DIMS;
-                plan_proprio = p.narrow(1, PLAN_HIDDEN_POSITION_DIMS, keep)?;
+                let hidden = self.cfg.plan_hidden_position_dims();
+                plan_proprio = p.narrow(1, hidden, p.dim(1)? - hidden)?;
                 Some(&plan_proprio)
             }
             other => other,
@@ -902,22 +902,29 @@ mod tests {
     /// actions.
     #[test]
     fn plan_head_reads_the_motion_not_the_scene() {
-        check_plan_head(Vec::new());
+        check_plan_head(Vec::new(), false);
     }
 
     /// The same with the per-group summary (SAMTM's quotas on the external view, the grid on
     /// the wrist view).
     #[test]
     fn grouped_plan_head_reads_the_motion_not_the_scene() {
-        check_plan_head(vec![16, 8, 8, 32]);
+        check_plan_head(vec![16, 8, 8, 32], false);
     }
 
-    fn check_plan_head(groups: Vec<usize>) {
+    /// With `head_plan_height` the TCP's height is read and its x, y still are not.
+    #[test]
+    fn plan_head_with_height_reads_z_not_x_y() {
+        check_plan_head(vec![16, 8, 8, 32], true);
+    }
+
+    fn check_plan_head(groups: Vec<usize>, height: bool) {
         let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
         cfg.policy.head_proprio = true;
         cfg.policy.head_plan = true;
         cfg.policy.head_track_norm = true;
         cfg.policy.head_plan_groups = groups;
+        cfg.policy.head_plan_height = height;
         let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
         let p = &ck.policy;
         let c = p.config().clone();
@@ -949,9 +956,12 @@ mod tests {
             out[0] = Tensor::new(g0, &Device::Cpu).expect("p0");
             out
         };
-        let moved_tcp = offset(0..PLAN_HIDDEN_POSITION_DIMS);
+        let moved_tcp = offset(0..2);
         assert!(max_abs_diff(&base, &act(&images, &tracks, &moved_tcp)) < 1e-5);
-        let turned = offset(PLAN_HIDDEN_POSITION_DIMS..PLAN_HIDDEN_POSITION_DIMS + 2);
+        let raised_tcp = offset(2..3);
+        let height_read = max_abs_diff(&base, &act(&images, &tracks, &raised_tcp)) > 1e-4;
+        assert_eq!(height_read, height);
+        let turned = offset(3..5);
         assert!(max_abs_diff(&base, &act(&images, &tracks, &turned)) > 1e-4);
         let scaled: Vec<Tensor> = tracks.iter().map(|t| (t * 1.5).expect("scale")).collect();
         assert!(max_abs_diff(&base, &act(&images, &scaled, &proprio)) > 1e-4);

@@ -114,6 +114,7 @@ impl Preset {
                 spatial_token_norm: false,
                 head_plan: false,
                 head_plan_groups: Vec::new(),
+                head_plan_height: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -149,6 +150,7 @@ impl Preset {
                 spatial_token_norm: false,
                 head_plan: false,
                 head_plan_groups: Vec::new(),
+                head_plan_height: false,
             },
         };
         if variant == Variant::Bc {

@@ -218,6 +218,10 @@ struct PlannerCmd {
     /// Start from the weights of this planner folder (fine-tuning; same dimensions).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Training-loss factor for one mask class's points, NAME=FACTOR (a quota name of the
+    /// sampling, e.g. gripper=4); repeatable. Validation stays unweighted.
+    #[arg(long, value_parser = parse_class_weight)]
+    class_weight: Vec<(String, f32)>,
     #[command(flatten)]
     opts: LoopOpts,
 }
@@ -290,6 +294,9 @@ struct PolicyCmd {
     /// values per step and group, instead of every point's displacement.
     #[arg(long, requires = "head_plan")]
     head_plan_summary: bool,
+    /// With --head-plan: the head reads the TCP's height too (x and y stay hidden).
+    #[arg(long, requires = "head_plan")]
+    head_plan_height: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -339,6 +346,17 @@ fn planner_config(cmd: &PlannerCmd) -> anyhow::Result<CheckpointConfig> {
     Ok(cfg)
 }
 
+/// `NAME=FACTOR` of `--class-weight`.
+fn parse_class_weight(s: &str) -> Result<(String, f32), String> {
+    let (name, w) = s
+        .rsplit_once('=')
+        .ok_or_else(|| format!("{s:?}: expected NAME=FACTOR, e.g. gripper=4"))?;
+    let w: f32 = w
+        .parse()
+        .map_err(|e| format!("{s:?}: the factor {w:?} is not a number ({e})"))?;
+    Ok((name.to_owned(), w))
+}
+
 fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
     let config = planner_config(&cmd)?;
     let mut args = PlannerArgs::new(cmd.data.clone(), config, cmd.opts.loop_config(3e-4, 10.0));
@@ -348,6 +366,7 @@ fn run_planner(cmd: PlannerCmd) -> anyhow::Result<()> {
     args.max_val_samples = cmd.max_val_samples;
     args.max_episodes = cmd.max_episodes;
     args.init = cmd.init.clone();
+    args.class_weights = cmd.class_weight.clone();
     args.augment = cmd.opts.augment();
     let report = train_planner(args, &cmd.out, cmd.opts.run_options())?;
     println!(
@@ -387,6 +406,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.spatial_token_norm = cmd.spatial_token_norm;
     args.head_plan = cmd.head_plan;
     args.head_plan_summary = cmd.head_plan_summary;
+    args.head_plan_height = cmd.head_plan_height;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -10,6 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use samtm_models::{
     save_safetensors, varmap_tensors, CheckpointConfig, TrackPlanner, PLANNER_FILE,
 };
+use samtm_sampler::{SamplingConfig, SamplingMode};
 use serde::{Deserialize, Serialize};
 
 use crate::augment::{AugmentConfig, SampleAugment};
@@ -42,6 +43,11 @@ pub struct PlannerArgs {
     /// Start from this planner folder's weights (fine-tuning) instead of a seeded init.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Training-loss weight per mask class (quota name, factor) on the mask-sampled views,
+    /// e.g. the gripper's points, which a plan-head policy reads most (validation figures
+    /// stay unweighted). Empty: every point weighs the same, as in ATM.
+    #[serde(default)]
+    pub class_weights: Vec<(String, f32)>,
     pub train: LoopConfig,
 }
 
@@ -61,6 +67,7 @@ impl PlannerArgs {
             recon_weight: 1.0,
             max_match_px: 3.0,
             init: None,
+            class_weights: Vec::new(),
             train,
         }
     }
@@ -94,6 +101,10 @@ struct PlannerTask {
     planner: TrackPlanner,
     varmap: VarMap,
     queries: QueryBuilder,
+    /// Loss factor per class label on mask-sampled views (`class_weights`; empty: none).
+    label_weights: Vec<(u8, f32)>,
+    /// Per view: whether its points come from masks (the class weights apply there only).
+    mask_views: Vec<bool>,
     device: Device,
     // scratch
     rgb: Vec<f32>,
@@ -179,6 +190,14 @@ impl PlannerTask {
         }
         let mut queries = QueryBuilder::new(args.config.sampling.clone())?;
         queries.max_match_px = args.max_match_px;
+        let label_weights = label_weights(&args.config.sampling, &args.class_weights)?;
+        let sampling = &args.config.sampling;
+        let mask_views = args
+            .config
+            .views
+            .iter()
+            .map(|v| sampling.mode == SamplingMode::Masks && !sampling.grid_roles.contains(&v.role))
+            .collect();
         Ok(Self {
             args,
             set,
@@ -187,6 +206,8 @@ impl PlannerTask {
             planner,
             varmap,
             queries,
+            label_weights,
+            mask_views,
             device,
             rgb: Vec::new(),
             q: Queries::default(),
@@ -261,6 +282,49 @@ impl PlannerTask {
         let denom = (weights.sum_all()? * (2 * t) as f64)?.clamp(1e-6, f64::MAX)?;
         Ok((se / denom)?)
     }
+}
+
+/// `class_weights` (quota name, factor) as (label, factor), each name one of the sampling's
+/// quotas and each factor finite and >= 0.
+fn label_weights(
+    sampling: &SamplingConfig,
+    class_weights: &[(String, f32)],
+) -> Result<Vec<(u8, f32)>, TrainError> {
+    class_weights
+        .iter()
+        .map(|(name, w)| {
+            let quota = sampling.quotas.iter().find(|q| &q.name == name).ok_or_else(|| {
+                let known: Vec<&str> = sampling.quotas.iter().map(|q| q.name.as_str()).collect();
+                TrainError::Config(format!(
+                    "class weight for {name:?}: the sampling has no such class (its classes: {known:?})"
+                ))
+            })?;
+            if !w.is_finite() || *w < 0.0 {
+                return Err(TrainError::Config(format!(
+                    "class weight for {name:?} must be finite and >= 0, got {w}"
+                )));
+            }
+            Ok((quota.label, *w))
+        })
+        .collect()
+}
+
+/// The batch's point weights with each mask-view point of a weighted class multiplied by its
+/// class's factor (grid views, where a label only says what the grid point lies on, unchanged).
+fn class_weighted(batch: &HostBatch, label_weights: &[(u8, f32)], mask_views: &[bool]) -> Vec<f32> {
+    let n = batch.weights.len() / batch.len.max(1);
+    let mut out = batch.weights.clone();
+    for (b, &view) in batch.views.iter().enumerate() {
+        if !mask_views.get(usize::from(view)).copied().unwrap_or(false) {
+            continue;
+        }
+        for p in b * n..(b + 1) * n {
+            if let Some(&(_, w)) = label_weights.iter().find(|(l, _)| *l == batch.labels[p]) {
+                out[p] *= w;
+            }
+        }
+    }
+    out
 }
 
 /// The batch's point weights (B, 1, N, 1 flattened), zeroed for points whose ground-truth track
@@ -390,6 +454,9 @@ impl Task for PlannerTask {
             let rep = rng.random_range(0..self.args.samplings_per_image.max(1));
             let aug = SampleAugment::sample(rng, &self.args.augment, 1);
             self.push_sample(s, rep, &aug, &mut batch)?;
+        }
+        if !self.label_weights.is_empty() {
+            batch.weights = class_weighted(&batch, &self.label_weights, &self.mask_views);
         }
         let [image, points, tracks, weights, task] = self.tensors(&batch)?;
         let out = self.planner.forward(&image, &points, &task, true, true)?;
@@ -668,5 +735,27 @@ mod tests {
             .find(|p| p.0 == "group_displacement_mse:0/1")
             .map(|p| p.1);
         assert!(mse.is_some_and(|m| (m - 0.01 / 4.0).abs() < 1e-9));
+    }
+
+    /// A class weight multiplies the weighted class's points on mask views only; a point
+    /// without ground truth stays at 0; an unknown class or a negative factor is refused.
+    #[test]
+    fn class_weights_apply_to_the_named_class_on_mask_views() {
+        let sampling = SamplingConfig::pull_cube_tool();
+        let lw = label_weights(&sampling, &[("gripper".into(), 4.0)]).expect("weights");
+        assert_eq!(lw, vec![(1, 4.0)]);
+        // Two samples of 4 points: view 0 (masks), view 1 (the wrist grid).
+        let batch = HostBatch {
+            weights: vec![1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+            views: vec![0, 1],
+            labels: vec![1, 2, 1, 3, 1, 1, 0, 2],
+            len: 2,
+            ..HostBatch::default()
+        };
+        let w = class_weighted(&batch, &lw, &[true, false]);
+        assert_eq!(w, vec![4.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        let unknown = label_weights(&sampling, &[("hand".into(), 2.0)]);
+        assert!(matches!(unknown, Err(TrainError::Config(m)) if m.contains("gripper")));
+        assert!(label_weights(&sampling, &[("cube".into(), -1.0)]).is_err());
     }
 }

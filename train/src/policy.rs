@@ -78,6 +78,9 @@ pub struct PolicyArgs {
     /// per mask view, one group per grid view) their mean displacement and spread change.
     #[serde(default)]
     pub head_plan_summary: bool,
+    /// Sets `PolicyConfig::head_plan_height` (with `head_plan`, the TCP's height is read).
+    #[serde(default)]
+    pub head_plan_height: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -117,6 +120,7 @@ impl PolicyArgs {
             spatial_token_norm: false,
             head_plan: false,
             head_plan_summary: false,
+            head_plan_height: false,
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             train,
@@ -251,6 +255,7 @@ fn resolve_config(
     policy.head_track_norm |= args.head_track_norm;
     policy.spatial_token_norm |= args.spatial_token_norm;
     policy.head_plan |= args.head_plan;
+    policy.head_plan_height |= args.head_plan_height;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

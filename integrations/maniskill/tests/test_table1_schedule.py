@@ -132,6 +132,29 @@ def test_results_report_every_run_named_after_its_demo_count(tmp_path):
     assert [table1_results.demos_of(n) for n in ("bc", "samtm245")] == [5, 245]
 
 
+def test_results_show_only_the_rollout_strips_of_this_folder(tmp_path):
+    """A success strip left in the results folder by an earlier run (which had a success) is
+    neither shown nor kept beside this run's 0/1."""
+    import json
+
+    import table1_results
+
+    data, out = tmp_path / "data", tmp_path / "out"
+    ep_dir = data / "eval" / "samtm" / "episodes"
+    ep_dir.mkdir(parents=True)
+    episode = {"seed": 100000, "success": False, "steps": 150, "max_steps": 150, "error": None, "error_kind": None,
+               "model_runs": 150, "sim_steps_per_s": 6.0, "wall_seconds": 25.0}
+    (ep_dir / "0.json").write_text(json.dumps(episode))
+    (data / "eval" / "samtm" / "rollout_failure.png").write_bytes(b"png")
+    out.mkdir()
+    (out / "rollout_samtm_success.png").write_bytes(b"old")
+    assert table1_results.main(["--data", str(data), "--out", str(out)]) == 0
+    md = (out / "results.md").read_text()
+    assert "rollout_samtm_failure.png" in md
+    assert "rollout_samtm_success.png" not in md
+    assert not (out / "rollout_samtm_success.png").exists()
+
+
 def test_skipped_stages_do_not_run_and_their_dependents_are_refused():
     events = []
     table1.schedule(stages(events), 2, None, None, skip=("bc50", "eval-bc50"))

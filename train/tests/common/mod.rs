@@ -335,6 +335,7 @@ pub fn tiny_policy() -> PolicyConfig {
         spatial_token_norm: false,
         head_plan: false,
         head_plan_groups: Vec::new(),
+        head_plan_height: false,
     }
 }
 
