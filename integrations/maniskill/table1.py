@@ -182,6 +182,8 @@ class Experiment:
                 cmd.append("--head-plan-summary")
             if self.a.head_plan_height:
                 cmd.append("--head-plan-height")
+        if self.a.head_linear:
+            cmd.append("--head-linear")
         if not self.a.policy_regularise:
             cmd.append("--no-augment")
         for flag, value in (("--hue-jitter", self.a.hue_jitter), ("--colour-jitter", self.a.colour_jitter)):
@@ -199,6 +201,7 @@ class Experiment:
                         "head_plan": self.a.head_plan and variant != "bc",
                         "head_plan_summary": self.a.head_plan and self.a.head_plan_summary and variant != "bc",
                         "head_plan_height": self.a.head_plan and self.a.head_plan_height and variant != "bc",
+                        "head_linear": self.a.head_linear,
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -398,6 +401,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--head-plan-height", action=argparse.BooleanOptionalAction, default=False,
                    help="with --head-plan: the head reads the TCP's height too, not its x, y (samtm-train "
                         "--head-plan-height: the table's height is the same in every scene)")
+    p.add_argument("--head-linear", action=argparse.BooleanOptionalAction, default=False,
+                   help="every policy's action head is one linear layer (samtm-train --head-linear)")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,
                    help="dropout 0.1, drop_path 0.1 and image augmentation in the policies (ATM's); "
                         "--no-policy-regularise trains without them (SAMTM-245: 6/20 against 2/20 with them, "

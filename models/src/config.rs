@@ -209,6 +209,13 @@ pub struct PolicyConfig {
     /// closed about 30 mm too high, findings.md, session 17).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_plan_height: bool,
+    /// The head is one linear layer (no hidden layers; `head_hidden` unused). From a plan
+    /// summary an action is close to a linear map of the planned motion (the controller's
+    /// target is a displacement), and a linear map fitted on 5 demos extrapolates to scenes
+    /// between and beyond them where an MLP falls back towards their mean (findings.md,
+    /// session 18: the reach's slope against the tool's position was 0.5-0.6).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_linear: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the

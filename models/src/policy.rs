@@ -67,7 +67,8 @@ pub struct TrackPolicy {
     temporal_text: Option<Dense>,
     proprio_encoders: Vec<Dense>,
     temporal: VitStack,
-    head: [Dense; 3],
+    /// The action head: Dense, ReLU, Dense, ReLU, Dense; with `head_linear` one Dense.
+    head: Vec<Dense>,
     /// With `head_track_norm`: a BatchNorm over the head's track input.
     head_track_norm: Option<ChannelNorm>,
     /// With `spatial_token_norm`: a BatchNorm over the spatial token.
@@ -179,16 +180,21 @@ impl TrackPolicy {
             vb.pp("temporal_transformer"),
         )?;
         let hvb = vb.pp("policy_head").pp("net");
-        let head = [
-            Dense::new(cfg.head_input_dim(), cfg.head_hidden, true, hvb.pp("0"))?,
-            Dense::new(cfg.head_hidden, cfg.head_hidden, true, hvb.pp("2"))?,
-            Dense::new(
-                cfg.head_hidden,
-                cfg.chunk * cfg.action_dim,
+        let outputs = cfg.chunk * cfg.action_dim;
+        let head = if cfg.head_linear {
+            vec![Dense::new(
+                cfg.head_input_dim(),
+                outputs,
                 true,
-                hvb.pp("4"),
-            )?,
-        ];
+                hvb.pp("linear"),
+            )?]
+        } else {
+            vec![
+                Dense::new(cfg.head_input_dim(), cfg.head_hidden, true, hvb.pp("0"))?,
+                Dense::new(cfg.head_hidden, cfg.head_hidden, true, hvb.pp("2"))?,
+                Dense::new(cfg.head_hidden, outputs, true, hvb.pp("4"))?,
+            ]
+        };
         let head_track_norm = if cfg.head_track_norm {
             Some(ChannelNorm::new(
                 cfg.head_track_dim(),
@@ -482,9 +488,13 @@ impl TrackPolicy {
         parts.push(tracks_flat);
         parts.extend(proprio);
         let x = Tensor::cat(&parts, 1)?;
-        let x = self.head[0].forward(&x)?.relu()?;
-        let x = self.head[1].forward(&x)?.relu()?;
-        let x = self.head[2].forward(&x)?;
+        let mut x = x;
+        for (i, layer) in self.head.iter().enumerate() {
+            x = layer.forward(&x)?;
+            if i + 1 < self.head.len() {
+                x = x.relu()?;
+            }
+        }
         Ok(x.reshape((r, self.cfg.chunk, self.cfg.action_dim))?)
     }
 
@@ -916,6 +926,51 @@ mod tests {
     #[test]
     fn plan_head_with_height_reads_z_not_x_y() {
         check_plan_head(vec![16, 8, 8, 32], true);
+    }
+
+    /// A linear head's actions are affine in its inputs (here the proprio of a session's
+    /// first step, whose change is zero): equal steps of the proprio give equal steps of the
+    /// actions. The MLP head does not pass the same check, so the check sees the difference.
+    /// Its weights sit under `policy_head.net.linear`.
+    #[test]
+    fn linear_head_is_affine_in_its_inputs() {
+        let second_difference = |linear: bool| -> f32 {
+            let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+            cfg.policy.head_proprio = true;
+            cfg.policy.head_plan = true;
+            cfg.policy.head_linear = linear;
+            let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+            let p = &ck.policy;
+            let c = p.config().clone();
+            let (images, tracks, proprio, task) = random_step(&c, 2);
+            let act = |k: f64| -> Tensor {
+                let moved: Vec<Tensor> = proprio
+                    .iter()
+                    .map(|t| (t + 0.5 * k).expect("move"))
+                    .collect();
+                let x = PolicyStepInput {
+                    images: &images,
+                    tracks: &tracks,
+                    proprio: &moved,
+                    task: &task,
+                };
+                let mut h = vec![PolicyHistory::new(); 2];
+                p.step(&x, &mut h).expect("step")
+            };
+            let (a0, a1, a2) = (act(0.0), act(1.0), act(2.0));
+            let d = ((&a2 - &a1).expect("d") - (&a1 - &a0).expect("d")).expect("d");
+            max_abs_diff(&d, &d.zeros_like().expect("zeros"))
+        };
+        assert!(second_difference(true) < 1e-4);
+        assert!(second_difference(false) > 1e-4);
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+        cfg.policy.head_proprio = true;
+        cfg.policy.head_plan = true;
+        cfg.policy.head_linear = true;
+        let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+        let keys: Vec<String> = ck.policy_tensors().keys().cloned().collect();
+        assert!(keys.iter().any(|k| k == "policy_head.net.linear.weight"));
+        assert!(!keys.iter().any(|k| k.starts_with("policy_head.net.0")));
     }
 
     fn check_plan_head(groups: Vec<usize>, height: bool) {

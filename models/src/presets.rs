@@ -115,6 +115,7 @@ impl Preset {
                 head_plan: false,
                 head_plan_groups: Vec::new(),
                 head_plan_height: false,
+                head_linear: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -151,6 +152,7 @@ impl Preset {
                 head_plan: false,
                 head_plan_groups: Vec::new(),
                 head_plan_height: false,
+                head_linear: false,
             },
         };
         if variant == Variant::Bc {

@@ -297,6 +297,9 @@ struct PolicyCmd {
     /// With --head-plan: the head reads the TCP's height too (x and y stay hidden).
     #[arg(long, requires = "head_plan")]
     head_plan_height: bool,
+    /// The action head is one linear layer instead of a 3-layer MLP.
+    #[arg(long)]
+    head_linear: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -407,6 +410,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_plan = cmd.head_plan;
     args.head_plan_summary = cmd.head_plan_summary;
     args.head_plan_height = cmd.head_plan_height;
+    args.head_linear = cmd.head_linear;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -81,6 +81,9 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_plan_height` (with `head_plan`, the TCP's height is read).
     #[serde(default)]
     pub head_plan_height: bool,
+    /// Sets `PolicyConfig::head_linear` (one linear layer as the head).
+    #[serde(default)]
+    pub head_linear: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -121,6 +124,7 @@ impl PolicyArgs {
             head_plan: false,
             head_plan_summary: false,
             head_plan_height: false,
+            head_linear: false,
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             train,
@@ -256,6 +260,7 @@ fn resolve_config(
     policy.spatial_token_norm |= args.spatial_token_norm;
     policy.head_plan |= args.head_plan;
     policy.head_plan_height |= args.head_plan_height;
+    policy.head_linear |= args.head_linear;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

@@ -336,6 +336,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_plan: false,
         head_plan_groups: Vec::new(),
         head_plan_height: false,
+        head_linear: false,
     }
 }
 
