@@ -455,11 +455,24 @@ fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
     for (name, mse) in &val.parts {
         if let Some(group) = name.strip_prefix("group_displacement_mse:") {
             let base = val.part(&format!("group_no_motion_displacement_mse:{group}"));
-            let share = base.filter(|b| *b > 0.0).map(|b| 1.0 - mse / b);
+            let share = |mse: f64, base: Option<f64>| {
+                base.filter(|b| *b > 0.0).map_or_else(
+                    || "n/a".into(),
+                    |b| format!("{:.0} %", 100.0 * (1.0 - mse / b)),
+                )
+            };
+            let axis = |a: &str| {
+                let mse = val.part(&format!("group_displacement_mse_{a}:{group}"));
+                let base = val.part(&format!("group_no_motion_displacement_mse_{a}:{group}"));
+                mse.map_or_else(|| "n/a".into(), |m| share(m, base))
+            };
             println!(
-                "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {}; motion predicted: {})",
+                "planner: group {group}: mean displacement MSE {mse:.6} (no motion: {}; motion predicted: {}; \
+                 image x / y: {} / {})",
                 fmt(base),
-                share.map_or_else(|| "n/a".into(), |s| format!("{:.0} %", 100.0 * s))
+                share(*mse, base),
+                axis("x"),
+                axis("y")
             );
         }
     }

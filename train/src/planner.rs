@@ -357,8 +357,9 @@ fn moving_weights(batch: &HostBatch, horizon: usize, min_travel: f32) -> Vec<f32
 /// reads), per (view, class label) of the query points, beside the "no motion" baseline.
 #[derive(Debug, Default)]
 struct GroupDisplacement {
-    /// (view, label) -> (squared error, squared true displacement, samples)
-    sums: std::collections::BTreeMap<(u8, u8), (f64, f64, usize)>,
+    /// (view, label) -> per image axis (x, y) the squared error and the squared true
+    /// displacement, and the samples.
+    sums: std::collections::BTreeMap<(u8, u8), ([f64; 2], [f64; 2], usize)>,
 }
 
 impl GroupDisplacement {
@@ -388,18 +389,20 @@ impl GroupDisplacement {
                         .sum::<f64>()
                         / k
                 };
-                let (mut se, mut zero) = (0f64, 0f64);
+                let (mut se, mut zero) = ([0f64; 2], [0f64; 2]);
                 for t in 0..horizon {
                     for c in 0..2 {
                         let truth = mean(&batch.tracks, t, c);
-                        se += (mean(pred, t, c) - truth).powi(2);
-                        zero += truth.powi(2);
+                        se[c] += (mean(pred, t, c) - truth).powi(2);
+                        zero[c] += truth.powi(2);
                     }
                 }
                 let e = self.sums.entry((batch.views[b], label)).or_default();
-                let denom = (2 * horizon) as f64;
-                e.0 += se / denom;
-                e.1 += zero / denom;
+                let denom = horizon as f64;
+                for c in 0..2 {
+                    e.0[c] += se[c] / denom;
+                    e.1[c] += zero[c] / denom;
+                }
                 e.2 += 1;
             }
         }
@@ -408,13 +411,24 @@ impl GroupDisplacement {
     fn parts(&self, name: impl Fn(u8, u8) -> String) -> Vec<(String, f64)> {
         let mut out = Vec::new();
         for (&(view, label), &(se, zero, count)) in &self.sums {
+            // Both axes averaged, and each image axis on its own (x to the right, y down).
             let c = count.max(1) as f64;
             let group = name(view, label);
-            out.push((format!("group_displacement_mse:{group}"), se / c));
+            out.push((
+                format!("group_displacement_mse:{group}"),
+                (se[0] + se[1]) / (2.0 * c),
+            ));
             out.push((
                 format!("group_no_motion_displacement_mse:{group}"),
-                zero / c,
+                (zero[0] + zero[1]) / (2.0 * c),
             ));
+            for (axis, a) in [("x", 0), ("y", 1)] {
+                out.push((format!("group_displacement_mse_{axis}:{group}"), se[a] / c));
+                out.push((
+                    format!("group_no_motion_displacement_mse_{axis}:{group}"),
+                    zero[a] / c,
+                ));
+            }
         }
         out
     }
@@ -726,6 +740,9 @@ mod tests {
         // The true mean motion: +0.1 in x at t = 1, over 2 steps x 2 coordinates.
         assert!((get("group_no_motion_displacement_mse:0/1") - 0.01 / 4.0).abs() < 1e-9);
         assert_eq!(get("group_no_motion_displacement_mse:0/0"), 0.0);
+        // Per image axis: all of the motion is along x.
+        assert!((get("group_no_motion_displacement_mse_x:0/1") - 0.01 / 2.0).abs() < 1e-9);
+        assert_eq!(get("group_no_motion_displacement_mse_y:0/1"), 0.0);
         // A wrong mean motion is scored.
         let mut wrong = GroupDisplacement::default();
         wrong.add(&batch, &[at0, at0].concat(), 2);
