@@ -318,9 +318,10 @@ fn class_weighted(batch: &HostBatch, label_weights: &[(u8, f32)], mask_views: &[
         if !mask_views.get(usize::from(view)).copied().unwrap_or(false) {
             continue;
         }
-        for p in b * n..(b + 1) * n {
-            if let Some(&(_, w)) = label_weights.iter().find(|(l, _)| *l == batch.labels[p]) {
-                out[p] *= w;
+        let labels = &batch.labels[b * n..(b + 1) * n];
+        for (w_out, label) in out[b * n..(b + 1) * n].iter_mut().zip(labels) {
+            if let Some(&(_, w)) = label_weights.iter().find(|(l, _)| l == label) {
+                *w_out *= w;
             }
         }
     }
@@ -357,10 +358,12 @@ fn moving_weights(batch: &HostBatch, horizon: usize, min_travel: f32) -> Vec<f32
 /// reads), per (view, class label) of the query points, beside the "no motion" baseline.
 #[derive(Debug, Default)]
 struct GroupDisplacement {
-    /// (view, label) -> per image axis (x, y) the squared error and the squared true
-    /// displacement, and the samples.
-    sums: std::collections::BTreeMap<(u8, u8), ([f64; 2], [f64; 2], usize)>,
+    /// (view, label) -> its sums.
+    sums: std::collections::BTreeMap<(u8, u8), GroupSums>,
 }
+
+/// Per image axis (x, y) the squared error and the squared true displacement, and the samples.
+type GroupSums = ([f64; 2], [f64; 2], usize);
 
 impl GroupDisplacement {
     /// `pred` is the batch's (B, T, N, 2) prediction, flattened like `batch.tracks`.
