@@ -935,11 +935,7 @@ mod tests {
     #[test]
     fn linear_head_is_affine_in_its_inputs() {
         let second_difference = |linear: bool| -> f32 {
-            let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
-            cfg.policy.head_proprio = true;
-            cfg.policy.head_plan = true;
-            cfg.policy.head_linear = linear;
-            let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+            let ck = plan_head_checkpoint(|p| p.head_linear = linear);
             let p = &ck.policy;
             let c = p.config().clone();
             let (images, tracks, proprio, task) = random_step(&c, 2);
@@ -963,24 +959,27 @@ mod tests {
         };
         assert!(second_difference(true) < 1e-4);
         assert!(second_difference(false) > 1e-4);
-        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
-        cfg.policy.head_proprio = true;
-        cfg.policy.head_plan = true;
-        cfg.policy.head_linear = true;
-        let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+        let ck = plan_head_checkpoint(|p| p.head_linear = true);
         let keys: Vec<String> = ck.policy_tensors().keys().cloned().collect();
         assert!(keys.iter().any(|k| k == "policy_head.net.linear.weight"));
         assert!(!keys.iter().any(|k| k.starts_with("policy_head.net.0")));
     }
 
-    fn check_plan_head(groups: Vec<usize>, height: bool) {
+    /// A samtm-small SAMTM checkpoint with a plan head, changed further by `set`.
+    fn plan_head_checkpoint(set: impl FnOnce(&mut PolicyConfig)) -> Checkpoint {
         let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
         cfg.policy.head_proprio = true;
         cfg.policy.head_plan = true;
-        cfg.policy.head_track_norm = true;
-        cfg.policy.head_plan_groups = groups;
-        cfg.policy.head_plan_height = height;
-        let ck = Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init");
+        set(&mut cfg.policy);
+        Checkpoint::init_with_config(cfg, 5, &Device::Cpu).expect("init")
+    }
+
+    fn check_plan_head(groups: Vec<usize>, height: bool) {
+        let ck = plan_head_checkpoint(|p| {
+            p.head_track_norm = true;
+            p.head_plan_groups = groups;
+            p.head_plan_height = height;
+        });
         let p = &ck.policy;
         let c = p.config().clone();
         let b = 3;
