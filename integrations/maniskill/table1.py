@@ -182,6 +182,8 @@ class Experiment:
                 cmd.append("--head-plan-summary")
             if self.a.head_plan_height:
                 cmd.append("--head-plan-height")
+            if self.a.head_plan_without_change:
+                cmd.append("--head-plan-without-change")
         if self.a.head_linear:
             cmd.append("--head-linear")
         if not self.a.policy_regularise:
@@ -202,6 +204,7 @@ class Experiment:
                         "head_plan_summary": self.a.head_plan and self.a.head_plan_summary and variant != "bc",
                         "head_plan_height": self.a.head_plan and self.a.head_plan_height and variant != "bc",
                         "head_linear": self.a.head_linear,
+                        "head_plan_without_change": self.a.head_plan and self.a.head_plan_without_change and variant != "bc",
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -401,6 +404,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--head-plan-height", action=argparse.BooleanOptionalAction, default=False,
                    help="with --head-plan: the head reads the TCP's height too, not its x, y (samtm-train "
                         "--head-plan-height: the table's height is the same in every scene)")
+    p.add_argument("--head-plan-without-change", action=argparse.BooleanOptionalAction, default=False,
+                   help="with --head-plan: the head does not read the proprio change (samtm-train "
+                        "--head-plan-without-change)")
     p.add_argument("--head-linear", action=argparse.BooleanOptionalAction, default=False,
                    help="every policy's action head is one linear layer (samtm-train --head-linear)")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,

@@ -216,6 +216,14 @@ pub struct PolicyConfig {
     /// session 18: the reach's slope against the tool's position was 0.5-0.6).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_linear: bool,
+    /// With `head_plan`: the head does not read the proprio change either, only the plan and
+    /// the proprio without its position. From 5 smooth demos the change since the last step
+    /// predicts the next action well (a policy can copy its own motion instead of following
+    /// the plan); closed loop the plan-head policies' actions followed the planned gripper
+    /// motion with a correlation of 0.2-0.3 while the plan followed the tool with 0.8-0.9
+    /// (findings.md, session 18).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_plan_without_change: bool,
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
@@ -258,11 +266,21 @@ impl PolicyConfig {
             (true, true) => PLAN_HIDDEN_POSITION_DIMS - 1,
         }
     }
+    /// Proprio features the head reads: the proprio and its change (2P), or with
+    /// `head_plan_without_change` the proprio alone (P), less the hidden position values.
+    pub fn head_proprio_width(&self) -> usize {
+        let blocks = if self.head_plan && self.head_plan_without_change {
+            1
+        } else {
+            2
+        };
+        blocks * self.proprio_dim() - self.plan_hidden_position_dims()
+    }
     /// Input width of the action head.
     pub fn head_input_dim(&self) -> usize {
         let tracks = self.head_track_dim();
         if self.head_plan {
-            return tracks + 2 * self.proprio_dim() - self.plan_hidden_position_dims();
+            return tracks + self.head_proprio_width();
         }
         let proprio = if self.head_proprio {
             2 * self.proprio_dim()
@@ -398,8 +416,10 @@ impl PolicyConfig {
                  no plan) and at least {PLAN_HIDDEN_POSITION_DIMS} proprio values"
             ));
         }
-        if self.head_plan_height && !self.head_plan {
-            return invalid("policy.head_plan_height needs head_plan".into());
+        if (self.head_plan_height || self.head_plan_without_change) && !self.head_plan {
+            return invalid(
+                "policy.head_plan_height and head_plan_without_change need head_plan".into(),
+            );
         }
         if !self.head_plan_groups.is_empty() {
             self.validate_plan_groups()?;

@@ -478,7 +478,7 @@ impl TrackPolicy {
         let proprio = match proprio {
             Some(p) if self.cfg.head_plan => {
                 let hidden = self.cfg.plan_hidden_position_dims();
-                plan_proprio = p.narrow(1, hidden, p.dim(1)? - hidden)?;
+                plan_proprio = p.narrow(1, hidden, self.cfg.head_proprio_width())?;
                 Some(&plan_proprio)
             }
             other => other,
@@ -963,6 +963,36 @@ mod tests {
         let keys: Vec<String> = ck.policy_tensors().keys().cloned().collect();
         assert!(keys.iter().any(|k| k == "policy_head.net.linear.weight"));
         assert!(!keys.iter().any(|k| k.starts_with("policy_head.net.0")));
+    }
+
+    /// With `head_plan_without_change` the actions do not depend on the step before (the
+    /// proprio change is not read); without it they do.
+    #[test]
+    fn plan_head_without_change_ignores_the_step_before() {
+        let change_matters = |without: bool| -> bool {
+            let ck = plan_head_checkpoint(|p| p.head_plan_without_change = without);
+            let p = &ck.policy;
+            let (images, tracks, proprio, task) = random_step(p.config(), 2);
+            let unsq = |v: &[Tensor]| -> Vec<Tensor> {
+                v.iter()
+                    .map(|t| t.unsqueeze(1).expect("unsqueeze"))
+                    .collect()
+            };
+            let run = |prev: &[Tensor]| -> Tensor {
+                let window = PolicyWindowInput {
+                    images: &unsq(&images),
+                    tracks: &unsq(&tracks),
+                    proprio: &unsq(&proprio),
+                    prev_proprio: prev,
+                    task: &task,
+                };
+                p.forward_window(&window, false).expect("window")
+            };
+            let moved: Vec<Tensor> = proprio.iter().map(|t| (t + 0.3).expect("move")).collect();
+            max_abs_diff(&run(&proprio), &run(&moved)) > 1e-4
+        };
+        assert!(!change_matters(true));
+        assert!(change_matters(false));
     }
 
     /// A samtm-small SAMTM checkpoint with a plan head, changed further by `set`.

@@ -116,6 +116,7 @@ impl Preset {
                 head_plan_groups: Vec::new(),
                 head_plan_height: false,
                 head_linear: false,
+                head_plan_without_change: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -153,6 +154,7 @@ impl Preset {
                 head_plan_groups: Vec::new(),
                 head_plan_height: false,
                 head_linear: false,
+                head_plan_without_change: false,
             },
         };
         if variant == Variant::Bc {

@@ -45,13 +45,16 @@ PY
 echo "-- evaluate --checkpoint starts and stops its own service"
 own="$work/own"
 SAMTM_SERVICE_BIN="$svc" integrations/maniskill/evaluate --checkpoint "$ckpt" --episodes 1 \
-  --seed-start 300000 --max-steps 4 --out "$own" --no-strip > "$work/own.log" 2>&1 \
+  --seed-start 300000 --max-steps 4 --out "$own" --no-strip --trace-tracks > "$work/own.log" 2>&1 \
   || { cat "$work/own.log"; echo "evaluate --checkpoint failed"; exit 1; }
 "$py" - "$own" <<'PY'
 import json, sys, os
 ep = json.load(open(os.path.join(sys.argv[1], "episodes", "seed300000.json")))
 assert ep["error"] is None and ep["steps"] >= 1, ep
-print(f"own service: {ep['steps']} steps, no separately started service")
+moved = ep["trace"]["track_displacement"]  # --trace-tracks: (views, points, 2) per step
+assert len(moved) == ep["steps"] and moved[0] is not None, moved
+assert len(moved[0]) == 2 and len(moved[0][0]) == 32 and len(moved[0][0][0]) == 2, moved[0]
+print(f"own service: {ep['steps']} steps, no separately started service, tracks traced")
 PY
 grep -q "starting .*samtm-service serve" "$work/own.log" || { cat "$work/own.log"; exit 1; }
 echo "-- rerun resumes"

@@ -297,6 +297,10 @@ struct PolicyCmd {
     /// With --head-plan: the head reads the TCP's height too (x and y stay hidden).
     #[arg(long, requires = "head_plan")]
     head_plan_height: bool,
+    /// With --head-plan: the head does not read the proprio change (the plan and the proprio
+    /// without its position only).
+    #[arg(long, requires = "head_plan")]
+    head_plan_without_change: bool,
     /// The action head is one linear layer instead of a 3-layer MLP.
     #[arg(long)]
     head_linear: bool,
@@ -411,6 +415,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_plan_summary = cmd.head_plan_summary;
     args.head_plan_height = cmd.head_plan_height;
     args.head_linear = cmd.head_linear;
+    args.head_plan_without_change = cmd.head_plan_without_change;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -84,6 +84,9 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_linear` (one linear layer as the head).
     #[serde(default)]
     pub head_linear: bool,
+    /// Sets `PolicyConfig::head_plan_without_change` (the plan head skips the proprio change).
+    #[serde(default)]
+    pub head_plan_without_change: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -125,6 +128,7 @@ impl PolicyArgs {
             head_plan_summary: false,
             head_plan_height: false,
             head_linear: false,
+            head_plan_without_change: false,
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             train,
@@ -261,6 +265,7 @@ fn resolve_config(
     policy.head_plan |= args.head_plan;
     policy.head_plan_height |= args.head_plan_height;
     policy.head_linear |= args.head_linear;
+    policy.head_plan_without_change |= args.head_plan_without_change;
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

@@ -6,7 +6,9 @@
 The environment is the collector's (`scene.make_env`: 128x128 external + hand camera, classes
 from `tasks/<task>.json`, pd_ee_delta_pose), observed the way the collector records episodes
 (RGB, class-label segmentation, proprio = TCP pose + finger joints). Per episode one JSON file
-`episodes/seed<NNNNNN>.json` (seed, success, steps, latency statistics), written atomically;
+`episodes/seed<NNNNNN>.json` (seed, success, steps, latency statistics, and a per-step trace of
+proprio, action and actor positions; with `--trace-tracks` also every query point's predicted
+displacement), written atomically;
 finished episodes are skipped on a rerun (resumable). A service error during an episode (a
 restart, a timeout) fails that episode and the evaluation goes on with a fresh connection.
 `summary.json`: success rate with its 95% Wilson interval, simulator steps per second, client
@@ -145,11 +147,15 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     # tool): proprio sent, action applied, and the task's actors' positions before the step.
     actors = {name: observer.actor(name) for name in observer.actor_names}
     trace = {"proprio": [], "action": [], "actors": {name: [] for name in actors}}
+    if args.trace_tracks:
+        # Per step, per view and query point: the predicted track's last minus first position
+        # (normalised image units); None on a step without a model run.
+        trace["track_displacement"] = []
     try:
         for t in range(args.max_steps):
             images, seg, proprio = observer(obs)
             r = client.step(images=images, segmentation=seg, proprio=proprio,
-                            episode_start=(t == 0), want_tracks=strip, seed=seed,
+                            episode_start=(t == 0), want_tracks=strip or args.trace_tracks, seed=seed,
                             period=args.period if t == 0 else 0,
                             decay=args.decay if t == 0 else None)
             latencies.append(r.latency_us)
@@ -163,6 +169,9 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
             for name, actor in actors.items():
                 p = actor.pose.p[0].cpu().numpy()
                 trace["actors"][name].append([round(float(x), 5) for x in p])
+            if args.trace_tracks:
+                moved = None if r.tracks is None else np.round(r.tracks[:, :, -1] - r.tracks[:, :, 0], 4).tolist()
+                trace["track_displacement"].append(moved)
             if strip:
                 if r.tracks is not None:
                     last_tracks = (r.tracks.copy(), r.query_points.copy())
@@ -284,6 +293,9 @@ def parse_args(argv):
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
+    p.add_argument("--trace-tracks", action="store_true",
+                   help="record in each episode's trace, per step, every query point's predicted displacement over "
+                        "the planner's horizon (for diagnosis; about 150 kB per 150-step episode)")
     p.add_argument("--log-every", type=int, default=0, help="log every N steps (0: episodes only)")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.strip_every < 1:

@@ -337,6 +337,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_plan_groups: Vec::new(),
         head_plan_height: false,
         head_linear: false,
+        head_plan_without_change: false,
     }
 }
 
