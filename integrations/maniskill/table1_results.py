@@ -131,7 +131,9 @@ def run_settings(args: dict) -> str:
     parts = [f"{args.get('demos')} demos", f"batch {args['batch']} x window {args['window']}",
              f"lr {train.get('lr')}", f"augment p {args['augment'].get('probability')}",
              f"dropout {dims.get('dropout', 'preset')}", f"drop_path {dims.get('drop_path', 'preset')}"]
-    parts += [k for k in ("head_proprio", "head_track_norm", "spatial_token_norm", "head_plan", "head_plan_summary", "oracle_tracks") if args.get(k)]
+    flags = ("head_proprio", "head_track_norm", "spatial_token_norm", "head_plan", "head_plan_summary",
+             "head_plan_height", "head_plan_without_change", "head_linear", "oracle_tracks")
+    parts += [k for k in flags if args.get(k)]
     return ", ".join(parts)
 
 

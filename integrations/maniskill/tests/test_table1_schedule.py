@@ -114,8 +114,10 @@ def test_results_name_the_settings_of_a_policy_run():
 
     args = {"demos": 5, "batch": 16, "window": 2, "augment": {"probability": 0.0},
             "policy": {"dropout": 0.0, "drop_path": 0.0}, "train": {"lr": 0.002},
-            "head_proprio": True, "head_track_norm": False, "oracle_tracks": True}
+            "head_proprio": True, "head_track_norm": False, "oracle_tracks": True,
+            "head_plan_without_change": True}
     line = table1_results.run_settings(args)
+    assert "head_plan_without_change" in line
     assert line.startswith("5 demos, batch 16 x window 2, lr 0.002, augment p 0.0, dropout 0.0")
     assert "head_proprio" in line and "oracle_tracks" in line and "head_track_norm" not in line
     assert table1_results.run_settings({"batch": 32}) == ""  # a planner run
