@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 use samtm_models::{
     save_safetensors, varmap_tensors, CheckpointConfig, TrackPlanner, PLANNER_FILE,
 };
-use samtm_sampler::{SamplingConfig, SamplingMode};
+use samtm_sampler::SamplingConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::{AugmentConfig, SampleAugment};
@@ -191,12 +191,11 @@ impl PlannerTask {
         let mut queries = QueryBuilder::new(args.config.sampling.clone())?;
         queries.max_match_px = args.max_match_px;
         let label_weights = label_weights(&args.config.sampling, &args.class_weights)?;
-        let sampling = &args.config.sampling;
         let mask_views = args
             .config
             .views
             .iter()
-            .map(|v| sampling.mode == SamplingMode::Masks && !sampling.grid_roles.contains(&v.role))
+            .map(|v| !args.config.sampling.uses_grid(v.role))
             .collect();
         Ok(Self {
             args,
@@ -309,23 +308,24 @@ fn label_weights(
         .collect()
 }
 
-/// The batch's point weights with each mask-view point of a weighted class multiplied by its
-/// class's factor (grid views, where a label only says what the grid point lies on, unchanged).
-fn class_weighted(batch: &HostBatch, label_weights: &[(u8, f32)], mask_views: &[bool]) -> Vec<f32> {
+/// Multiplies the point weight of each mask-view point of a weighted class by its class's
+/// factor (grid views, where a label only says what the grid point lies on, unchanged).
+fn apply_class_weights(batch: &mut HostBatch, label_weights: &[(u8, f32)], mask_views: &[bool]) {
+    if label_weights.is_empty() {
+        return;
+    }
     let n = batch.weights.len() / batch.len.max(1);
-    let mut out = batch.weights.clone();
     for (b, &view) in batch.views.iter().enumerate() {
         if !mask_views.get(usize::from(view)).copied().unwrap_or(false) {
             continue;
         }
         let labels = &batch.labels[b * n..(b + 1) * n];
-        for (w_out, label) in out[b * n..(b + 1) * n].iter_mut().zip(labels) {
+        for (w_out, label) in batch.weights[b * n..(b + 1) * n].iter_mut().zip(labels) {
             if let Some(&(_, w)) = label_weights.iter().find(|(l, _)| l == label) {
                 *w_out *= w;
             }
         }
     }
-    out
 }
 
 /// The batch's point weights (B, 1, N, 1 flattened), zeroed for points whose ground-truth track
@@ -472,9 +472,7 @@ impl Task for PlannerTask {
             let aug = SampleAugment::sample(rng, &self.args.augment, 1);
             self.push_sample(s, rep, &aug, &mut batch)?;
         }
-        if !self.label_weights.is_empty() {
-            batch.weights = class_weighted(&batch, &self.label_weights, &self.mask_views);
-        }
+        apply_class_weights(&mut batch, &self.label_weights, &self.mask_views);
         let [image, points, tracks, weights, task] = self.tensors(&batch)?;
         let out = self.planner.forward(&image, &points, &task, true, true)?;
         let track = Self::track_mse(&out.tracks, &tracks, &weights)?;
@@ -765,15 +763,15 @@ mod tests {
         let lw = label_weights(&sampling, &[("gripper".into(), 4.0)]).expect("weights");
         assert_eq!(lw, vec![(1, 4.0)]);
         // Two samples of 4 points: view 0 (masks), view 1 (the wrist grid).
-        let batch = HostBatch {
+        let mut batch = HostBatch {
             weights: vec![1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0],
             views: vec![0, 1],
             labels: vec![1, 2, 1, 3, 1, 1, 0, 2],
             len: 2,
             ..HostBatch::default()
         };
-        let w = class_weighted(&batch, &lw, &[true, false]);
-        assert_eq!(w, vec![4.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        apply_class_weights(&mut batch, &lw, &[true, false]);
+        assert_eq!(batch.weights, vec![4.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
         let unknown = label_weights(&sampling, &[("hand".into(), 2.0)]);
         assert!(matches!(unknown, Err(TrainError::Config(m)) if m.contains("gripper")));
         assert!(label_weights(&sampling, &[("cube".into(), -1.0)]).is_err());

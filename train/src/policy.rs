@@ -233,7 +233,7 @@ fn plan_groups(cfg: &CheckpointConfig) -> Vec<usize> {
     let s = &cfg.sampling;
     let mut groups = Vec::new();
     for view in &cfg.views {
-        if s.mode == SamplingMode::Masks && !s.grid_roles.contains(&view.role) {
+        if !s.uses_grid(view.role) {
             groups.extend(s.quotas.iter().map(|q| q.count as usize));
         } else {
             groups.push(s.points_per_view as usize);
