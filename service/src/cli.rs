@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand, ValueEnum};
 
-use crate::config::{ServiceConfig, WaitMode};
+use crate::config::{ComputePriority, ServiceConfig, WaitMode};
 use crate::engine::Engine;
 use crate::repository::{Loader, ReloadRequested, Repository};
 use crate::served_model::ServedModel;
@@ -78,6 +78,20 @@ pub struct ServeArgs {
     /// hand-off per model step, but every other request then waits while a batch runs.
     #[arg(long)]
     pub inline_model: bool,
+    /// Scheduling class of the model's compute threads (overrides the config file) [default:
+    /// normal]. `idle`: the serving loop's replies to other clients never wait for a model
+    /// step's time slice; any other busy thread on the machine comes before the model.
+    #[arg(long, value_enum)]
+    pub compute_priority: Option<PriorityArg>,
+}
+
+/// `--compute-priority`.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum PriorityArg {
+    /// The scheduler's default.
+    Normal,
+    /// SCHED_IDLE: preempted at once by any other thread that wakes.
+    Idle,
 }
 
 /// Commands.
@@ -130,6 +144,12 @@ pub fn service_config(args: &ServeArgs) -> anyhow::Result<ServiceConfig> {
     if args.inline_model {
         config.model_thread = false;
     }
+    if let Some(p) = args.compute_priority {
+        config.compute_priority = match p {
+            PriorityArg::Normal => ComputePriority::Normal,
+            PriorityArg::Idle => ComputePriority::Idle,
+        };
+    }
     if let Some(t) = args.idle_timeout_s {
         config.idle_timeout_s = t;
     }
@@ -146,6 +166,15 @@ pub fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         // set here, before any candle operation and before this process starts threads.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    // The compute pool's threads (our kernels' and candle's parallel loops) take the model's
+    // scheduling class; built before any candle operation would build the default pool.
+    let priority = config.compute_priority;
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .thread_name(|i| format!("samtm-compute-{i}"))
+        .start_handler(move |_| crate::priority::set_this_thread_or_warn(priority, "compute"))
+        .build_global()
+        .context("building the compute thread pool")?;
     tracing::info!(
         threads = candle_core::utils::get_num_threads(),
         "compute threads"

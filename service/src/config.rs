@@ -16,6 +16,21 @@ pub enum WaitMode {
     Blocking,
 }
 
+/// Scheduling class of the model's compute threads (the model thread and the rayon pool).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputePriority {
+    /// The scheduler's default for every thread.
+    #[default]
+    Normal,
+    /// `SCHED_IDLE`: any other thread that wakes takes the core at once. The kernel's EEVDF
+    /// scheduler lets a running thread finish its slice (milliseconds) before a woken one of
+    /// equal class runs, whatever its nice value, so on a shared core the serving loop's
+    /// replies waited for the model; an idle-class thread is preempted on the spot. The cost:
+    /// any other runnable thread on the machine comes before the model.
+    Idle,
+}
+
 /// Dynamic batching.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -66,6 +81,8 @@ pub struct ServiceConfig {
     /// queries, health and end-session requests while a batch runs (on by default; off runs
     /// it on the loop's thread and saves a thread hand-off per model step).
     pub model_thread: bool,
+    /// Scheduling class of the compute threads.
+    pub compute_priority: ComputePriority,
 }
 
 impl Default for ServiceConfig {
@@ -81,6 +98,7 @@ impl Default for ServiceConfig {
             warmup_runs: 2,
             spin_before_sleep_us: 50,
             model_thread: true,
+            compute_priority: ComputePriority::default(),
         }
     }
 }
@@ -150,5 +168,27 @@ impl ServiceConfig {
     /// Idle timeout as a duration.
     pub fn idle_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.idle_timeout_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn compute_priority_parses_by_name_and_defaults_to_normal() {
+        let parse = |text: &str| serde_json::from_str::<ServiceConfig>(text);
+        assert_eq!(
+            parse("{}").expect("empty").compute_priority,
+            ComputePriority::Normal
+        );
+        assert_eq!(
+            parse(r#"{"compute_priority": "idle"}"#)
+                .expect("idle")
+                .compute_priority,
+            ComputePriority::Idle
+        );
+        let refused = parse(r#"{"compute_priority": "fast"}"#).expect_err("unknown class");
+        assert!(refused.to_string().contains("unknown variant"), "{refused}");
     }
 }

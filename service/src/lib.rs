@@ -32,7 +32,7 @@ pub mod tensor_io;
 pub mod transport;
 pub mod warmup;
 
-pub use config::{BatchingConfig, ServiceConfig, WaitMode};
+pub use config::{BatchingConfig, ComputePriority, ServiceConfig, WaitMode};
 pub use engine::{
     BatchOutput, Engine, EngineError, EngineInput, EngineSpec, EngineTimings, NoState, NoopEngine,
 };

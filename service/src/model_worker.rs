@@ -144,7 +144,8 @@ impl<E: Engine> Executor<E> {
     }
 
     /// With a model thread, which wakes the loop through `waker` (opened on that thread:
-    /// iceoryx2 ports stay on the thread that made them) when a job is done.
+    /// iceoryx2 ports stay on the thread that made them) when a job is done. `waker` is the
+    /// thread's set-up: it runs there first (the server also sets the thread's priority in it).
     pub(crate) fn thread(
         engine: E,
         waker: impl FnOnce() -> Option<Waker> + Send + 'static,

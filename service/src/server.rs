@@ -156,11 +156,15 @@ impl<E: Engine> Server<E> {
               model_thread = config.model_thread, "service ports open");
         let executor = if config.model_thread {
             let (domain, name) = (domain_name.clone(), config.name.clone());
-            Executor::thread(engine, move || match Waker::open(&domain, &name) {
-                Ok(w) => Some(w),
-                Err(e) => {
-                    warn!(error = %e, "the model thread cannot wake the loop; it polls");
-                    None
+            let priority = config.compute_priority;
+            Executor::thread(engine, move || {
+                crate::priority::set_this_thread_or_warn(priority, "samtm-model");
+                match Waker::open(&domain, &name) {
+                    Ok(w) => Some(w),
+                    Err(e) => {
+                        warn!(error = %e, "the model thread cannot wake the loop; it polls");
+                        None
+                    }
                 }
             })?
         } else {

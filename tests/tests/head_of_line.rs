@@ -151,6 +151,16 @@ fn a_slow_model_step_does_not_stall_other_clients() {
     );
     let mut threaded = measure(dir.path(), proprio, &threads, true);
     let threaded_worst = report("A + B, model thread", &mut threaded);
+    // The model's threads in the idle scheduling class: B's requests wake the loop and take
+    // the core from the model at once instead of after its time slice.
+    let idle_args = ["--threads", "1", "--compute-priority", "idle"];
+    let mut idle = measure(dir.path(), proprio, &idle_args, true);
+    let idle_worst = report("A + B, model thread, idle class", &mut idle);
+    assert!(
+        idle_worst < idle.a_step_mean / 10,
+        "B's p99 {idle_worst:?} with an idle-class model thread against A's mean step {:?}",
+        idle.a_step_mean
+    );
     let inline_args = ["--threads", "1", "--inline-model"];
     let mut inline = measure(dir.path(), proprio, &inline_args, true);
     let inline_worst = report("A + B, model inline", &mut inline);
