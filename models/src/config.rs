@@ -224,6 +224,17 @@ pub struct PolicyConfig {
     /// (findings.md, session 18).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub head_plan_without_change: bool,
+    /// With `head_plan` and `head_track_norm`: in training, Gaussian noise of this std
+    /// (standardised units, after the BatchNorm) is added to the head's plan input. The
+    /// planner's plan on an unseen scene misses 5-10 % of the gripper's motion, a head fitted on
+    /// the 5 demos' plans has seen none that far off, and closed loop each error moves the arm
+    /// to scenes farther from the demos (the noise of DART-style imitation, on the plan). 0: off.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub head_plan_noise: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 /// Scale of the proprio change the head reads with `head_proprio`: one control step moves the
@@ -419,6 +430,19 @@ impl PolicyConfig {
         if (self.head_plan_height || self.head_plan_without_change) && !self.head_plan {
             return invalid(
                 "policy.head_plan_height and head_plan_without_change need head_plan".into(),
+            );
+        }
+        if !(self.head_plan_noise.is_finite() && self.head_plan_noise >= 0.0) {
+            return invalid(format!(
+                "policy.head_plan_noise {} must be a finite std >= 0",
+                self.head_plan_noise
+            ));
+        }
+        if self.head_plan_noise > 0.0 && !(self.head_plan && self.head_track_norm) {
+            return invalid(
+                "policy.head_plan_noise needs head_plan and head_track_norm (the noise is in \
+                 standardised units)"
+                    .into(),
             );
         }
         if !self.head_plan_groups.is_empty() {

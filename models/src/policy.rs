@@ -474,6 +474,19 @@ impl TrackPolicy {
             }
             None => tracks_flat,
         };
+        let noisy;
+        let tracks_flat = if train && self.cfg.head_plan_noise > 0.0 {
+            let noise = Tensor::randn(
+                0f32,
+                self.cfg.head_plan_noise,
+                tracks_flat.dims(),
+                tracks_flat.device(),
+            )?;
+            noisy = tracks_flat.add(&noise)?;
+            &noisy
+        } else {
+            tracks_flat
+        };
         let plan_proprio;
         let proprio = match proprio {
             Some(p) if self.cfg.head_plan => {
@@ -993,6 +1006,54 @@ mod tests {
         };
         assert!(!change_matters(true));
         assert!(change_matters(false));
+    }
+
+    #[test]
+    fn plan_noise_moves_training_outputs_only() {
+        let quiet_cfg = |p: &mut PolicyConfig| {
+            p.head_track_norm = true;
+            p.head_plan_without_change = true;
+            p.dropout = 0.0;
+            p.drop_path = 0.0;
+        };
+        let quiet = plan_head_checkpoint(quiet_cfg);
+        let noisy = plan_head_checkpoint(|p| {
+            quiet_cfg(p);
+            p.head_plan_noise = 0.5;
+        });
+        let (images, tracks, proprio, task) = random_step(quiet.policy.config(), 4);
+        let unsq = |v: &[Tensor]| -> Vec<Tensor> {
+            v.iter()
+                .map(|t| t.unsqueeze(1).expect("unsqueeze"))
+                .collect()
+        };
+        let (step_images, step_tracks, step_proprio) =
+            (unsq(&images), unsq(&tracks), unsq(&proprio));
+        let window = PolicyWindowInput {
+            images: &step_images,
+            tracks: &step_tracks,
+            proprio: &step_proprio,
+            prev_proprio: &proprio,
+            task: &task,
+        };
+        let run = |ck: &Checkpoint, train| ck.policy.forward_window(&window, train).expect("run");
+        // Same weights (same init seed): only the noise tells the two apart.
+        assert!(max_abs_diff(&run(&quiet, false), &run(&noisy, false)) < 1e-6);
+        assert!(max_abs_diff(&run(&quiet, true), &run(&quiet, true)) < 1e-6);
+        assert!(max_abs_diff(&run(&noisy, true), &run(&noisy, true)) > 1e-3);
+    }
+
+    #[test]
+    fn plan_noise_needs_a_standardised_plan_head() {
+        let mut cfg = CheckpointConfig::for_preset(Preset::SamtmSmall, Variant::Samtm);
+        cfg.policy.head_plan_noise = 0.5;
+        assert!(cfg.policy.validate().is_err());
+        cfg.policy.head_proprio = true;
+        cfg.policy.head_plan = true;
+        cfg.policy.head_track_norm = true;
+        assert!(cfg.policy.validate().is_ok());
+        cfg.policy.head_plan_noise = f32::NAN;
+        assert!(cfg.policy.validate().is_err());
     }
 
     /// A samtm-small SAMTM checkpoint with a plan head, changed further by `set`.

@@ -117,6 +117,7 @@ impl Preset {
                 head_plan_height: false,
                 head_linear: false,
                 head_plan_without_change: false,
+                head_plan_noise: 0.0,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -155,6 +156,7 @@ impl Preset {
                 head_plan_height: false,
                 head_linear: false,
                 head_plan_without_change: false,
+                head_plan_noise: 0.0,
             },
         };
         if variant == Variant::Bc {

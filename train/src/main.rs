@@ -304,6 +304,10 @@ struct PolicyCmd {
     /// The action head is one linear layer instead of a 3-layer MLP.
     #[arg(long)]
     head_linear: bool,
+    /// With --head-plan and --head-track-norm: std of the Gaussian noise added in training to
+    /// the head's standardised plan input (robustness to the planner's errors; 0 = off).
+    #[arg(long, default_value_t = 0.0, requires_all = ["head_plan", "head_track_norm"])]
+    head_plan_noise: f32,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -416,6 +420,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_plan_height = cmd.head_plan_height;
     args.head_linear = cmd.head_linear;
     args.head_plan_without_change = cmd.head_plan_without_change;
+    args.head_plan_noise = cmd.head_plan_noise;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -87,6 +87,9 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_plan_without_change` (the plan head skips the proprio change).
     #[serde(default)]
     pub head_plan_without_change: bool,
+    /// Sets `PolicyConfig::head_plan_noise` (noise on the head's plan input in training).
+    #[serde(default)]
+    pub head_plan_noise: f32,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -129,6 +132,7 @@ impl PolicyArgs {
             head_plan_height: false,
             head_linear: false,
             head_plan_without_change: false,
+            head_plan_noise: 0.0,
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             train,
@@ -266,6 +270,9 @@ fn resolve_config(
     policy.head_plan_height |= args.head_plan_height;
     policy.head_linear |= args.head_linear;
     policy.head_plan_without_change |= args.head_plan_without_change;
+    if args.head_plan_noise > 0.0 {
+        policy.head_plan_noise = args.head_plan_noise;
+    }
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;

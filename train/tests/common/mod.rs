@@ -338,6 +338,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_plan_height: false,
         head_linear: false,
         head_plan_without_change: false,
+        head_plan_noise: 0.0,
     }
 }
 
