@@ -184,6 +184,8 @@ class Experiment:
                 cmd.append("--head-plan-height")
             if self.a.head_plan_without_change:
                 cmd.append("--head-plan-without-change")
+            if self.a.head_plan_noise > 0:
+                cmd += ["--head-plan-noise", str(self.a.head_plan_noise)]
         if self.a.head_linear:
             cmd.append("--head-linear")
         if not self.a.policy_regularise:
@@ -205,6 +207,7 @@ class Experiment:
                         "head_plan_height": self.a.head_plan and self.a.head_plan_height and variant != "bc",
                         "head_linear": self.a.head_linear,
                         "head_plan_without_change": self.a.head_plan and self.a.head_plan_without_change and variant != "bc",
+                        "head_plan_noise": self.a.head_plan_noise if self.a.head_plan and variant != "bc" else 0.0,
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -407,6 +410,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--head-plan-without-change", action=argparse.BooleanOptionalAction, default=False,
                    help="with --head-plan: the head does not read the proprio change (samtm-train "
                         "--head-plan-without-change)")
+    p.add_argument("--head-plan-noise", type=float, default=0.0, metavar="STD",
+                   help="with --head-plan: Gaussian noise of this std on the head's standardised plan input in "
+                        "training (samtm-train --head-plan-noise; needs --head-track-norm; 0: off)")
     p.add_argument("--head-linear", action=argparse.BooleanOptionalAction, default=False,
                    help="every policy's action head is one linear layer (samtm-train --head-linear)")
     p.add_argument("--policy-regularise", action=argparse.BooleanOptionalAction, default=True,

@@ -134,6 +134,8 @@ def run_settings(args: dict) -> str:
     flags = ("head_proprio", "head_track_norm", "spatial_token_norm", "head_plan", "head_plan_summary",
              "head_plan_height", "head_plan_without_change", "head_linear", "oracle_tracks")
     parts += [k for k in flags if args.get(k)]
+    if args.get("head_plan_noise"):
+        parts.append(f"head_plan_noise {args['head_plan_noise']}")
     return ", ".join(parts)
 
 

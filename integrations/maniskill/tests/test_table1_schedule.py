@@ -120,6 +120,8 @@ def test_results_name_the_settings_of_a_policy_run():
     assert "head_plan_without_change" in line
     assert line.startswith("5 demos, batch 16 x window 2, lr 0.002, augment p 0.0, dropout 0.0")
     assert "head_proprio" in line and "oracle_tracks" in line and "head_track_norm" not in line
+    assert "head_plan_noise" not in line
+    assert "head_plan_noise 0.3" in table1_results.run_settings({**args, "head_plan_noise": 0.3})
     assert table1_results.run_settings({"batch": 32}) == ""  # a planner run
 
 
@@ -169,3 +171,16 @@ def test_skipped_stages_do_not_run_and_their_dependents_are_refused():
         assert "policy" in str(e)
     else:
         raise AssertionError("policy ran without its planner")
+
+
+def test_plan_noise_reaches_the_plan_heads_and_not_bc(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(table1, "run", lambda cmd, log_path=None, env=None: calls.append(cmd))
+    monkeypatch.setattr(table1.Experiment, "policy_dims", lambda self, planner: "dims.json")
+    args = table1.parser().parse_args(["--data", str(tmp_path), "--head-plan", "--head-plan-noise", "0.3"])
+    exp = table1.Experiment(args)
+    exp.policy("samtm", "samtm", 5, 100, 3)
+    samtm = calls.pop()
+    assert samtm[samtm.index("--head-plan-noise") + 1] == "0.3"
+    exp.policy("bc", "bc", 5, 100, 3)
+    assert "--head-plan-noise" not in calls.pop()
