@@ -158,7 +158,7 @@ class Experiment:
         mark_done(out, {"variant": variant, "steps": self.a.planner_steps, "dims": self.a.planner_dims,
                         "regularise": self.a.planner_regularise, "last_run_s": round(time.time() - t0)})
 
-    def policy(self, name: str, variant: str, demos: int, steps: int, val_episodes: int) -> None:
+    def policy(self, name: str, variant: str, demos: int, steps: int, val_episodes: int, seed: int = 0) -> None:
         out = self.path("policies", name)
         planner = self.bc_planner_stub() if variant == "bc" else self.path("planners", variant)
         cmd = [self.train_bin, "policy", "--data", self.demos, "--planner", planner, "--out", out,
@@ -167,6 +167,8 @@ class Experiment:
                "--steps", str(steps), "--batch", str(self.a.policy_batch),
                "--window", str(self.a.policy_window), "--lr", str(self.a.policy_lr), "--warmup", "50",
                "--val-every", "250", "--checkpoint-every", "50", "--max-val-windows", "256", "--quiet"]
+        if seed:
+            cmd += ["--seed", str(seed)]
         if self.a.hide_proprio_group:
             cmd += ["--hide-proprio-group", self.a.hide_proprio_group]
         cmd += ["--min-action-std", str(self.a.min_action_std)]
@@ -208,6 +210,7 @@ class Experiment:
                         "head_linear": self.a.head_linear,
                         "head_plan_without_change": self.a.head_plan and self.a.head_plan_without_change and variant != "bc",
                         "head_plan_noise": self.a.head_plan_noise if self.a.head_plan and variant != "bc" else 0.0,
+                        "seed": seed,
                         "regularise": self.a.policy_regularise,
                         "hue_jitter": self.a.hue_jitter, "colour_jitter": self.a.colour_jitter,
                         "last_run_s": round(time.time() - t0)})
@@ -288,8 +291,25 @@ class Experiment:
             ("eval-samtm", self.path("eval", "samtm"), ev("samtm", a.episodes), ["samtm"]),
             ("eval-atm", self.path("eval", "atm"), ev("atm", a.episodes), ["atm"]),
             ("eval-bc", self.path("eval", "bc"), ev("bc", a.episodes), ["bc"]),
+            *self.seed_stages(),
             ("results", None, self.results, []),
         ]
+
+    def seed_stages(self):
+        """With --policy-seeds N: each method's policy again with training seeds 1..N-1
+        (`samtm-seed1`, ...) and its evaluation on the same episodes; the table's row is seed 0,
+        results.md adds the rates pooled over the seeds."""
+        a, out = self.a, []
+        planner = {"samtm": ["planner-samtm"], "atm": ["planner-atm"], "bc": ["collect"]}
+        for seed in range(1, a.policy_seeds):
+            for variant in ("samtm", "atm", "bc"):
+                name = f"{variant}-seed{seed}"
+                train = lambda n=name, v=variant, s=seed: self.policy(  # noqa: E731
+                    n, v, a.policy_demos, a.policy_steps, 3, seed=s)
+                out += [(name, self.path("policies", name), train, planner[variant]),
+                        (f"eval-{name}", self.path("eval", name),
+                         lambda n=name: self.evaluate(n, a.episodes), [name])]
+        return out
 
 
 def stored_steps(run: str) -> int:
@@ -410,6 +430,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--head-plan-without-change", action=argparse.BooleanOptionalAction, default=False,
                    help="with --head-plan: the head does not read the proprio change (samtm-train "
                         "--head-plan-without-change)")
+    p.add_argument("--policy-seeds", type=int, default=1, metavar="N",
+                   help="train and evaluate every method's policy with N training seeds (0..N-1; the table's row is "
+                        "seed 0, results.md adds the success pooled over the seeds: with 5 demos one policy's 40 "
+                        "episodes move by about 2 successes between seeds)")
     p.add_argument("--head-plan-noise", type=float, default=0.0, metavar="STD",
                    help="with --head-plan: Gaussian noise of this std on the head's standardised plan input in "
                         "training (samtm-train --head-plan-noise; needs --head-track-norm; 0: off)")

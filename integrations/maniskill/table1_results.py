@@ -242,6 +242,32 @@ def plot_lengths(path: str, steps: list) -> None:
     os.replace(tmp, path)
 
 
+def seed_pool(data: str) -> dict:
+    """Per method, the evaluations of its policy seeds (`eval/<method>` is seed 0,
+    `eval/<method>-seed<N>` the others, from `table1 --policy-seeds`) and their pooled rate;
+    methods with one seed are left out."""
+    pooled = {}
+    for key, _ in METHODS:
+        runs, seed = [], 1
+        first = eval_of(data, key)
+        if first is not None:
+            runs.append((0, first))
+        while os.path.isdir(os.path.join(data, "eval", f"{key}-seed{seed}")):
+            res = eval_of(data, f"{key}-seed{seed}")
+            if res is not None:
+                runs.append((seed, res))
+            seed += 1
+        if len(runs) < 2:
+            continue
+        n = sum(r["episodes"] for _, r in runs)
+        k = sum(r["successes"] for _, r in runs)
+        lo, hi = wilson_interval(k, n)
+        pooled[key] = {"seeds": {s: f"{r['successes']}/{r['episodes']}" for s, r in runs},
+                       "episodes": n, "successes": k, "success_rate": round(k / n, 4),
+                       "wilson95": [round(lo, 4), round(hi, 4)]}
+    return pooled
+
+
 def fmt_rate(res: dict | None, at100: bool = False) -> str:
     if res is None:
         return "not run"
@@ -297,7 +323,9 @@ def main(argv=None) -> int:
     if len({demos_of(k) for k, _ in curve}) > 1:
         plot_efficiency(os.path.join(out, "success_vs_demos.png"), curve)
 
+    pooled = seed_pool(data)
     summary = {
+        "policy_seeds": pooled or None,
         "demos": {k: v for k, v in (lengths or {}).items() if not k.startswith("_")} or None,
         "replay": replay, "planners": planners, "policies": train,
         "evaluation": {k: ({a: b for a, b in v.items() if not a.startswith("_")} if v else None) for k, v in evals.items()},
@@ -314,6 +342,21 @@ def main(argv=None) -> int:
           "|---|---|---|---|"]
     for key, label in METHODS:
         md.append(f"| {label} | {fmt_rate(evals[key])} | {fmt_rate(evals[key], True)} | {PAPER[key]:.3f} |")
+    if pooled:
+        most = max(len(v["seeds"]) for v in pooled.values())
+        md += ["", "## Policy seeds", "",
+               "The same methods trained again with other training seeds (`table1 --policy-seeds`), each "
+               "evaluated on the same episodes; pooled over the seeds (the interval treats the episodes as "
+               "independent):", "",
+               "| method | " + " | ".join(f"seed {s}" for s in range(most)) + " | pooled [Wilson 95 %] |",
+               "|---|" + "---|" * (most + 1)]
+        for key, label in METHODS:
+            if key in pooled:
+                v = pooled[key]
+                cells = [v["seeds"].get(s, "") for s in range(most)]
+                lo, hi = v["wilson95"]
+                md.append(f"| {label} | " + " | ".join(cells) +
+                          f" | {v['successes']}/{v['episodes']} = {v['success_rate']:.3f} [{lo:.2f}, {hi:.2f}] |")
     md += ["", "## Sanity ladder", ""]
     if replay:
         ok = replay.get("replay_success", replay.get("replay_ok"))

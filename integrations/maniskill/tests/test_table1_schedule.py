@@ -184,3 +184,50 @@ def test_plan_noise_reaches_the_plan_heads_and_not_bc(tmp_path, monkeypatch):
     assert samtm[samtm.index("--head-plan-noise") + 1] == "0.3"
     exp.policy("bc", "bc", 5, 100, 3)
     assert "--head-plan-noise" not in calls.pop()
+
+
+def test_policy_seeds_add_trained_and_evaluated_seeds_per_method(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(table1, "run", lambda cmd, log_path=None, env=None: calls.append(cmd))
+    monkeypatch.setattr(table1.Experiment, "policy_dims", lambda self, planner: "dims.json")
+    args = table1.parser().parse_args(["--data", str(tmp_path), "--policy-seeds", "3"])
+    stages = {name: (fn, needs) for name, _, fn, needs in table1.Experiment(args).stages()}
+    for variant in ("samtm", "atm", "bc"):
+        for seed in (1, 2):
+            assert f"eval-{variant}-seed{seed}" in stages
+            fn, needs = stages[f"{variant}-seed{seed}"]
+            fn()
+            cmd = calls.pop()
+            assert cmd[cmd.index("--seed") + 1] == str(seed)
+            assert cmd[cmd.index("--out") + 1].endswith(f"{variant}-seed{seed}")
+    assert "samtm-seed3" not in stages
+    stages["samtm"][0]()
+    assert "--seed" not in calls.pop()  # seed 0 is the table's own run
+    one = table1.parser().parse_args(["--data", str(tmp_path)])
+    assert not any("seed" in s[0] for s in table1.Experiment(one).stages())
+
+
+def test_results_pool_the_policy_seeds(tmp_path):
+    import json
+
+    import table1_results
+
+    def episodes(name, successes, n=4):
+        d = tmp_path / "eval" / name / "episodes"
+        d.mkdir(parents=True)
+        for i in range(n):
+            (d / f"seed{100000 + i}.json").write_text(json.dumps(
+                {"seed": 100000 + i, "success": i < successes, "steps": 80 if i < successes else 150,
+                 "max_steps": 150, "error": None, "error_kind": None, "model_runs": 1,
+                 "sim_steps_per_s": 10.0, "wall_seconds": 1.0}))
+
+    episodes("samtm", 1)
+    episodes("samtm-seed1", 2)
+    episodes("samtm-seed2", 0)
+    episodes("atm", 0)  # one seed: no pooled row
+    pooled = table1_results.seed_pool(str(tmp_path))
+    assert set(pooled) == {"samtm"}
+    assert pooled["samtm"]["seeds"] == {0: "1/4", 1: "2/4", 2: "0/4"}
+    assert (pooled["samtm"]["successes"], pooled["samtm"]["episodes"]) == (3, 12)
+    lo, hi = pooled["samtm"]["wilson95"]
+    assert 0 < lo < 0.25 < hi < 1
