@@ -65,18 +65,17 @@ mod tests {
 
     #[test]
     fn idle_priority_moves_only_the_calling_thread() {
-        let (inside, outside) = std::thread::spawn(|| {
+        let (idle, its_child) = std::thread::spawn(|| {
             set_this_thread(ComputePriority::Idle).expect("SCHED_IDLE");
-            let inside = this_thread_policy();
-            let outside = std::thread::spawn(this_thread_policy).join().expect("join");
-            (inside, outside)
+            let child = std::thread::spawn(this_thread_policy).join().expect("join");
+            (this_thread_policy(), child)
         })
         .join()
         .expect("join");
-        assert_eq!(inside, libc::SCHED_IDLE);
-        // A thread started afterwards inherits the class (as rayon's would); the spawning
-        // thread's own class is what `set_this_thread` changed.
-        assert_eq!(outside, libc::SCHED_IDLE);
+        assert_eq!(idle, libc::SCHED_IDLE);
+        // A thread it starts inherits the class (Linux copies it at clone); the test's own
+        // thread, which spawned the idle one, keeps the normal class.
+        assert_eq!(its_child, libc::SCHED_IDLE);
         assert_eq!(this_thread_policy(), libc::SCHED_OTHER);
         set_this_thread(ComputePriority::Normal).expect("normal is a no-op");
         assert_eq!(this_thread_policy(), libc::SCHED_OTHER);
