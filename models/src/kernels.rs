@@ -876,7 +876,7 @@ struct Dropout {
 }
 
 /// splitmix64's output function: a well-mixed 64-bit hash of `z`.
-fn mix64(mut z: u64) -> u64 {
+pub(crate) fn mix64(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -934,9 +934,13 @@ static DROPOUT_CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU6
 
 /// Inverted dropout with probability `p` in [0, 1): each element zeroed with probability p,
 /// the rest scaled by 1 / (1 - p). One graph node, its backward one pass with the same mask.
+/// Inside a training shard ([`crate::shard::in_shard`]) the seed comes from the shard's stream.
 pub fn dropout(x: &Tensor, p: f32) -> Result<Tensor> {
-    let call = DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    dropout_seeded(x, p, mix64(call ^ 0x5eed_d20b_0000_0000))
+    let seed = crate::shard::next_dropout_seed().unwrap_or_else(|| {
+        let call = DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        mix64(call ^ 0x5eed_d20b_0000_0000)
+    });
+    dropout_seeded(x, p, seed)
 }
 
 /// [`dropout`] with an explicit seed (the same seed gives the same mask).
@@ -1425,7 +1429,9 @@ pub fn attention(
     dropout: f32,
 ) -> Result<Tensor> {
     let seed = (dropout > 0.0).then(|| {
-        mix64(DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) ^ 0xa77e_0000)
+        crate::shard::next_dropout_seed().unwrap_or_else(|| {
+            mix64(DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) ^ 0xa77e_0000)
+        })
     });
     attention_seeded(q, k, v, mask, scale, dropout, seed.unwrap_or(0))
 }

@@ -49,6 +49,7 @@ mod patch_encoder;
 mod planner;
 mod policy;
 mod presets;
+pub mod shard;
 mod weights;
 
 pub use checkpoint::{

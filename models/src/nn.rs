@@ -426,10 +426,12 @@ impl ChannelNorm {
         let (mean, var) = (moments.get(0)?, moments.get(1)?);
         let keep = 1.0 - BN_MOMENTUM;
         let unbiased = BN_MOMENTUM * rows / (rows - 1.0).max(1.0);
-        self.running_mean
-            .set(&((self.running_mean.as_tensor() * keep)? + (mean * BN_MOMENTUM)?)?)?;
-        self.running_var
-            .set(&((self.running_var.as_tensor() * keep)? + (var * unbiased)?)?)?;
+        if crate::shard::updates_running_stats() {
+            self.running_mean
+                .set(&((self.running_mean.as_tensor() * keep)? + (mean * BN_MOMENTUM)?)?)?;
+            self.running_var
+                .set(&((self.running_var.as_tensor() * keep)? + (var * unbiased)?)?)?;
+        }
         kernels::batch_norm_rows(x, &self.weight, &self.bias, BN_EPS, relu)
     }
 

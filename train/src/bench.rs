@@ -6,6 +6,7 @@
 //! B windows of W steps is B x W samples). The policy is given tracks in both implementations
 //! (training caches the frozen planner's tracks).
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -19,6 +20,8 @@ use crate::error::TrainError;
 use crate::model_init::{seeded_varmap, trainable_vars};
 use crate::optim::{AdamW, AdamWConfig};
 use crate::run_dir::read_json;
+use crate::shards;
+use crate::train_loop::BatchLoss;
 
 /// Command-line options of `samtm-train bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -51,6 +54,11 @@ pub struct BenchArgs {
     /// preset's.
     #[arg(long)]
     pub policy_dims: Option<PathBuf>,
+    /// Shards per step (the batch split along its first dimension, each shard's forward and
+    /// backward on its own thread, as `samtm-train planner/policy --shards`); a list gives one
+    /// candle row per count, in the same run (0: one per compute thread, the trainers' default).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub shards: Vec<usize>,
 }
 
 /// One measured network.
@@ -77,10 +85,11 @@ fn time_steps(
     Ok(t0.elapsed().as_secs_f64() / iters.max(1) as f64)
 }
 
-/// Candle planner training step time (seconds) at batch `b`.
+/// Candle planner training step time (seconds) at batch `b`, run as `shards` shards.
 pub fn candle_planner(
     cfg: &PlannerConfig,
     b: usize,
+    shards: usize,
     warmup: usize,
     iters: usize,
 ) -> Result<f64, TrainError> {
@@ -92,25 +101,43 @@ pub fn candle_planner(
     let task = Tensor::zeros((b, cfg.task_dim), DType::F32, &dev)?;
     let target = Tensor::rand(0f32, 1f32, (b, cfg.horizon, cfg.num_points, 2), &dev)?;
     let patches = net.target_patches(&image)?;
+    let ranges = shards::split_rows(b, shards::resolve(shards));
+    let vars = opt.var_tensors();
+    let rows = |t: &Tensor, r: &Range<usize>| t.narrow(0, r.start, r.len());
     time_steps(warmup, iters, || {
-        let out = net.forward(&image, &points, &task, true, true)?;
-        let track = (&out.tracks - &target)?.sqr()?.mean_all()?;
-        let recon = match &out.recon {
-            Some(r) => (r - &patches)?.sqr()?.mean_all()?,
-            None => Tensor::new(0f32, &dev)?,
-        };
-        let loss = ((track * 10.0)? + recon)?;
-        let grads = loss.backward()?;
-        opt.step(&grads, 1e-4)?;
+        let step = shards::run(&ranges, 0, &vars, |r| {
+            let share = r.len() as f64 / b as f64;
+            let out = net.forward(
+                &rows(&image, &r)?,
+                &rows(&points, &r)?,
+                &rows(&task, &r)?,
+                true,
+                true,
+            )?;
+            let track = (&out.tracks - rows(&target, &r)?)?.sqr()?.mean_all()?;
+            let recon = match &out.recon {
+                Some(x) => (x - rows(&patches, &r)?)?.sqr()?.mean_all()?,
+                None => Tensor::new(0f32, &dev)?,
+            };
+            let loss = (((track * 10.0)? + recon)? * share)?;
+            Ok(BatchLoss {
+                loss,
+                parts: Vec::new(),
+                samples: r.len(),
+            })
+        })?;
+        opt.step_summed(&step.grads, 1e-4)?;
         Ok(())
     })
 }
 
-/// Candle policy training step time (seconds) for `b` windows of `w` steps, tracks given.
+/// Candle policy training step time (seconds) for `b` windows of `w` steps, tracks given, run
+/// as `shards` shards of windows.
 pub fn candle_policy(
     cfg: &PolicyConfig,
     b: usize,
     w: usize,
+    shards: usize,
     warmup: usize,
     iters: usize,
 ) -> Result<f64, TrainError> {
@@ -146,18 +173,38 @@ pub fn candle_policy(
         .collect::<Result<Vec<_>, _>>()?;
     let task = Tensor::zeros((b, cfg.task_dim), DType::F32, &dev)?;
     let target = Tensor::randn(0f32, 1f32, (b, w, cfg.chunk, cfg.action_dim), &dev)?;
+    let ranges = shards::split_rows(b, shards::resolve(shards));
+    let vars = opt.var_tensors();
+    let rows = |ts: &[Tensor], r: &Range<usize>| -> Result<Vec<Tensor>, TrainError> {
+        Ok(ts
+            .iter()
+            .map(|t| t.narrow(0, r.start, r.len()))
+            .collect::<Result<_, _>>()?)
+    };
     time_steps(warmup, iters, || {
-        let input = PolicyWindowInput {
-            images: &images,
-            tracks: &tracks,
-            proprio: &proprio,
-            prev_proprio: &[],
-            task: &task,
-        };
-        let out = net.forward_window(&input, true)?;
-        let loss = (out - &target)?.sqr()?.mean_all()?;
-        let grads = loss.backward()?;
-        opt.step(&grads, 5e-4)?;
+        let step = shards::run(&ranges, 0, &vars, |r| {
+            let share = r.len() as f64 / b as f64;
+            let (images, tracks, proprio) =
+                (rows(&images, &r)?, rows(&tracks, &r)?, rows(&proprio, &r)?);
+            let input = PolicyWindowInput {
+                images: &images,
+                tracks: &tracks,
+                proprio: &proprio,
+                prev_proprio: &[],
+                task: &task.narrow(0, r.start, r.len())?,
+            };
+            let out = net.forward_window(&input, true)?;
+            let loss = ((out - target.narrow(0, r.start, r.len())?)?
+                .sqr()?
+                .mean_all()?
+                * share)?;
+            Ok(BatchLoss {
+                loss,
+                parts: Vec::new(),
+                samples: r.len() * w,
+            })
+        })?;
+        opt.step_summed(&step.grads, 5e-4)?;
         Ok(())
     })
 }
@@ -270,35 +317,55 @@ pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         args.threads
     );
-    let tp = candle_planner(&planner, args.batch, args.warmup, args.iters)?;
-    let tq = candle_policy(&policy, args.policy_batch, window, args.warmup, args.iters)?;
-    let candle = [
-        BenchFigure {
-            net: "planner".into(),
+    let mut candle = Vec::new();
+    for &n in &args.shards {
+        let label = |net: &str| match (args.shards.len(), n) {
+            (1, _) => net.to_owned(),
+            (_, 0) => format!("{net}/auto"),
+            _ => format!("{net}/{n}"),
+        };
+        let tp = candle_planner(&planner, args.batch, n, args.warmup, args.iters)?;
+        candle.push(BenchFigure {
+            net: label("planner"),
             samples_per_s: args.batch as f64 / tp,
             step_ms: tp * 1e3,
             batch: args.batch,
-        },
-        BenchFigure {
-            net: "policy".into(),
+        });
+    }
+    for &n in &args.shards {
+        let label = |net: &str| match (args.shards.len(), n) {
+            (1, _) => net.to_owned(),
+            (_, 0) => format!("{net}/auto"),
+            _ => format!("{net}/{n}"),
+        };
+        let tq = candle_policy(
+            &policy,
+            args.policy_batch,
+            window,
+            n,
+            args.warmup,
+            args.iters,
+        )?;
+        candle.push(BenchFigure {
+            net: label("policy"),
             samples_per_s: (args.policy_batch * window) as f64 / tq,
             step_ms: tq * 1e3,
             batch: args.policy_batch * window,
-        },
-    ];
+        });
+    }
     let reference = pytorch(args, &planner, &policy)?;
     println!(
-        "{:<8} {:>8} {:>16} {:>12} {:>16} {:>12} {:>8}",
+        "{:<12} {:>8} {:>16} {:>12} {:>16} {:>12} {:>8}",
         "net", "batch", "candle samples/s", "candle ms", "torch samples/s", "torch ms", "ratio"
     );
     for c in &candle {
-        let r = reference
-            .as_ref()
-            .ok()
-            .and_then(|v| v.iter().find(|f| f.net == c.net));
+        let r = reference.as_ref().ok().and_then(|v| {
+            v.iter()
+                .find(|f| c.net.split('/').next() == Some(f.net.as_str()))
+        });
         match r {
             Some(r) => println!(
-                "{:<8} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
+                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
                 c.net,
                 c.batch,
                 c.samples_per_s,
@@ -308,7 +375,7 @@ pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
                 c.samples_per_s / r.samples_per_s
             ),
             None => println!(
-                "{:<8} {:>8} {:>16.1} {:>12.1} {:>16} {:>12} {:>8}",
+                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16} {:>12} {:>8}",
                 c.net, c.batch, c.samples_per_s, c.step_ms, "-", "-", "-"
             ),
         }

@@ -24,6 +24,7 @@ pub mod resume;
 pub mod rng;
 pub mod run_dir;
 pub mod schedule;
+pub mod shards;
 pub mod split;
 pub mod train_loop;
 

@@ -128,6 +128,11 @@ struct LoopOpts {
     /// No progress bar (for logs); progress goes to the tracing log at DEBUG.
     #[arg(long)]
     quiet: bool,
+    /// Shards per step: the batch split along its rows, each shard's forward and backward on
+    /// its own compute thread, the gradients summed (0: one per compute thread; 1: the whole
+    /// batch as one graph). BatchNorm statistics are then per shard (docs/training.md).
+    #[arg(long, default_value_t = 0)]
+    shards: usize,
     /// Turn augmentation off.
     #[arg(long)]
     no_augment: bool,
@@ -166,6 +171,7 @@ impl LoopOpts {
             quiet: self.quiet,
             stop_at: None,
             extend_to: self.extend_to,
+            shards: self.shards,
         }
     }
 
@@ -498,6 +504,14 @@ fn fmt(v: Option<f64>) -> String {
 fn main() -> anyhow::Result<()> {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         keep_freed_pages();
+    }
+    // candle 0.11 runs its element-wise ops on its own barrier pool, one caller at a time
+    // (a mutex): the shards of a step (`--shards`) then waited on each other, spinning, and
+    // two shards were slower than one graph. With one candle thread those ops run inline on
+    // each shard's thread (GEMMs and samtm's kernels still use the rayon pool). Set before
+    // any candle call, while this is the only thread.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -101,34 +101,53 @@ impl AdamW {
         self.step
     }
 
+    /// The variables this optimiser updates, as tensors (the gradients a step needs).
+    pub fn var_tensors(&self) -> Vec<Tensor> {
+        self.slots
+            .iter()
+            .map(|s| s.var.as_tensor().clone())
+            .collect()
+    }
+
     /// Number of trainable scalars.
     pub fn num_params(&self) -> usize {
         self.slots.iter().map(|s| s.var.elem_count()).sum()
     }
 
-    /// The gradients of this optimiser's variables, flattened (None: unused in the forward).
-    fn flat_grads(&self, grads: &GradStore) -> Result<Vec<Option<Vec<f32>>>, TrainError> {
+    /// The gradients of this optimiser's variables, flattened and summed over the stores (one
+    /// per shard of the batch; None: unused in every forward pass).
+    fn flat_grads(&self, stores: &[GradStore]) -> Result<Vec<Option<Vec<f32>>>, TrainError> {
         self.slots
             .iter()
             .map(|slot| {
-                grads
-                    .get(slot.var.as_tensor())
-                    .map(|g| g.flatten_all()?.to_vec1::<f32>())
-                    .transpose()
-                    .map_err(TrainError::from)
+                let mut sum: Option<Vec<f32>> = None;
+                for g in stores.iter().filter_map(|s| s.get(slot.var.as_tensor())) {
+                    let g = g.flatten_all()?.to_vec1::<f32>()?;
+                    match &mut sum {
+                        None => sum = Some(g),
+                        Some(acc) => acc.iter_mut().zip(&g).for_each(|(a, b)| *a += b),
+                    }
+                }
+                Ok(sum)
             })
             .collect()
     }
 
     /// Global L2 norm of the gradients of this optimiser's variables.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64, TrainError> {
-        Ok(global_norm(&self.flat_grads(grads)?))
+        Ok(global_norm(&self.flat_grads(std::slice::from_ref(grads))?))
     }
 
     /// One AdamW step at learning rate `lr`, after clipping the gradients to the global norm.
     /// Variables without a gradient (unused in this forward pass) are left untouched.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepReport, TrainError> {
-        let flat = self.flat_grads(grads)?;
+        self.step_summed(std::slice::from_ref(grads), lr)
+    }
+
+    /// [`AdamW::step`] on the sum of several gradient stores (the shards of one batch,
+    /// [`crate::shards`]).
+    pub fn step_summed(&mut self, stores: &[GradStore], lr: f64) -> Result<StepReport, TrainError> {
+        let flat = self.flat_grads(stores)?;
         let grad_norm = global_norm(&flat);
         if !grad_norm.is_finite() {
             return Err(TrainError::NonFiniteGradient { step: self.step });

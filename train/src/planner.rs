@@ -1,6 +1,7 @@
 //! Planner training (Eq. 1, the ATM loss): `track_weight` x track MSE + `recon_weight` x patch
 //! reconstruction MSE, on samples (episode, step, view) with sampled query points.
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -262,24 +263,40 @@ impl PlannerTask {
         Ok(())
     }
 
-    fn tensors(&self, b: &HostBatch) -> Result<[Tensor; 5], TrainError> {
+    /// Rows `rows` of a host batch as tensors.
+    fn tensors(&self, b: &HostBatch, rows: Range<usize>) -> Result<[Tensor; 5], TrainError> {
         let c = &self.args.config.planner;
         let n = self.queries.points_per_view();
         let d = &self.device;
-        let image = Tensor::from_slice(&b.images, (b.len, 3, c.image_size, c.image_size), d)?;
-        let points = Tensor::from_slice(&b.points, (b.len, n, 2), d)?;
-        let tracks = Tensor::from_slice(&b.tracks, (b.len, c.horizon, n, 2), d)?;
-        let weights = Tensor::from_slice(&b.weights, (b.len, 1, n, 1), d)?;
-        let task = Tensor::zeros((b.len, c.task_dim), candle_core::DType::F32, d)?;
+        let len = rows.len();
+        let per = |each: usize| rows.start * each..rows.end * each;
+        let px = 3 * c.image_size * c.image_size;
+        let image =
+            Tensor::from_slice(&b.images[per(px)], (len, 3, c.image_size, c.image_size), d)?;
+        let points = Tensor::from_slice(&b.points[per(n * 2)], (len, n, 2), d)?;
+        let tracks =
+            Tensor::from_slice(&b.tracks[per(c.horizon * n * 2)], (len, c.horizon, n, 2), d)?;
+        let weights = Tensor::from_slice(&b.weights[per(n)], (len, 1, n, 1), d)?;
+        let task = Tensor::zeros((len, c.task_dim), candle_core::DType::F32, d)?;
         Ok([image, points, tracks, weights, task])
     }
 
     /// Weighted MSE over (B, T, N, 2) with per-point weights (B, 1, N, 1).
     fn track_mse(pred: &Tensor, target: &Tensor, weights: &Tensor) -> Result<Tensor, TrainError> {
         let (_, t, _, _) = pred.dims4()?;
+        let weight_sum = f64::from(weights.sum_all()?.to_scalar::<f32>()?);
+        Self::track_se(pred, target, weights, weight_sum * (2 * t) as f64)
+    }
+
+    /// The weighted squared error over (B, T, N, 2) divided by `denom` (clamped to 1e-6).
+    fn track_se(
+        pred: &Tensor,
+        target: &Tensor,
+        weights: &Tensor,
+        denom: f64,
+    ) -> Result<Tensor, TrainError> {
         let se = (pred - target)?.sqr()?.broadcast_mul(weights)?.sum_all()?;
-        let denom = (weights.sum_all()? * (2 * t) as f64)?.clamp(1e-6, f64::MAX)?;
-        Ok((se / denom)?)
+        Ok((se / denom.max(1e-6))?)
     }
 }
 
@@ -459,11 +476,13 @@ impl PlannerTask {
 }
 
 impl Task for PlannerTask {
+    type Batch = HostBatch;
+
     fn kind(&self) -> &'static str {
         "planner"
     }
 
-    fn train_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<BatchLoss, TrainError> {
+    fn draw_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<HostBatch, TrainError> {
         let _span = tracing::debug_span!("planner_batch").entered();
         let mut batch = HostBatch::default();
         for _ in 0..self.args.batch {
@@ -473,13 +492,35 @@ impl Task for PlannerTask {
             self.push_sample(s, rep, &aug, &mut batch)?;
         }
         apply_class_weights(&mut batch, &self.label_weights, &self.mask_views);
-        let [image, points, tracks, weights, task] = self.tensors(&batch)?;
+        Ok(batch)
+    }
+
+    fn batch_rows(&self, batch: &HostBatch) -> usize {
+        batch.len
+    }
+
+    fn shard_loss(&self, batch: &HostBatch, rows: Range<usize>) -> Result<BatchLoss, TrainError> {
+        let _span = tracing::debug_span!("planner_shard").entered();
+        let share = rows.len() as f64 / batch.len.max(1) as f64;
+        let samples = rows.len();
+        let [image, points, tracks, weights, task] = self.tensors(batch, rows)?;
         let out = self.planner.forward(&image, &points, &task, true, true)?;
-        let track = Self::track_mse(&out.tracks, &tracks, &weights)?;
+        // The whole batch's denominators: the shards' losses add up to the batch's loss.
+        let weight_sum: f64 = batch.weights.iter().map(|&w| f64::from(w)).sum();
+        let horizon = self.args.config.planner.horizon;
+        let track = Self::track_se(
+            &out.tracks,
+            &tracks,
+            &weights,
+            weight_sum * (2 * horizon) as f64,
+        )?;
         let recon = match &out.recon {
-            Some(r) => (r - self.planner.target_patches(&image)?)?
-                .sqr()?
-                .mean_all()?,
+            Some(r) => {
+                ((r - self.planner.target_patches(&image)?)?
+                    .sqr()?
+                    .mean_all()?
+                    * share)?
+            }
             None => Tensor::new(0f32, &self.device)?,
         };
         let loss = ((&track * self.args.track_weight)? + (&recon * self.args.recon_weight)?)?;
@@ -495,7 +536,7 @@ impl Task for PlannerTask {
                 ),
             ],
             loss,
-            samples: batch.len,
+            samples,
         })
     }
 
@@ -520,7 +561,7 @@ impl Task for PlannerTask {
             for &s in chunk {
                 self.push_sample(s, 0, &none, &mut batch)?;
             }
-            let [image, points, tracks, weights, task] = self.tensors(&batch)?;
+            let [image, points, tracks, weights, task] = self.tensors(&batch, 0..batch.len)?;
             let out = self.planner.forward(&image, &points, &task, false, true)?;
             let k = chunk.len() as f64;
             track +=

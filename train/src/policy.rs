@@ -6,6 +6,7 @@
 //! they are computed once per (episode, step, view) before training (one sampling, repetition
 //! 0, as the service samples one set per step) and cached.
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -604,12 +605,17 @@ impl PolicyTask {
     /// Masked MSE over (B, W, k, A).
     fn masked_mse(pred: &Tensor, batch: &PolicyBatch) -> Result<Tensor, TrainError> {
         let (_, _, k, a) = pred.dims4()?;
+        let mask_sum = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?);
+        Self::masked_se(pred, batch, mask_sum * (k * a) as f64)
+    }
+
+    /// The masked squared error over (B, W, k, A) divided by `denom` (clamped to 1e-6).
+    fn masked_se(pred: &Tensor, batch: &PolicyBatch, denom: f64) -> Result<Tensor, TrainError> {
         let se = (pred - &batch.targets)?
             .sqr()?
             .broadcast_mul(&batch.mask)?
             .sum_all()?;
-        let denom = (batch.mask.sum_all()? * (k * a) as f64)?.clamp(1e-6, f64::MAX)?;
-        Ok((se / denom)?)
+        Ok((se / denom.max(1e-6))?)
     }
 
     /// The masked MSE of every action dimension apart (A values), to see the reach dimensions
@@ -638,6 +644,31 @@ struct PolicyBatch {
     targets: Tensor,
     mask: Tensor,
     task: Tensor,
+}
+
+impl PolicyBatch {
+    /// Windows `rows` (every tensor's first dimension).
+    fn rows(&self, rows: &Range<usize>) -> Result<Self, TrainError> {
+        let cut = |t: &Tensor| t.narrow(0, rows.start, rows.len());
+        let cut_all = |ts: &[Tensor]| ts.iter().map(cut).collect::<Result<Vec<_>, _>>();
+        Ok(Self {
+            images: cut_all(&self.images)?,
+            tracks: cut_all(&self.tracks)?,
+            proprio: cut_all(&self.proprio)?,
+            prev_proprio: cut_all(&self.prev_proprio)?,
+            targets: cut(&self.targets)?,
+            mask: cut(&self.mask)?,
+            task: cut(&self.task)?,
+        })
+    }
+}
+
+/// A drawn training batch: its windows, its valid steps and the whole batch's loss denominator.
+struct DrawnBatch {
+    batch: PolicyBatch,
+    windows: usize,
+    steps: usize,
+    denom: f64,
 }
 
 /// Appends step `t`'s proprio of `ep`, prepared as the service prepares it (normalised, hidden
@@ -733,11 +764,13 @@ fn planner_tracks(
 }
 
 impl Task for PolicyTask {
+    type Batch = DrawnBatch;
+
     fn kind(&self) -> &'static str {
         "policy"
     }
 
-    fn train_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<BatchLoss, TrainError> {
+    fn draw_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<DrawnBatch, TrainError> {
         let _span = tracing::debug_span!("policy_batch").entered();
         let views = self.config.policy.num_views;
         let mut starts = Vec::with_capacity(self.args.batch);
@@ -756,12 +789,42 @@ impl Task for PolicyTask {
             Vec::new()
         };
         let (batch, steps) = self.batch(&starts, &augs, &picks)?;
-        let pred = self.forward(&batch, true)?;
-        let loss = Self::masked_mse(&pred, &batch)?;
+        let (_, _, k, a) = batch.targets.dims4()?;
+        let denom = f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?) * (k * a) as f64;
+        Ok(DrawnBatch {
+            batch,
+            windows: starts.len(),
+            steps,
+            denom,
+        })
+    }
+
+    fn batch_rows(&self, drawn: &DrawnBatch) -> usize {
+        drawn.windows
+    }
+
+    fn shard_loss(&self, drawn: &DrawnBatch, rows: Range<usize>) -> Result<BatchLoss, TrainError> {
+        let _span = tracing::debug_span!("policy_shard").entered();
+        let whole = rows.len() == drawn.windows;
+        let part;
+        let batch = if whole {
+            &drawn.batch
+        } else {
+            part = drawn.batch.rows(&rows)?;
+            &part
+        };
+        let pred = self.forward(batch, true)?;
+        // The whole batch's denominator: the shards' losses add up to the batch's loss.
+        let loss = Self::masked_se(&pred, batch, drawn.denom)?;
+        let samples = if whole {
+            drawn.steps
+        } else {
+            f64::from(batch.mask.sum_all()?.to_scalar::<f32>()?).round() as usize
+        };
         Ok(BatchLoss {
             parts: vec![("action", f64::from(loss.to_scalar::<f32>()?))],
             loss,
-            samples: steps,
+            samples,
         })
     }
 

@@ -1,6 +1,7 @@
 //! The loop both trainers share: schedule, optimiser step, logging, progress bar, validation,
 //! snapshots for `--resume`, the loss plot and the checkpoint export.
 
+use std::ops::Range;
 use std::path::Path;
 use std::time::Instant;
 
@@ -58,11 +59,18 @@ impl ValLoss {
 }
 
 /// What a trainer provides to the loop.
-pub trait Task {
+pub trait Task: Sync {
+    /// One drawn training batch (host side or tensors), split into shards by its rows.
+    type Batch: Sync;
     /// `planner` or `policy`.
     fn kind(&self) -> &'static str;
-    /// Draws and runs one training batch (forward in training mode).
-    fn train_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<BatchLoss, TrainError>;
+    /// Draws one training batch: samples, ground truth, augmentation.
+    fn draw_batch(&mut self, rng: &mut ChaCha8Rng) -> Result<Self::Batch, TrainError>;
+    /// The batch's rows (its first dimension: frames or windows), which shards split.
+    fn batch_rows(&self, batch: &Self::Batch) -> usize;
+    /// The forward pass in training mode over `rows` of `batch`, its loss scaled with the
+    /// whole batch's denominators so that the shards' losses add up to the batch's loss.
+    fn shard_loss(&self, batch: &Self::Batch, rows: Range<usize>) -> Result<BatchLoss, TrainError>;
     /// Loss on the fixed validation samples (inference mode, no augmentation).
     fn validate(&mut self) -> Result<Option<ValLoss>, TrainError>;
     /// Writes the loadable checkpoint directory into `out`.
@@ -81,6 +89,8 @@ pub struct RunOptions {
     /// With `resume`: continue the stored run to this many steps instead of its own (more
     /// than it had; the cosine schedule is then laid over the new total, a warm restart).
     pub extend_to: Option<u64>,
+    /// Shards per step ([`crate::shards`]; 0: one per compute thread).
+    pub shards: usize,
 }
 
 impl RunOptions {
@@ -147,7 +157,9 @@ pub fn run<T: Task, A: Serialize + DeserializeOwned + Clone>(
         quiet,
         stop_at,
         extend_to: _,
+        shards,
     } = opts;
+    let shards = crate::shards::resolve(shards);
     let run_dir = RunDir::new(out)?;
     let adamw = AdamWConfig {
         weight_decay: cfg.weight_decay,
@@ -221,18 +233,23 @@ pub fn run<T: Task, A: Serialize + DeserializeOwned + Clone>(
     };
 
     let end = stop_at.map_or(cfg.steps, |s| s.min(cfg.steps));
+    let vars = optimizer.var_tensors();
     while step < end {
         let lr = schedule.lr(step);
-        let batch = task.train_batch(&mut rng)?;
-        let total = f64::from(batch.loss.to_scalar::<f32>()?);
-        if !total.is_finite() {
+        let batch = task.draw_batch(&mut rng)?;
+        let ranges = crate::shards::split_rows(task.batch_rows(&batch), shards);
+        // The shards' dropout seeds follow the run's seed and step, not the batch RNG, so a
+        // run's draws are the same for every shard count.
+        let seed = cfg.seed ^ step.wrapping_mul(0xd1b5_4a32_d192_ed03);
+        let done = crate::shards::run(&ranges, seed, &vars, |rows| task.shard_loss(&batch, rows))?;
+        if !done.loss.is_finite() {
             return Err(TrainError::NonFiniteGradient { step });
         }
-        let grads = batch.loss.backward()?;
-        optimizer.step(&grads, lr)?;
-        drop(grads);
+        optimizer.step_summed(&done.grads, lr)?;
+        let total = done.loss;
+        drop(done.grads);
         step += 1;
-        window.add(total, &batch.parts, batch.samples);
+        window.add(total, &done.parts, done.samples);
         bar.set_position(step);
 
         if step.is_multiple_of(cfg.log_every.max(1)) || step == cfg.steps {

@@ -18,6 +18,7 @@ const QUIET: RunOptions = RunOptions {
     quiet: true,
     stop_at: None,
     extend_to: None,
+    shards: 0,
 };
 
 fn loop_cfg(steps: u64, lr: f64) -> LoopConfig {
