@@ -31,6 +31,8 @@ trait Elem:
     WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync + 'static
 {
     fn erf(self) -> Self;
+    /// e^x for the softmax loops: a polynomial for f32 (vectorises), the exact one for f64.
+    fn exp_fast(self) -> Self;
     /// This thread's reusable scratch vector of this type (see [`with_scratch`]).
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>>;
 }
@@ -53,6 +55,9 @@ fn with_scratch<T: Elem, R>(f: impl FnOnce(&mut Vec<T>) -> R) -> R {
 impl Elem for f32 {
     fn erf(self) -> Self {
         erf_f32_rational(self)
+    }
+    fn exp_fast(self) -> Self {
+        exp_f32_poly(self)
     }
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
         &SCRATCH_F32
@@ -89,9 +94,40 @@ fn erf_f32_rational(x: f32) -> f32 {
     (a * p / q).min(1.0).copysign(x)
 }
 
+/// e^x for f32 without a call, so the softmax loops vectorise (libm's `expf` was 3.5 % of a
+/// training step): x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of degree
+/// 7 (truncation below 3e-9), 2^n built in the exponent bits. Relative error within 2.5e-7 of
+/// `f32::exp` (`exp_f32_poly_is_close_to_exp`); 0 below -87 (e^-87 = 1.6e-38, the smallest
+/// normal f32 is 1.2e-38) and +inf's stand-in above 88.
+#[inline(always)]
+fn exp_f32_poly(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer (|v| < 2^22).
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(-87.0, 88.0);
+    let n = (xc * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0
+                        + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
 impl Elem for f64 {
     fn erf(self) -> Self {
         candle_core::cpu::erf::erf_f64(self)
+    }
+    fn exp_fast(self) -> Self {
+        self.exp()
     }
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
         &SCRATCH_F64
@@ -401,9 +437,9 @@ fn softmax_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T
                     .fold(T::neg_infinity(), |a, &v| Float::max(a, v));
                 let mut sum = T::zero();
                 for (y, &v) in orow.iter_mut().zip(xrow) {
-                    *y = (v - max).exp();
-                    sum += *y;
+                    *y = (v - max).exp_fast();
                 }
+                let sum = orow.iter().fold(T::zero(), |a, &y| a + y);
                 let inv = sum.recip();
                 orow.iter_mut().for_each(|y| *y *= inv);
             }
@@ -1139,11 +1175,10 @@ impl Attention {
                 row.iter_mut().for_each(|v| *v = T::zero());
                 continue;
             }
-            let mut sum = T::zero();
             for v in row.iter_mut() {
-                *v = (*v - max).exp();
-                sum += *v;
+                *v = (*v - max).exp_fast();
             }
+            let sum = row.iter().fold(T::zero(), |a, &v| a + v);
             let inv = sum.recip();
             row.iter_mut().for_each(|v| *v *= inv);
         }
@@ -2257,6 +2292,21 @@ mod tests {
         assert_eq!(erf_f32_rational(1e9), 1.0);
         assert_eq!(erf_f32_rational(-1e9), -1.0);
         assert_eq!(erf_f32_rational(0.0), 0.0);
+    }
+
+    #[test]
+    fn exp_f32_poly_is_close_to_exp() {
+        let mut worst = 0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let exact = (x as f64).exp();
+            worst = worst.max(((exp_f32_poly(x) as f64) - exact).abs() / exact);
+        }
+        assert!(worst <= 2.5e-7, "max relative error {worst}");
+        assert_eq!(exp_f32_poly(0.0), 1.0);
+        assert_eq!(exp_f32_poly(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_f32_poly(-100.0), 0.0);
+        assert!(exp_f32_poly(88.0).is_finite() && exp_f32_poly(1e9) > 1e38);
     }
 
     #[test]
