@@ -435,7 +435,6 @@ fn softmax_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T
                 let max = xrow
                     .iter()
                     .fold(T::neg_infinity(), |a, &v| Float::max(a, v));
-                let mut sum = T::zero();
                 for (y, &v) in orow.iter_mut().zip(xrow) {
                     *y = (v - max).exp_fast();
                 }
