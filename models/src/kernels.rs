@@ -94,6 +94,40 @@ fn erf_f32_rational(x: f32) -> f32 {
     (a * p / q).min(1.0).copysign(x)
 }
 
+/// The largest value of `row` (-inf when empty; NaNs are skipped, as `Float::max` does),
+/// in eight lanes so that the loop vectorises (a fold over `max` does not: it must keep the
+/// order for NaNs).
+#[inline]
+fn row_max<T: Elem>(row: &[T]) -> T {
+    let mut lanes = [T::neg_infinity(); 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (m, &v) in lanes.iter_mut().zip(c) {
+            if v > *m {
+                *m = v;
+            }
+        }
+    }
+    let tail = chunks.remainder().iter();
+    tail.chain(&lanes)
+        .fold(T::neg_infinity(), |m, &v| if v > m { v } else { m })
+}
+
+/// The sum of `row` in eight partial sums (vectorises; the order differs from a sequential
+/// sum by rounding only).
+#[inline]
+fn row_sum<T: Elem>(row: &[T]) -> T {
+    let mut lanes = [T::zero(); 8];
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        for (acc, &v) in lanes.iter_mut().zip(c) {
+            *acc += v;
+        }
+    }
+    let tail = chunks.remainder().iter().fold(T::zero(), |a, &v| a + v);
+    lanes.iter().fold(tail, |a, &v| a + v)
+}
+
 /// e^x for f32 without a call, so the softmax loops vectorise (libm's `expf` was 3.5 % of a
 /// training step): x = n ln 2 + r with |r| <= ln 2 / 2, e^r by its Taylor polynomial of degree
 /// 7 (truncation below 3e-9), 2^n built in the exponent bits. Relative error within 2.5e-7 of
@@ -432,13 +466,11 @@ fn softmax_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T
         .zip(x.par_chunks(per))
         .for_each(|(o, xs)| {
             for (orow, xrow) in o.chunks_exact_mut(d).zip(xs.chunks_exact(d)) {
-                let max = xrow
-                    .iter()
-                    .fold(T::neg_infinity(), |a, &v| Float::max(a, v));
+                let max = row_max(xrow);
                 for (y, &v) in orow.iter_mut().zip(xrow) {
                     *y = (v - max).exp_fast();
                 }
-                let sum = orow.iter().fold(T::zero(), |a, &y| a + y);
+                let sum = row_sum(orow);
                 let inv = sum.recip();
                 orow.iter_mut().for_each(|y| *y *= inv);
             }
@@ -1168,7 +1200,7 @@ impl Attention {
                     *v += mv;
                 }
             }
-            let max = row.iter().fold(T::neg_infinity(), |a, &v| Float::max(a, v));
+            let max = row_max(row);
             if max == T::neg_infinity() {
                 // A fully masked row attends nothing.
                 row.iter_mut().for_each(|v| *v = T::zero());
@@ -1177,7 +1209,7 @@ impl Attention {
             for v in row.iter_mut() {
                 *v = (*v - max).exp_fast();
             }
-            let sum = row.iter().fold(T::zero(), |a, &v| a + v);
+            let sum = row_sum(row);
             let inv = sum.recip();
             row.iter_mut().for_each(|v| *v *= inv);
         }
@@ -2291,6 +2323,18 @@ mod tests {
         assert_eq!(erf_f32_rational(1e9), 1.0);
         assert_eq!(erf_f32_rational(-1e9), -1.0);
         assert_eq!(erf_f32_rational(0.0), 0.0);
+    }
+
+    #[test]
+    fn row_max_and_sum_match_the_sequential_folds() {
+        for n in [0usize, 1, 7, 8, 9, 23, 64] {
+            let row: Vec<f32> = (0..n).map(|i| ((i * 37 % 11) as f32 - 5.0) * 0.3).collect();
+            let max = row.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+            assert_eq!(row_max(&row), max, "n = {n}");
+            let sum: f32 = row.iter().sum();
+            assert!((row_sum(&row) - sum).abs() <= 1e-5, "n = {n}");
+        }
+        assert_eq!(row_max(&[f32::NAN, 1.0, f32::NEG_INFINITY]), 1.0);
     }
 
     #[test]
