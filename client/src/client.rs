@@ -9,7 +9,7 @@ use iceoryx2::identifiers::{UniqueNodeId, UniqueServerId};
 use iceoryx2::node::{Node, NodeBuilder, NodeState, NodeView};
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IpcClient;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, PortFactory};
 use iceoryx2::request_mut::RequestMut;
@@ -105,7 +105,7 @@ pub struct Client {
     config: ClientConfig,
     ipc_config: IpcConfig,
     /// Owns the ports below (they live as long as their node).
-    _node: Node<ipc::Service>,
+    node: Node<ipc::Service>,
     step_service: StepService,
     port: Port,
     _request_ready: EventService,
@@ -167,7 +167,7 @@ impl Client {
         let mut client = Self {
             config,
             ipc_config,
-            _node: node,
+            node,
             step_service,
             port,
             _request_ready: request_ready,
@@ -557,9 +557,20 @@ impl Client {
                 ClientWait::Blocking if now < spin_until => std::hint::spin_loop(),
                 ClientWait::Blocking => {
                     let timeout = next_check.min(deadline).saturating_duration_since(now);
-                    self.listener
-                        .timed_wait(|_| {}, timeout)
-                        .map_err(|e| StepError::Ipc(format!("wait: {e:?}")))?;
+                    match self.listener.timed_wait(|_| {}, timeout) {
+                        Ok(_) => {}
+                        // EINTR. SIGINT / SIGTERM (iceoryx2's handler notes them) end the step
+                        // as before; anything else, e.g. this process stopped and continued
+                        // (SIGSTOP / SIGCONT), is looked past: the deadline still holds.
+                        Err(ListenerWaitError::InterruptSignal) => {
+                            if self.node.wait(Duration::ZERO).is_err() {
+                                return Err(StepError::Ipc(
+                                    "wait interrupted by SIGINT or SIGTERM".into(),
+                                ));
+                            }
+                        }
+                        Err(e) => return Err(StepError::Ipc(format!("wait: {e:?}"))),
+                    }
                 }
             }
         }

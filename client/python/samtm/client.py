@@ -387,7 +387,14 @@ class Client:
                 raise errors.Timeout(f"no response from samtm service {self.name!r} within {self.timeout:.3f} s")
             if self.wait == "block":
                 remaining = min(deadline, next_liveness) - now
-                ports.listener.timed_wait(_duration(max(remaining, 1e-4)))
+                try:
+                    ports.listener.timed_wait(_duration(max(remaining, 1e-4)))
+                except Exception as e:  # noqa: BLE001 - iceoryx2's error class is its binding's own
+                    # A signal interrupted the wait (EINTR): after SIGSTOP / SIGCONT of this
+                    # process, or a handled signal. Look again; Ctrl-C still raises
+                    # KeyboardInterrupt at the next bytecode, and the deadline still holds.
+                    if "InterruptSignal" not in repr(e) and "InterruptSignal" not in str(e):
+                        raise
 
     def _check_status(self, rh: ResponseHeader) -> None:
         if rh.protocol_version != PROTOCOL_VERSION:

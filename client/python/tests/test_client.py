@@ -226,6 +226,48 @@ def test_a_timed_out_step_is_resent_and_answered_once(make_service, checkpoint_c
         assert c.health()["Replays"] >= 1
 
 
+def test_a_client_stopped_and_continued_mid_wait_goes_on(service, checkpoint_config, tmp_path):
+    """SIGSTOP + SIGCONT makes a blocking wait return EINTR (iceoryx2: InterruptSignal) even
+    without a handler; the client waits again instead of failing the step (an evaluation paused
+    for a benchmark died of it)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "client.py"
+    script.write_text(
+        "import sys, numpy as np, samtm\n"
+        "from test_client import observation\n"
+        "import json\n"
+        "config = json.loads(sys.argv[3])\n"
+        "images, seg, proprio = observation(config)\n"
+        "with samtm.Client(sys.argv[1], timeout=30.0, domain=sys.argv[2], wait='block') as c:\n"
+        "    for t in range(60):\n"
+        "        c.step(images, seg, proprio, episode_start=(t == 0))\n"
+        "print('done')\n"
+    )
+    import json
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([os.path.dirname(__file__), *sys.path])}
+    child = subprocess.Popen(
+        [sys.executable, str(script), service.name, service.domain, json.dumps(checkpoint_config)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    stops = 0
+    deadline = time.monotonic() + 120
+    while child.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.03)
+        try:
+            os.kill(child.pid, signal.SIGSTOP)
+            time.sleep(0.01)
+            os.kill(child.pid, signal.SIGCONT)
+            stops += 1
+        except ProcessLookupError:
+            break
+    out, err = child.communicate(timeout=60)
+    assert child.returncode == 0, f"the client failed after {stops} stops: {err[-2000:]}"
+    assert out.strip() == "done" and stops >= 3
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
 def test_service_restart_gives_service_gone_then_serves_again(make_service, checkpoint_config, sig):
     svc = make_service()
