@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -228,7 +229,9 @@ class Experiment:
         path = os.path.join(self.data, "policies",
                             f"dims-{os.path.basename(planner)}-w{self.a.policy_window}{suffix}.json")
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        tmp = path + ".tmp"
+        # A temporary name of this thread's own: with --jobs 2 two seeds of one method write the
+        # same file at once (the same content), and a shared name lost one of the renames.
+        tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
         with open(tmp, "w") as f:
             json.dump(dims, f, indent=1)
         os.replace(tmp, path)
