@@ -31,8 +31,9 @@ trait Elem:
     WithDType + Float + std::ops::AddAssign + std::ops::MulAssign + Send + Sync + 'static
 {
     fn erf(self) -> Self;
-    /// e^x for the softmax loops: a polynomial for f32 (vectorises), the exact one for f64.
-    fn exp_fast(self) -> Self;
+    /// row[i] = e^(row[i] - max), the softmax numerators, in place: a polynomial for f32
+    /// (vectorised, AVX2 where the CPU has it), the exact exponential for f64.
+    fn exp_shifted(row: &mut [Self], max: Self);
     /// This thread's reusable scratch vector of this type (see [`with_scratch`]).
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>>;
 }
@@ -56,8 +57,19 @@ impl Elem for f32 {
     fn erf(self) -> Self {
         erf_f32_rational(self)
     }
-    fn exp_fast(self) -> Self {
-        exp_f32_poly(self)
+    fn exp_shifted(row: &mut [Self], max: Self) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has AVX2 and FMA (checked just above), the only requirement of a
+            // `target_feature` function; the function itself is safe code.
+            #[allow(unsafe_code)]
+            unsafe {
+                exp_shifted_avx2(row, max)
+            };
+            return;
+        }
+        exp_shifted_f32(row, max);
     }
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
         &SCRATCH_F32
@@ -156,12 +168,25 @@ fn exp_f32_poly(x: f32) -> f32 {
     }
 }
 
+#[inline(always)]
+fn exp_shifted_f32(row: &mut [f32], max: f32) {
+    row.iter_mut().for_each(|v| *v = exp_f32_poly(*v - max));
+}
+
+/// [`exp_shifted_f32`] compiled for AVX2 + FMA (8 lanes instead of SSE2's 4; the build targets
+/// plain x86-64). The same arithmetic: Rust never fuses a multiply and an add on its own.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn exp_shifted_avx2(row: &mut [f32], max: f32) {
+    exp_shifted_f32(row, max);
+}
+
 impl Elem for f64 {
     fn erf(self) -> Self {
         candle_core::cpu::erf::erf_f64(self)
     }
-    fn exp_fast(self) -> Self {
-        self.exp()
+    fn exp_shifted(row: &mut [Self], max: Self) {
+        row.iter_mut().for_each(|v| *v = (*v - max).exp());
     }
     fn scratch() -> &'static LocalKey<Cell<Vec<Self>>> {
         &SCRATCH_F64
@@ -467,9 +492,8 @@ fn softmax_fwd<T: Elem>(s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T
         .for_each(|(o, xs)| {
             for (orow, xrow) in o.chunks_exact_mut(d).zip(xs.chunks_exact(d)) {
                 let max = row_max(xrow);
-                for (y, &v) in orow.iter_mut().zip(xrow) {
-                    *y = (v - max).exp_fast();
-                }
+                orow.copy_from_slice(xrow);
+                T::exp_shifted(orow, max);
                 let sum = row_sum(orow);
                 let inv = sum.recip();
                 orow.iter_mut().for_each(|y| *y *= inv);
@@ -1206,9 +1230,7 @@ impl Attention {
                 row.iter_mut().for_each(|v| *v = T::zero());
                 continue;
             }
-            for v in row.iter_mut() {
-                *v = (*v - max).exp_fast();
-            }
+            T::exp_shifted(row, max);
             let sum = row_sum(row);
             let inv = sum.recip();
             row.iter_mut().for_each(|v| *v *= inv);
@@ -2335,6 +2357,22 @@ mod tests {
             assert!((row_sum(&row) - sum).abs() <= 1e-5, "n = {n}");
         }
         assert_eq!(row_max(&[f32::NAN, 1.0, f32::NEG_INFINITY]), 1.0);
+    }
+
+    #[test]
+    fn exp_shifted_is_the_same_on_every_code_path() {
+        let row: Vec<f32> = (0..37).map(|i| (i as f32 * 0.77).sin() * 20.0).collect();
+        let max = row_max(&row);
+        let (mut dispatched, mut scalar) = (row.clone(), row.clone());
+        <f32 as Elem>::exp_shifted(&mut dispatched, max);
+        exp_shifted_f32(&mut scalar, max);
+        assert_eq!(
+            dispatched, scalar,
+            "the AVX2 build computes the same numbers"
+        );
+        for (e, &v) in scalar.iter().zip(&row) {
+            assert!(((*e as f64) - ((v - max) as f64).exp()).abs() <= 2.5e-7);
+        }
     }
 
     #[test]

@@ -59,6 +59,10 @@ pub struct BenchArgs {
     /// candle row per count, in the same run (0: one per compute thread, the trainers' default).
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub shards: Vec<usize>,
+    /// Rounds of (candle, then PyTorch), each with its own ratio, and their median: the host's
+    /// speed drifts between the two halves of one round.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
 }
 
 /// One measured network.
@@ -288,6 +292,87 @@ fn to_json<T: serde::Serialize>(v: &T) -> Result<String, TrainError> {
     })
 }
 
+/// One round: the candle figures, then PyTorch's; prints the table and returns candle /
+/// PyTorch per candle row.
+fn one_round(
+    args: &BenchArgs,
+    planner: &PlannerConfig,
+    policy: &PolicyConfig,
+    window: usize,
+) -> Result<Vec<(String, f64)>, TrainError> {
+    let mut candle = Vec::new();
+    let mut ratios = Vec::new();
+    for &n in &args.shards {
+        let label = |net: &str| match (args.shards.len(), n) {
+            (1, _) => net.to_owned(),
+            (_, 0) => format!("{net}/auto"),
+            _ => format!("{net}/{n}"),
+        };
+        let tp = candle_planner(planner, args.batch, n, args.warmup, args.iters)?;
+        candle.push(BenchFigure {
+            net: label("planner"),
+            samples_per_s: args.batch as f64 / tp,
+            step_ms: tp * 1e3,
+            batch: args.batch,
+        });
+    }
+    for &n in &args.shards {
+        let label = |net: &str| match (args.shards.len(), n) {
+            (1, _) => net.to_owned(),
+            (_, 0) => format!("{net}/auto"),
+            _ => format!("{net}/{n}"),
+        };
+        let tq = candle_policy(
+            policy,
+            args.policy_batch,
+            window,
+            n,
+            args.warmup,
+            args.iters,
+        )?;
+        candle.push(BenchFigure {
+            net: label("policy"),
+            samples_per_s: (args.policy_batch * window) as f64 / tq,
+            step_ms: tq * 1e3,
+            batch: args.policy_batch * window,
+        });
+    }
+    let reference = pytorch(args, planner, policy)?;
+    println!(
+        "{:<12} {:>8} {:>16} {:>12} {:>16} {:>12} {:>8}",
+        "net", "batch", "candle samples/s", "candle ms", "torch samples/s", "torch ms", "ratio"
+    );
+    for c in &candle {
+        let r = reference.as_ref().ok().and_then(|v| {
+            v.iter()
+                .find(|f| c.net.split('/').next() == Some(f.net.as_str()))
+        });
+        if let Some(r) = r {
+            ratios.push((c.net.clone(), c.samples_per_s / r.samples_per_s));
+        }
+        match r {
+            Some(r) => println!(
+                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
+                c.net,
+                c.batch,
+                c.samples_per_s,
+                c.step_ms,
+                r.samples_per_s,
+                r.step_ms,
+                c.samples_per_s / r.samples_per_s
+            ),
+            None => println!(
+                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16} {:>12} {:>8}",
+                c.net, c.batch, c.samples_per_s, c.step_ms, "-", "-", "-"
+            ),
+        }
+    }
+    if let Err(reason) = reference {
+        println!("PyTorch baseline skipped: {reason}");
+    }
+    Ok(ratios)
+}
+
 /// `samtm-train bench`.
 pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
     let preset: Preset = args.preset.parse()?;
@@ -317,71 +402,32 @@ pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         args.threads
     );
-    let mut candle = Vec::new();
-    for &n in &args.shards {
-        let label = |net: &str| match (args.shards.len(), n) {
-            (1, _) => net.to_owned(),
-            (_, 0) => format!("{net}/auto"),
-            _ => format!("{net}/{n}"),
-        };
-        let tp = candle_planner(&planner, args.batch, n, args.warmup, args.iters)?;
-        candle.push(BenchFigure {
-            net: label("planner"),
-            samples_per_s: args.batch as f64 / tp,
-            step_ms: tp * 1e3,
-            batch: args.batch,
-        });
-    }
-    for &n in &args.shards {
-        let label = |net: &str| match (args.shards.len(), n) {
-            (1, _) => net.to_owned(),
-            (_, 0) => format!("{net}/auto"),
-            _ => format!("{net}/{n}"),
-        };
-        let tq = candle_policy(
-            &policy,
-            args.policy_batch,
-            window,
-            n,
-            args.warmup,
-            args.iters,
-        )?;
-        candle.push(BenchFigure {
-            net: label("policy"),
-            samples_per_s: (args.policy_batch * window) as f64 / tq,
-            step_ms: tq * 1e3,
-            batch: args.policy_batch * window,
-        });
-    }
-    let reference = pytorch(args, &planner, &policy)?;
-    println!(
-        "{:<12} {:>8} {:>16} {:>12} {:>16} {:>12} {:>8}",
-        "net", "batch", "candle samples/s", "candle ms", "torch samples/s", "torch ms", "ratio"
-    );
-    for c in &candle {
-        let r = reference.as_ref().ok().and_then(|v| {
-            v.iter()
-                .find(|f| c.net.split('/').next() == Some(f.net.as_str()))
-        });
-        match r {
-            Some(r) => println!(
-                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
-                c.net,
-                c.batch,
-                c.samples_per_s,
-                c.step_ms,
-                r.samples_per_s,
-                r.step_ms,
-                c.samples_per_s / r.samples_per_s
-            ),
-            None => println!(
-                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16} {:>12} {:>8}",
-                c.net, c.batch, c.samples_per_s, c.step_ms, "-", "-", "-"
-            ),
+    let mut all: Vec<(String, f64)> = Vec::new();
+    for round in 1..=args.rounds.max(1) {
+        if args.rounds > 1 {
+            println!("round {round} of {}", args.rounds);
         }
+        all.extend(one_round(args, &planner, &policy, window)?);
     }
-    if let Err(reason) = reference {
-        println!("PyTorch baseline skipped: {reason}");
+    if args.rounds > 1 {
+        let mut nets: Vec<&str> = all.iter().map(|(n, _)| n.as_str()).collect();
+        nets.dedup();
+        nets.sort_unstable();
+        nets.dedup();
+        for net in nets {
+            let mut r: Vec<f64> = all.iter().filter(|(n, _)| n == net).map(|p| p.1).collect();
+            r.sort_by(f64::total_cmp);
+            let list = r
+                .iter()
+                .map(|x| format!("{x:.2}"))
+                .collect::<Vec<_>>()
+                .join(", ");
+            println!(
+                "{net}: candle / PyTorch over {} rounds: median {:.2}x (each: {list})",
+                r.len(),
+                r[r.len() / 2]
+            );
+        }
     }
     Ok(())
 }
