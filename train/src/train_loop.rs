@@ -238,8 +238,9 @@ pub fn run<T: Task, A: Serialize + DeserializeOwned + Clone>(
         let lr = schedule.lr(step);
         let batch = task.draw_batch(&mut rng)?;
         let ranges = crate::shards::split_rows(task.batch_rows(&batch), shards);
-        // The shards' dropout seeds follow the run's seed and step, not the batch RNG, so a
-        // run's draws are the same for every shard count.
+        // The shards' dropout seeds follow the run's seed and step, not the batch RNG: the
+        // samples and augmentations drawn do not depend on the shard count, and a resumed run
+        // repeats the uninterrupted one.
         let seed = cfg.seed ^ step.wrapping_mul(0xd1b5_4a32_d192_ed03);
         let done = crate::shards::run(&ranges, seed, &vars, |rows| task.shard_loss(&batch, rows))?;
         if !done.loss.is_finite() {
