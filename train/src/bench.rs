@@ -302,26 +302,22 @@ fn one_round(
 ) -> Result<Vec<(String, f64)>, TrainError> {
     let mut candle = Vec::new();
     let mut ratios = Vec::new();
+    // One row per shard count, named by it when there are several.
+    let label = |net: &str, n: usize| match (args.shards.len(), n) {
+        (1, _) => net.to_owned(),
+        (_, 0) => format!("{net}/auto"),
+        _ => format!("{net}/{n}"),
+    };
     for &n in &args.shards {
-        let label = |net: &str| match (args.shards.len(), n) {
-            (1, _) => net.to_owned(),
-            (_, 0) => format!("{net}/auto"),
-            _ => format!("{net}/{n}"),
-        };
         let tp = candle_planner(planner, args.batch, n, args.warmup, args.iters)?;
         candle.push(BenchFigure {
-            net: label("planner"),
+            net: label("planner", n),
             samples_per_s: args.batch as f64 / tp,
             step_ms: tp * 1e3,
             batch: args.batch,
         });
     }
     for &n in &args.shards {
-        let label = |net: &str| match (args.shards.len(), n) {
-            (1, _) => net.to_owned(),
-            (_, 0) => format!("{net}/auto"),
-            _ => format!("{net}/{n}"),
-        };
         let tq = candle_policy(
             policy,
             args.policy_batch,
@@ -331,7 +327,7 @@ fn one_round(
             args.iters,
         )?;
         candle.push(BenchFigure {
-            net: label("policy"),
+            net: label("policy", n),
             samples_per_s: (args.policy_batch * window) as f64 / tq,
             step_ms: tq * 1e3,
             batch: args.policy_batch * window,
@@ -347,20 +343,15 @@ fn one_round(
             v.iter()
                 .find(|f| c.net.split('/').next() == Some(f.net.as_str()))
         });
-        if let Some(r) = r {
-            ratios.push((c.net.clone(), c.samples_per_s / r.samples_per_s));
-        }
         match r {
-            Some(r) => println!(
-                "{:<12} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
-                c.net,
-                c.batch,
-                c.samples_per_s,
-                c.step_ms,
-                r.samples_per_s,
-                r.step_ms,
-                c.samples_per_s / r.samples_per_s
-            ),
+            Some(r) => {
+                let ratio = c.samples_per_s / r.samples_per_s;
+                ratios.push((c.net.clone(), ratio));
+                println!(
+                    "{:<12} {:>8} {:>16.1} {:>12.1} {:>16.1} {:>12.1} {:>7.2}x",
+                    c.net, c.batch, c.samples_per_s, c.step_ms, r.samples_per_s, r.step_ms, ratio
+                )
+            }
             None => println!(
                 "{:<12} {:>8} {:>16.1} {:>12.1} {:>16} {:>12} {:>8}",
                 c.net, c.batch, c.samples_per_s, c.step_ms, "-", "-", "-"
@@ -371,6 +362,16 @@ fn one_round(
         println!("PyTorch baseline skipped: {reason}");
     }
     Ok(ratios)
+}
+
+/// The median of sorted values (the mean of the middle two for an even count).
+fn median(sorted: &[f64]) -> f64 {
+    let n = sorted.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => sorted[n / 2],
+        _ => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
 }
 
 /// `samtm-train bench`.
@@ -411,7 +412,6 @@ pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
     }
     if args.rounds > 1 {
         let mut nets: Vec<&str> = all.iter().map(|(n, _)| n.as_str()).collect();
-        nets.dedup();
         nets.sort_unstable();
         nets.dedup();
         for net in nets {
@@ -425,7 +425,7 @@ pub fn run(args: &BenchArgs) -> Result<(), TrainError> {
             println!(
                 "{net}: candle / PyTorch over {} rounds: median {:.2}x (each: {list})",
                 r.len(),
-                r[r.len() / 2]
+                median(&r)
             );
         }
     }
