@@ -1282,16 +1282,28 @@ fn attention_fwd<T: Elem + 'static>(
 ) -> candle_core::Result<Vec<T>> {
     let dims = AttnDims::of(l1, l2, l3)?;
     op.check_mask(dims)?;
-    let AttnDims { lq, lk, d, dv, .. } = dims;
     let (q, k, v) = (
         values::<T>(s1, l1)?,
         values::<T>(s2, l2)?,
         values::<T>(s3, l3)?,
     );
+    Ok(attention_groups_fwd(op, dims, &q, &k, &v))
+}
+
+/// The attention of every group: q (groups, Lq, D), k (groups, Lk, D), v (groups, Lk, Dv),
+/// contiguous; returns (groups, Lq, Dv).
+fn attention_groups_fwd<T: Elem + 'static>(
+    op: &Attention,
+    dims: AttnDims,
+    q: &[T],
+    k: &[T],
+    v: &[T],
+) -> Vec<T> {
+    let AttnDims { lq, lk, d, dv, .. } = dims;
     let mask = op.mask_as::<T>();
     let mut out = vec![T::zero(); dims.groups * lq * dv];
     if out.is_empty() {
-        return Ok(out);
+        return out;
     }
     let keep_len = if op.dropout.is_some() { lq * lk } else { 0 };
     out.par_chunks_mut(lq * dv).enumerate().for_each_init(
@@ -1314,7 +1326,7 @@ fn attention_fwd<T: Elem + 'static>(
             );
         },
     );
-    Ok(out)
+    out
 }
 
 impl CustomOp3 for Attention {
@@ -1404,15 +1416,34 @@ fn attention_bwd<T: Elem + 'static>(
     }
     let (q, rest) = qkv.split_at(nq);
     let (k, v) = rest.split_at(nk);
-    let mask = op.op.mask_as::<T>();
-    let scale = T::from(op.op.scale).unwrap_or_else(T::one);
+    Ok(attention_groups_bwd(&op.op, dims, (q, k, v), &go))
+}
+
+/// The backward of [`attention_groups_fwd`] for the output gradient `go` (groups, Lq, Dv):
+/// [dq | dk | dv], each in its input's layout.
+fn attention_groups_bwd<T: Elem + 'static>(
+    op: &Attention,
+    dims: AttnDims,
+    (q, k, v): (&[T], &[T], &[T]),
+    go: &[T],
+) -> Vec<T> {
+    let AttnDims {
+        groups,
+        lq,
+        lk,
+        d,
+        dv,
+    } = dims;
+    let (nq, nk, nv) = (q.len(), k.len(), v.len());
+    let mask = op.mask_as::<T>();
+    let scale = T::from(op.scale).unwrap_or_else(T::one);
     let mut out = vec![T::zero(); nq + nk + nv];
     if groups == 0 || lq == 0 || lk == 0 {
-        return Ok(out);
+        return out;
     }
     let (dq, rest) = out.split_at_mut(nq);
     let (dk, dvs) = rest.split_at_mut(nk);
-    let dropout = op.op.dropout.is_some();
+    let dropout = op.dropout.is_some();
     let chunk = |n: usize| n.max(1);
     dq.par_chunks_mut(chunk(lq * d))
         .zip(dk.par_chunks_mut(chunk(lk * d)))
@@ -1428,8 +1459,7 @@ fn attention_bwd<T: Elem + 'static>(
                 let kg = &k[g * lk * d..(g + 1) * lk * d];
                 let vg = &v[g * lk * dv..(g + 1) * lk * dv];
                 let gog = &go[g * lq * dv..(g + 1) * lq * dv];
-                op.op
-                    .probabilities(dims, g, (qg, kg), mask.as_deref(), p, keep);
+                op.probabilities(dims, g, (qg, kg), mask.as_deref(), p, keep);
                 // dV = P'^T dO, with P' = P * keep (reusing `dp` for P').
                 let used: &[T] = if dropout {
                     dp.iter_mut()
@@ -1480,7 +1510,7 @@ fn attention_bwd<T: Elem + 'static>(
                 );
             },
         );
-    Ok(out)
+    out
 }
 
 impl CustomOp2 for AttentionGrad {
@@ -1516,12 +1546,15 @@ pub fn attention(
     scale: f64,
     dropout: f32,
 ) -> Result<Tensor> {
-    let seed = (dropout > 0.0).then(|| {
-        crate::shard::next_dropout_seed().unwrap_or_else(|| {
-            mix64(DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) ^ 0xa77e_0000)
-        })
-    });
-    attention_seeded(q, k, v, mask, scale, dropout, seed.unwrap_or(0))
+    attention_seeded(
+        q,
+        k,
+        v,
+        mask,
+        scale,
+        dropout,
+        attention_dropout_seed(dropout),
+    )
 }
 
 /// [`attention`] with an explicit dropout seed.
@@ -1534,25 +1567,468 @@ pub fn attention_seeded(
     dropout: f32,
     seed: u64,
 ) -> Result<Tensor> {
-    if !(0.0..1.0).contains(&dropout) {
-        return Err(crate::error::ModelError::InvalidConfig {
-            reason: format!("attention dropout {dropout} is outside [0, 1)"),
-        });
+    Ok(q.apply_op3(k, v, Attention::new(mask, scale, dropout, seed)?)?)
+}
+
+/// The dropout seed of one attention call: the shard's stream in a sharded training step, a
+/// process-wide counter otherwise (0 without dropout).
+fn attention_dropout_seed(dropout: f32) -> u64 {
+    if dropout <= 0.0 {
+        return 0;
     }
-    let mask = match mask {
-        Some(m) => Some(
-            m.to_dtype(candle_core::DType::F64)?
-                .flatten_all()?
-                .to_vec1::<f64>()?,
-        ),
-        None => None,
+    crate::shard::next_dropout_seed().unwrap_or_else(|| {
+        mix64(DROPOUT_CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) ^ 0xa77e_0000)
+    })
+}
+
+impl Attention {
+    fn new(mask: Option<&Tensor>, scale: f64, dropout: f32, seed: u64) -> Result<Self> {
+        if !(0.0..1.0).contains(&dropout) {
+            return Err(crate::error::ModelError::InvalidConfig {
+                reason: format!("attention dropout {dropout} is outside [0, 1)"),
+            });
+        }
+        let mask = match mask {
+            Some(m) => Some(
+                m.to_dtype(candle_core::DType::F64)?
+                    .flatten_all()?
+                    .to_vec1::<f64>()?,
+            ),
+            None => None,
+        };
+        Ok(Self {
+            scale,
+            mask,
+            dropout: (dropout > 0.0).then_some((dropout, seed)),
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention read straight from the projections' outputs. Split into heads with candle ops, one
+// layer's q, k and v were 4 graph nodes (the planner: two narrows, two reshapes) to 15 (the
+// policy: narrow, reshape, transpose and copy per tensor, and back), and candle's backward gives
+// each node a zeroed gradient buffer and an add. Here the heads are gathered into the groups'
+// rows inside the op, and the backward writes the gradient in the projection's own layout.
+
+/// Copies head rows out of a projection output into group-major rows: for batch item `bi`,
+/// head `hi` and position `li`, dst[((bi h + hi) l + li) dh ..][..dh] =
+/// src[(bi l + li) row + offset + hi dh ..][..dh].
+fn heads_to_groups<T: Elem>(
+    src: &[T],
+    (row, offset): (usize, usize),
+    (b, l, h, dh): (usize, usize, usize, usize),
+) -> Vec<T> {
+    let mut dst = vec![T::zero(); b * h * l * dh];
+    if dst.is_empty() {
+        return dst;
+    }
+    let fill = |(g, dg): (usize, &mut [T])| {
+        let (bi, hi) = (g / h, g % h);
+        for (li, out) in dg.chunks_exact_mut(dh).enumerate() {
+            let at = (bi * l + li) * row + offset + hi * dh;
+            out.copy_from_slice(&src[at..at + dh]);
+        }
     };
-    let op = Attention {
-        scale,
+    if dst.len() < MIN_ELEMS_PER_TASK {
+        dst.chunks_mut(l * dh).enumerate().for_each(fill);
+    } else {
+        dst.par_chunks_mut(l * dh).enumerate().for_each(fill);
+    }
+    dst
+}
+
+/// The inverse of [`heads_to_groups`]: writes group-major rows `src` into the head columns of
+/// `dst` (rows of `row` values, the heads from column `offset`).
+fn groups_to_heads<T: Elem>(
+    dst: &mut [T],
+    (row, offset): (usize, usize),
+    src: &[T],
+    (_, l, h, dh): (usize, usize, usize, usize),
+) {
+    if src.is_empty() {
+        return;
+    }
+    let fill = |(bi, db): (usize, &mut [T])| {
+        for hi in 0..h {
+            let g = &src[(bi * h + hi) * l * dh..(bi * h + hi + 1) * l * dh];
+            for (li, rowv) in g.chunks_exact(dh).enumerate() {
+                let at = li * row + offset + hi * dh;
+                db[at..at + dh].copy_from_slice(rowv);
+            }
+        }
+    };
+    if src.len() < MIN_ELEMS_PER_TASK {
+        dst.chunks_mut(l * row).enumerate().for_each(fill);
+    } else {
+        dst.par_chunks_mut(l * row).enumerate().for_each(fill);
+    }
+}
+
+/// (B, L, last) of a rank-3 layout.
+fn dims3_of(name: &str, l: &Layout) -> candle_core::Result<(usize, usize, usize)> {
+    match l.dims() {
+        &[b, n, c] => Ok((b, n, c)),
+        other => candle_core::bail!("{name}: expected (batch, length, features), got {other:?}"),
+    }
+}
+
+/// Attention on one (B, L, 3 H dh) projection [q | k | v] (each H heads of dh, as a ViT's qkv
+/// layer writes them); the output is (B, L, H dh), heads side by side.
+#[derive(Clone, Debug)]
+struct PackedAttention {
+    op: Attention,
+    heads: usize,
+}
+
+impl PackedAttention {
+    /// (B, L, H, dh) of the input, checked.
+    fn sizes(&self, l: &Layout) -> candle_core::Result<(usize, usize, usize, usize)> {
+        let (b, n, c) = dims3_of("packed attention", l)?;
+        if self.heads == 0 || c % (3 * self.heads) != 0 {
+            candle_core::bail!(
+                "packed attention: {c} features are not q, k, v of {} heads",
+                self.heads
+            );
+        }
+        let sizes = (b, n, self.heads, c / (3 * self.heads));
+        let dims = AttnDims {
+            groups: b * self.heads,
+            lq: n,
+            lk: n,
+            d: sizes.3,
+            dv: sizes.3,
+        };
+        self.op.check_mask(dims)?;
+        Ok(sizes)
+    }
+
+    fn dims(sizes: (usize, usize, usize, usize)) -> AttnDims {
+        let (b, n, h, dh) = sizes;
+        AttnDims {
+            groups: b * h,
+            lq: n,
+            lk: n,
+            d: dh,
+            dv: dh,
+        }
+    }
+
+    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T>> {
+        let sizes = self.sizes(l)?;
+        let (b, n, h, dh) = sizes;
+        let qkv = values::<T>(s, l)?;
+        let inner = h * dh;
+        let part = |i: usize| heads_to_groups(&qkv, (3 * inner, i * inner), sizes);
+        let (q, k, v) = (part(0), part(1), part(2));
+        let og = attention_groups_fwd(&self.op, Self::dims(sizes), &q, &k, &v);
+        let mut out = vec![T::zero(); b * n * inner];
+        groups_to_heads(&mut out, (inner, 0), &og, sizes);
+        Ok(out)
+    }
+}
+
+impl CustomOp1 for PackedAttention {
+    fn name(&self) -> &'static str {
+        "samtm-packed-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (b, n, h, dh) = self.sizes(l)?;
+        let out = dispatch!(self.name(), s, fwd_packed(self, s, l))?;
+        Ok((out, Shape::from((b, n, h * dh))))
+    }
+
+    fn bwd(
+        &self,
+        qkv: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(qkv.apply_op2_no_bwd(
+            grad,
+            &PackedAttentionGrad(self.clone()),
+        )?))
+    }
+}
+
+fn fwd_packed<T: Elem>(
+    op: &PackedAttention,
+    s: &CpuStorage,
+    l: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    op.fwd(s, l)
+}
+
+/// Backward of [`PackedAttention`]: inputs (qkv, dO), output dqkv in qkv's layout.
+struct PackedAttentionGrad(PackedAttention);
+
+fn bwd_packed<T: Elem>(
+    op: &PackedAttention,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> candle_core::Result<Vec<T>> {
+    let sizes = op.sizes(l1)?;
+    let (b, n, h, dh) = sizes;
+    let inner = h * dh;
+    if l2.dims() != [b, n, inner] {
+        candle_core::bail!("packed attention backward: dO {:?}", l2.dims());
+    }
+    let (qkv, go) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let part = |i: usize| heads_to_groups(&qkv, (3 * inner, i * inner), sizes);
+    let (q, k, v) = (part(0), part(1), part(2));
+    let gog = heads_to_groups(&go, (inner, 0), sizes);
+    let grads = attention_groups_bwd(&op.op, PackedAttention::dims(sizes), (&q, &k, &v), &gog);
+    let mut out = vec![T::zero(); qkv.len()];
+    for (i, g) in grads.chunks_exact(q.len().max(1)).enumerate().take(3) {
+        groups_to_heads(&mut out, (3 * inner, i * inner), g, sizes);
+    }
+    Ok(out)
+}
+
+impl CustomOp2 for PackedAttentionGrad {
+    fn name(&self) -> &'static str {
+        "samtm-packed-attention-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = dispatch!(self.name(), s1, bwd_packed(&self.0, s1, l1, s2, l2))?;
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// Multi-query attention on the projections q (B, L, H dh) and kv (B, L, 2 dh) = [k | v], one
+/// key/value head shared by the H query heads: the rows (l, h) of q attend the same L keys, so
+/// q needs no gathering and the output (B, L, H dh) is laid out as the groups' rows.
+#[derive(Clone, Debug)]
+struct SharedKvAttention {
+    op: Attention,
+    heads: usize,
+}
+
+impl SharedKvAttention {
+    /// (B, L, H, dh), checked.
+    fn sizes(
+        &self,
+        lq: &Layout,
+        lkv: &Layout,
+    ) -> candle_core::Result<(usize, usize, usize, usize)> {
+        let (b, n, c) = dims3_of("shared-kv attention q", lq)?;
+        let (bk, nk, ck) = dims3_of("shared-kv attention kv", lkv)?;
+        let dh = ck / 2;
+        if (bk, nk) != (b, n) || ck % 2 != 0 || self.heads == 0 || c != self.heads * dh {
+            candle_core::bail!(
+                "shared-kv attention: q {:?} and kv {:?} are not {} heads over one key/value head",
+                lq.dims(),
+                lkv.dims(),
+                self.heads
+            );
+        }
+        if self.op.mask.is_some() {
+            candle_core::bail!("shared-kv attention takes no mask");
+        }
+        Ok((b, n, self.heads, dh))
+    }
+
+    fn dims((b, n, h, dh): (usize, usize, usize, usize)) -> AttnDims {
+        AttnDims {
+            groups: b,
+            lq: n * h,
+            lk: n,
+            d: dh,
+            dv: dh,
+        }
+    }
+}
+
+fn fwd_shared_kv<T: Elem>(
+    op: &SharedKvAttention,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+) -> candle_core::Result<Vec<T>> {
+    let (b, n, h, dh) = op.sizes(l1, l2)?;
+    let (q, kv) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
+    let kv_sizes = (b, n, 1, dh);
+    let k = heads_to_groups(&kv, (2 * dh, 0), kv_sizes);
+    let v = heads_to_groups(&kv, (2 * dh, dh), kv_sizes);
+    Ok(attention_groups_fwd(
+        &op.op,
+        SharedKvAttention::dims((b, n, h, dh)),
+        &q,
+        &k,
+        &v,
+    ))
+}
+
+impl CustomOp2 for SharedKvAttention {
+    fn name(&self) -> &'static str {
+        "samtm-shared-kv-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let out = dispatch!(self.name(), s1, fwd_shared_kv(self, (s1, l1), (s2, l2)))?;
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        kv: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        // One pass over the groups: [dq | dkv] flattened, then split.
+        let packed = q.apply_op3_no_bwd(kv, grad, &SharedKvAttentionGrad(self.clone()))?;
+        let nq = q.elem_count();
+        let dq = packed.narrow(0, 0, nq)?.reshape(q.shape())?;
+        let dkv = packed.narrow(0, nq, kv.elem_count())?.reshape(kv.shape())?;
+        Ok((Some(dq), Some(dkv)))
+    }
+}
+
+/// Backward of [`SharedKvAttention`]: inputs (q, kv, dO), output [dq | dkv] flattened.
+struct SharedKvAttentionGrad(SharedKvAttention);
+
+fn bwd_shared_kv<T: Elem>(
+    op: &SharedKvAttention,
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    (s3, l3): (&CpuStorage, &Layout),
+) -> candle_core::Result<Vec<T>> {
+    let sizes = op.sizes(l1, l2)?;
+    let (b, n, _, dh) = sizes;
+    if l3.dims() != l1.dims() {
+        candle_core::bail!("shared-kv attention backward: dO {:?}", l3.dims());
+    }
+    let (q, kv, go) = (
+        values::<T>(s1, l1)?,
+        values::<T>(s2, l2)?,
+        values::<T>(s3, l3)?,
+    );
+    let kv_sizes = (b, n, 1, dh);
+    let k = heads_to_groups(&kv, (2 * dh, 0), kv_sizes);
+    let v = heads_to_groups(&kv, (2 * dh, dh), kv_sizes);
+    let mut grads = attention_groups_bwd(&op.op, SharedKvAttention::dims(sizes), (&q, &k, &v), &go);
+    // [dq | dk | dv] -> [dq | dkv], dk and dv interleaved per position as kv holds them.
+    let nq = q.len();
+    let mut dkv = vec![T::zero(); kv.len()];
+    let (dk, dv) = grads[nq..].split_at(k.len());
+    groups_to_heads(&mut dkv, (2 * dh, 0), dk, kv_sizes);
+    groups_to_heads(&mut dkv, (2 * dh, dh), dv, kv_sizes);
+    grads.truncate(nq);
+    grads.extend_from_slice(&dkv);
+    Ok(grads)
+}
+
+impl CustomOp3 for SharedKvAttentionGrad {
+    fn name(&self) -> &'static str {
+        "samtm-shared-kv-attention-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let n = l1.shape().elem_count() + l2.shape().elem_count();
+        let out = dispatch!(
+            self.name(),
+            s1,
+            bwd_shared_kv(&self.0, (s1, l1), (s2, l2), (s3, l3))
+        )?;
+        Ok((out, Shape::from(n)))
+    }
+}
+
+/// Scaled dot-product attention on a ViT-style qkv projection (B, L, 3 H dh): [q | k | v] along
+/// the last dim, each H heads of dh. Returns (B, L, H dh), the heads side by side, as
+/// `attention` on the split heads would after its transpose back; `mask` is an additive (L, L)
+/// mask. One graph node: the heads are gathered inside.
+pub fn attention_packed(
+    qkv: &Tensor,
+    heads: usize,
+    mask: Option<&Tensor>,
+    scale: f64,
+    dropout: f32,
+) -> Result<Tensor> {
+    attention_packed_seeded(
+        qkv,
+        heads,
         mask,
-        dropout: (dropout > 0.0).then_some((dropout, seed)),
+        scale,
+        dropout,
+        attention_dropout_seed(dropout),
+    )
+}
+
+/// [`attention_packed`] with an explicit dropout seed.
+pub fn attention_packed_seeded(
+    qkv: &Tensor,
+    heads: usize,
+    mask: Option<&Tensor>,
+    scale: f64,
+    dropout: f32,
+    seed: u64,
+) -> Result<Tensor> {
+    let op = PackedAttention {
+        op: Attention::new(mask, scale, dropout, seed)?,
+        heads,
     };
-    Ok(q.apply_op3(k, v, op)?)
+    Ok(qkv.apply_op1(op)?)
+}
+
+/// Multi-query attention: q (B, L, H dh), kv (B, L, 2 dh) = [k | v] of one key/value head that
+/// all H query heads share. Returns (B, L, H dh). One graph node: k and v are read from kv
+/// inside, and the backward writes kv's gradient in its layout.
+pub fn attention_shared_kv(
+    q: &Tensor,
+    kv: &Tensor,
+    heads: usize,
+    scale: f64,
+    dropout: f32,
+) -> Result<Tensor> {
+    attention_shared_kv_seeded(
+        q,
+        kv,
+        heads,
+        scale,
+        dropout,
+        attention_dropout_seed(dropout),
+    )
+}
+
+/// [`attention_shared_kv`] with an explicit dropout seed.
+pub fn attention_shared_kv_seeded(
+    q: &Tensor,
+    kv: &Tensor,
+    heads: usize,
+    scale: f64,
+    dropout: f32,
+    seed: u64,
+) -> Result<Tensor> {
+    let op = SharedKvAttention {
+        op: Attention::new(None, scale, dropout, seed)?,
+        heads,
+    };
+    Ok(q.apply_op2(kv, op)?)
 }
 
 /// Rows per parallel GEMM task.
@@ -2631,6 +3107,130 @@ mod tests {
         check_grads(&[qt, k, v], |t| {
             attention(&t[0].transpose(1, 2).unwrap(), &t[1], &t[2], None, 0.5, 0.0).unwrap()
         });
+    }
+
+    /// The heads split with candle's ops, as the ViT layer did before `attention_packed`.
+    fn packed_by_candle(
+        qkv: &Tensor,
+        heads: usize,
+        mask: Option<&Tensor>,
+        p: f32,
+        seed: u64,
+    ) -> Tensor {
+        let (b, l, c) = qkv.dims3().unwrap();
+        let inner = c / 3;
+        let part = |i: usize| {
+            qkv.narrow(2, i * inner, inner)
+                .unwrap()
+                .reshape((b, l, heads, inner / heads))
+                .unwrap()
+                .transpose(1, 2)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        attention_seeded(&part(0), &part(1), &part(2), mask, 0.45, p, seed)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .reshape((b, l, inner))
+            .unwrap()
+    }
+
+    /// q and k / v narrowed from kv with candle's ops, as the planner layer did before.
+    fn shared_kv_by_candle(q: &Tensor, kv: &Tensor, heads: usize, p: f32, seed: u64) -> Tensor {
+        let (b, l, c) = q.dims3().unwrap();
+        let dh = c / heads;
+        let k = kv.narrow(2, 0, dh).unwrap();
+        let v = kv.narrow(2, dh, dh).unwrap();
+        let q = q.reshape((b, l * heads, dh)).unwrap();
+        attention_seeded(&q, &k, &v, None, 0.45, p, seed)
+            .unwrap()
+            .reshape((b, l, c))
+            .unwrap()
+    }
+
+    /// The gradients of sum(f(x) * r) for every input, in order.
+    fn grads_of(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Tensor) -> Vec<Tensor> {
+        let vars: Vec<Var> = inputs
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let out = f(&ts);
+        let r = randn(out.dims(), 9);
+        let g = (out * r).unwrap().sum_all().unwrap().backward().unwrap();
+        vars.iter()
+            .map(|v| g.get(v.as_tensor()).unwrap().clone())
+            .collect()
+    }
+
+    #[test]
+    fn packed_attention_matches_the_split_heads_and_finite_differences() {
+        // Batch 2, 6 positions (the block-causal mask of 3 steps x 2), 2 heads of 3.
+        let mask = causal_mask_f64();
+        let qkv = randn(&[2, 6, 18], 50);
+        for (p, m) in [(0.0, None), (0.0, Some(&mask)), (0.3, Some(&mask))] {
+            let ours = |t: &[Tensor]| attention_packed_seeded(&t[0], 2, m, 0.45, p, 12).unwrap();
+            let theirs = |t: &[Tensor]| packed_by_candle(&t[0], 2, m, p, 12);
+            let x = [qkv.clone()];
+            assert_eq!(ours(&x).dims(), &[2, 6, 6]);
+            assert_close(&ours(&x), &theirs(&x), 1e-12);
+            assert_close(&grads_of(&x, ours)[0], &grads_of(&x, theirs)[0], 1e-12);
+            check_grads(&x, ours);
+        }
+        // A strided input (a transpose of the leading dims) gives its contiguous copy's result.
+        let t = randn(&[6, 2, 18], 51);
+        check_grads(std::slice::from_ref(&t), |x| {
+            attention_packed(&x[0].transpose(0, 1).unwrap(), 2, None, 0.45, 0.0).unwrap()
+        });
+        let strided = t.transpose(0, 1).unwrap();
+        assert_close(
+            &attention_packed(&strided, 2, None, 0.45, 0.0).unwrap(),
+            &attention_packed(&strided.contiguous().unwrap(), 2, None, 0.45, 0.0).unwrap(),
+            0.0,
+        );
+        // Shapes that are not q, k, v of the given heads are errors, not panics.
+        assert!(attention_packed(&randn(&[2, 6, 17], 52), 2, None, 1.0, 0.0).is_err());
+        assert!(attention_packed(&randn(&[2, 6, 18], 52), 0, None, 1.0, 0.0).is_err());
+        assert!(attention_packed(&randn(&[6, 18], 52), 2, None, 1.0, 0.0).is_err());
+        assert!(attention_packed(&randn(&[2, 5, 18], 52), 2, Some(&mask), 1.0, 0.0).is_err());
+    }
+
+    #[test]
+    fn shared_kv_attention_matches_the_narrowed_heads_and_finite_differences() {
+        // Batch 2, 5 positions, 3 query heads of 2 over one key/value head.
+        let q = randn(&[2, 5, 6], 53);
+        let kv = randn(&[2, 5, 4], 54);
+        for p in [0.0, 0.3] {
+            let ours =
+                |t: &[Tensor]| attention_shared_kv_seeded(&t[0], &t[1], 3, 0.45, p, 13).unwrap();
+            let theirs = |t: &[Tensor]| shared_kv_by_candle(&t[0], &t[1], 3, p, 13);
+            let x = [q.clone(), kv.clone()];
+            assert_eq!(ours(&x).dims(), &[2, 5, 6]);
+            assert_close(&ours(&x), &theirs(&x), 1e-12);
+            for (a, b) in grads_of(&x, ours).iter().zip(&grads_of(&x, theirs)) {
+                assert_close(a, b, 1e-12);
+            }
+            check_grads(&x, ours);
+        }
+        // Strided q and kv (transposes of the leading dims).
+        check_grads(&[randn(&[5, 2, 6], 55), randn(&[5, 2, 4], 56)], |t| {
+            attention_shared_kv(
+                &t[0].transpose(0, 1).unwrap(),
+                &t[1].transpose(0, 1).unwrap(),
+                3,
+                0.45,
+                0.0,
+            )
+            .unwrap()
+        });
+        // q that is not `heads` heads of kv's head size, or another batch, is an error.
+        assert!(attention_shared_kv(&q, &randn(&[2, 5, 6], 57), 3, 1.0, 0.0).is_err());
+        assert!(attention_shared_kv(&q, &randn(&[1, 5, 4], 57), 3, 1.0, 0.0).is_err());
+        assert!(attention_shared_kv(&q, &kv, 2, 1.0, 0.0).is_err());
     }
 
     #[test]

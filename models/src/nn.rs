@@ -199,22 +199,14 @@ impl MqaLayer {
 
     /// x: (B, L, D).
     pub(crate) fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let (b, l, _) = x.dims3()?;
         let scale = (self.head_dim as f64).powf(-0.5);
         // Only the queries see the normalised stream; keys/values read the raw residual.
         let q = self.to_q.forward(&self.attn_norm.forward(x)?)?;
         let kv = self.to_kv.forward(x)?;
-        let k = kv.narrow(2, 0, self.head_dim)?;
-        let v = kv.narrow(2, self.head_dim, self.head_dim)?;
-        // One shared key/value head: rows (l, h) of q attend the same L keys, so q needs no
-        // transpose and the output reshapes straight back to (B, L, H * dh).
-        let q = q.reshape((b, l * self.heads, self.head_dim))?;
+        // One shared key/value head: rows (l, h) of q attend the same L keys, so the kernel
+        // reads q and kv as they are and writes (B, L, H * dh).
         let p = if train { self.dropout } else { 0.0 };
-        let o = kernels::attention(&q, &k, &v, None, scale, p)?.reshape((
-            b,
-            l,
-            self.heads * self.head_dim,
-        ))?;
+        let o = kernels::attention_shared_kv(&q, &kv, self.heads, scale, p)?;
         let o = dropout(&self.to_out.forward(&o)?, self.dropout, train)?;
         let x = (o + x)?;
         let h = kernels::gelu_erf(&self.ff_in.forward(&self.ff_norm.forward(&x)?)?)?;
@@ -278,26 +270,11 @@ impl VitLayer {
 
     /// x: (B, L, D); mask: optional additive (L, L) mask (0 or -inf).
     pub(crate) fn forward(&self, x: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
-        let (b, l, _) = x.dims3()?;
-        let (h, dh) = (self.heads, self.head_dim);
-        let inner = h * dh;
-        let scale = (dh as f64).powf(-0.5);
+        let scale = (self.head_dim as f64).powf(-0.5);
         let qkv = self.qkv.forward(&self.attn_norm.forward(x)?)?;
-        let split = |i: usize| -> Result<Tensor> {
-            let t = qkv
-                .narrow(2, i * inner, inner)?
-                .reshape((b, l, h, dh))?
-                .transpose(1, 2)?;
-            // At batch one the attention kernel gathers the strided view row by row; a batch
-            // of several is laid out once by candle's copy.
-            Ok(if b == 1 { t } else { t.contiguous()? })
-        };
-        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
+        // The kernel gathers the heads from qkv and writes them side by side (B, L, H * dh).
         let p = if train { self.dropout } else { 0.0 };
-        let o = kernels::attention(&q, &k, &v, mask, scale, p)?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((b, l, inner))?;
+        let o = kernels::attention_packed(&qkv, self.heads, mask, scale, p)?;
         let o = dropout(&self.out.forward(&o)?, self.dropout, train)?;
         let x = (o + x)?;
         let f = kernels::gelu_erf(&self.ff_in.forward(&self.ff_norm.forward(&x)?)?)?;
