@@ -1692,14 +1692,7 @@ impl PackedAttention {
             );
         }
         let sizes = (b, n, self.heads, c / (3 * self.heads));
-        let dims = AttnDims {
-            groups: b * self.heads,
-            lq: n,
-            lk: n,
-            d: sizes.3,
-            dv: sizes.3,
-        };
-        self.op.check_mask(dims)?;
+        self.op.check_mask(Self::dims(sizes))?;
         Ok(sizes)
     }
 
@@ -1712,19 +1705,6 @@ impl PackedAttention {
             d: dh,
             dv: dh,
         }
-    }
-
-    fn fwd<T: Elem>(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<Vec<T>> {
-        let sizes = self.sizes(l)?;
-        let (b, n, h, dh) = sizes;
-        let qkv = values::<T>(s, l)?;
-        let inner = h * dh;
-        let part = |i: usize| heads_to_groups(&qkv, (3 * inner, i * inner), sizes);
-        let (q, k, v) = (part(0), part(1), part(2));
-        let og = attention_groups_fwd(&self.op, Self::dims(sizes), &q, &k, &v);
-        let mut out = vec![T::zero(); b * n * inner];
-        groups_to_heads(&mut out, (inner, 0), &og, sizes);
-        Ok(out)
     }
 }
 
@@ -1757,7 +1737,16 @@ fn fwd_packed<T: Elem>(
     s: &CpuStorage,
     l: &Layout,
 ) -> candle_core::Result<Vec<T>> {
-    op.fwd(s, l)
+    let sizes = op.sizes(l)?;
+    let (b, n, h, dh) = sizes;
+    let qkv = values::<T>(s, l)?;
+    let inner = h * dh;
+    let part = |i: usize| heads_to_groups(&qkv, (3 * inner, i * inner), sizes);
+    let (q, k, v) = (part(0), part(1), part(2));
+    let og = attention_groups_fwd(&op.op, PackedAttention::dims(sizes), &q, &k, &v);
+    let mut out = vec![T::zero(); b * n * inner];
+    groups_to_heads(&mut out, (inner, 0), &og, sizes);
+    Ok(out)
 }
 
 /// Backward of [`PackedAttention`]: inputs (qkv, dO), output dqkv in qkv's layout.
