@@ -11,6 +11,7 @@ use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IpcClient;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::SignalHandlingMode;
 use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, PortFactory};
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::request_mut_uninit::RequestMutUninit;
@@ -28,6 +29,7 @@ use samtm_shm_schemas::{
     PROTOCOL_VERSION,
 };
 
+use crate::anticipate::{ServiceTimes, WaitPlan};
 use crate::error::{ConnectError, StepError};
 use crate::in_place::{StepLoan, StepShape};
 use crate::observation::{EpisodeOptions, Observation};
@@ -63,6 +65,15 @@ pub struct ClientConfig {
     /// Blocking mode: spin this long for the response before sleeping. A response that comes
     /// that fast saves a wake-up (tens of microseconds on a VM); zero sleeps at once.
     pub spin_before_sleep: Duration,
+    /// Blocking mode: sleep on a timer until just before the response is expected (from the
+    /// service's recent times for this kind of step: model or stored chunk), then spin, so
+    /// the client's wake-up happens while the service still works (`anticipate.rs`). The
+    /// spinning costs up to 1/32 of the expected time of one core per step.
+    pub anticipate: bool,
+    /// Let iceoryx2 catch SIGINT and SIGTERM (a wait then ends with an error). Off where the
+    /// host process handles them itself (the Python extension: Ctrl+C raises
+    /// `KeyboardInterrupt` there).
+    pub handle_signals: bool,
 }
 
 impl Default for ClientConfig {
@@ -76,6 +87,8 @@ impl Default for ClientConfig {
             notify_service: true,
             initial_request_bytes: 2 * 128 * 128 * 4 + 1024,
             spin_before_sleep: Duration::from_micros(50),
+            anticipate: true,
+            handle_signals: true,
         }
     }
 }
@@ -117,6 +130,7 @@ pub struct Client {
     episode: EpisodeOptions,
     start_pending: bool,
     next_step: u64,
+    service_times: ServiceTimes,
 }
 
 fn ipc_err(what: &str, e: impl std::fmt::Debug) -> ConnectError {
@@ -141,8 +155,13 @@ impl Client {
     pub fn connect(config: ClientConfig) -> Result<Self, ConnectError> {
         let domain_name = domain::resolve(config.domain.as_deref());
         let ipc_config = domain::client_config(&domain_name)?;
+        let signals = match config.handle_signals {
+            true => SignalHandlingMode::HandleTerminationRequests,
+            false => SignalHandlingMode::Disabled,
+        };
         let node = NodeBuilder::new()
             .config(&ipc_config)
+            .signal_handling_mode(signals)
             .create::<ipc::Service>()
             .map_err(|e| ipc_err("node", e))?;
         let step_service = ports::open_step_service(&node, &config.name)?;
@@ -179,6 +198,7 @@ impl Client {
             episode: EpisodeOptions::default(),
             start_pending: true,
             next_step: 0,
+            service_times: ServiceTimes::default(),
         };
         client.wait_for_service(client.config.connect_timeout)?;
         Ok(client)
@@ -273,6 +293,7 @@ impl Client {
     pub fn reconnect(&mut self, timeout: Duration) -> Result<(), ConnectError> {
         self.start_pending = true;
         self.next_step = 0;
+        self.service_times.episode_start();
         self.session_id = fresh_session_id();
         self.wait_for_service(timeout)
     }
@@ -298,6 +319,7 @@ impl Client {
     pub fn start_episode(&mut self, options: EpisodeOptions) {
         self.episode = options;
         self.start_pending = true;
+        self.service_times.episode_start();
         self.next_step = 0;
     }
 
@@ -430,14 +452,41 @@ impl Client {
         out: &mut StepResult,
         started: Instant,
     ) -> Result<(), StepError> {
-        let response = self.wait(pending)?;
+        let plan = match self.config.anticipate {
+            true => ServiceTimes::plan(
+                self.service_times.expected(self.next_step),
+                self.config.spin_before_sleep,
+            ),
+            false => ServiceTimes::plan(None, self.config.spin_before_sleep),
+        };
+        let response = self.wait(pending, plan)?;
         let result = decode_step(&response, out);
         drop(response);
         result?;
+        if !out.replayed {
+            let service = out.timings_us[samtm_shm_schemas::Stage::Total as usize];
+            self.service_times.record(
+                out.step_index,
+                out.model_ran,
+                out.period as u64,
+                Duration::from_micros(u64::from(service)),
+            );
+        }
         self.start_pending = false;
         self.next_step += 1;
         out.round_trip = started.elapsed();
         Ok(())
+    }
+
+    /// Tells a sleeping service that a request follows soon (call it when the next
+    /// observation starts to be prepared, e.g. as the simulator step returns): it wakes and
+    /// spins for the request (`wake_spin_us`, 2 ms by default), so its wake-up, about 0.1 ms
+    /// on a VM, overlaps the preparation instead of following the send. A notification
+    /// syscall; nothing when the service polls or `notify_service` is off.
+    pub fn prewake(&self) {
+        if self.config.notify_service {
+            let _ = self.notifier.notify();
+        }
     }
 
     /// Asks the service for its health and metrics.
@@ -447,7 +496,7 @@ impl Client {
             ..RequestHeader::default()
         };
         let pending = self.send_header_only(header)?;
-        let response = self.wait(&pending)?;
+        let response = self.wait(&pending, self.short_wait())?;
         check_status(response.user_header())?;
         let mut health = Health::default();
         let bytes = response.payload();
@@ -471,7 +520,7 @@ impl Client {
             ..RequestHeader::default()
         };
         let pending = self.send_header_only(header)?;
-        let response = self.wait(&pending)?;
+        let response = self.wait(&pending, self.short_wait())?;
         check_status(response.user_header())?;
         self.start_pending = true;
         self.next_step = 0;
@@ -519,9 +568,15 @@ impl Client {
         Ok(pending)
     }
 
-    fn wait(&self, pending: &Pending) -> Result<Resp, StepError> {
+    /// The wait of a request the service answers at once (health, end session).
+    fn short_wait(&self) -> WaitPlan {
+        ServiceTimes::plan(None, self.config.spin_before_sleep)
+    }
+
+    fn wait(&self, pending: &Pending, plan: WaitPlan) -> Result<Resp, StepError> {
         let sent = Instant::now();
-        let spin_until = sent + self.config.spin_before_sleep;
+        let sleep_until = sent + plan.sleep;
+        let spin_until = sent + plan.spin_until;
         let deadline = sent + self.config.request_timeout;
         let mut next_check = Instant::now() + LIVENESS_CHECK;
         // Per request only the cheap registry read: the node states (a directory scan) are
@@ -554,9 +609,17 @@ impl Client {
             }
             match self.config.wait {
                 ClientWait::Poll => std::hint::spin_loop(),
-                ClientWait::Blocking if now < spin_until => std::hint::spin_loop(),
+                ClientWait::Blocking if now >= sleep_until && now < spin_until => {
+                    std::hint::spin_loop()
+                }
                 ClientWait::Blocking => {
-                    let timeout = next_check.min(deadline).saturating_duration_since(now);
+                    // Before `sleep_until` the wait ends there at the latest (the service's
+                    // notification still wakes it sooner), after `spin_until` at the checks.
+                    let mut until = next_check.min(deadline);
+                    if now < sleep_until {
+                        until = until.min(sleep_until);
+                    }
+                    let timeout = until.saturating_duration_since(now);
                     match self.listener.timed_wait(|_| {}, timeout) {
                         Ok(_) => {}
                         // EINTR. SIGINT / SIGTERM (iceoryx2's handler notes them) end the step

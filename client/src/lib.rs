@@ -33,6 +33,7 @@
 //! caller (a renderer, a camera driver) writes its frame into the loan itself. Depends on
 //! neither candle nor tokio (checked by a test).
 
+mod anticipate;
 mod client;
 mod error;
 mod in_place;
