@@ -77,6 +77,11 @@ pub struct ServiceConfig {
     /// (microseconds; 0 = sleep at once). A request that follows that fast is taken without a
     /// wake-up, which costs tens of microseconds on a VM; the spin costs nothing when idle.
     pub spin_before_sleep_us: u64,
+    /// Blocking mode: after a `request-ready` wake-up that brought no request yet (a client's
+    /// pre-wake, `Client::prewake`: "a request follows"), spin this long for it before
+    /// sleeping again (microseconds; 0 = sleep at once). The wake-up then happens while the
+    /// client still prepares its request, not after it sent it.
+    pub wake_spin_us: u64,
     /// Run the model on a thread of its own, so the loop keeps answering steps between
     /// queries, health and end-session requests while a batch runs (on by default; off runs
     /// it on the loop's thread and saves a thread hand-off per model step).
@@ -97,6 +102,7 @@ impl Default for ServiceConfig {
             housekeeping_ms: 50,
             warmup_runs: 2,
             spin_before_sleep_us: 50,
+            wake_spin_us: 2_000,
             model_thread: true,
             compute_priority: ComputePriority::default(),
         }
@@ -162,6 +168,11 @@ impl ServiceConfig {
                 "spin_before_sleep_us must be at most 10000 (10 ms)",
             ));
         }
+        if self.wake_spin_us > 10_000 {
+            return Err(ConfigError::Invalid(
+                "wake_spin_us must be at most 10000 (10 ms)",
+            ));
+        }
         Ok(())
     }
 
@@ -190,5 +201,20 @@ mod tests {
         );
         let refused = parse(r#"{"compute_priority": "fast"}"#).expect_err("unknown class");
         assert!(refused.to_string().contains("unknown variant"), "{refused}");
+    }
+
+    #[test]
+    fn the_spins_are_bounded() {
+        let parse = |text: &str| serde_json::from_str::<ServiceConfig>(text).expect("parses");
+        assert_eq!(parse("{}").wake_spin_us, 2_000);
+        assert!(parse(r#"{"wake_spin_us": 0}"#).validate().is_ok());
+        let too_long = parse(r#"{"wake_spin_us": 20000}"#).validate();
+        assert!(
+            matches!(too_long, Err(ConfigError::Invalid(m)) if m.contains("wake_spin_us")),
+            "{too_long:?}"
+        );
+        assert!(parse(r#"{"spin_before_sleep_us": 10001}"#)
+            .validate()
+            .is_err());
     }
 }

@@ -218,7 +218,10 @@ impl<E: Engine> Server<E> {
         let housekeeping = Duration::from_millis(self.config.housekeeping_ms);
         let max_wait = Duration::from_micros(self.config.batching.max_wait_us);
         let spin = Duration::from_micros(self.config.spin_before_sleep_us);
+        let wake_spin = Duration::from_micros(self.config.wake_spin_us);
         let mut last_activity = Instant::now();
+        // After a client's wake-up: spin until then for its request (`wake_spin_us`).
+        let mut spin_until = Instant::now();
         loop {
             let now = Instant::now();
             if now.duration_since(self.last_housekeeping) >= housekeeping {
@@ -239,6 +242,7 @@ impl<E: Engine> Server<E> {
                     }
                 };
                 received = true;
+                spin_until = Instant::now(); // what a wake-up announced has come
                 self.handle(request, Instant::now());
             }
             if let Some(job) = self.executor.finished(false) {
@@ -265,19 +269,34 @@ impl<E: Engine> Server<E> {
             }
             match self.config.wait_mode {
                 WaitMode::Poll => std::hint::spin_loop(),
-                WaitMode::Blocking if last_activity.elapsed() < spin => std::hint::spin_loop(),
+                WaitMode::Blocking
+                    if last_activity.elapsed() < spin || Instant::now() < spin_until =>
+                {
+                    std::hint::spin_loop()
+                }
                 WaitMode::Blocking => {
+                    // Notifications of requests already taken while spinning would end the
+                    // sleep at once: forget them, then look once more before sleeping (a
+                    // request is sent before its notification, so none is lost).
+                    if self.transport.drain_notifications() {
+                        continue;
+                    }
                     let mut timeout = housekeeping.saturating_sub(self.last_housekeeping.elapsed());
                     if let (Some(started), false) = (self.batch_started, self.executor.busy()) {
                         timeout = timeout.min(max_wait.saturating_sub(started.elapsed()));
                     }
-                    if let Err(e) = self
+                    match self
                         .transport
                         .wait_for_requests(timeout.max(Duration::from_micros(1)))
                     {
-                        // EINTR from SIGTERM/SIGINT lands here; the next housekeeping stops.
-                        debug!(error = %e, "waiting for requests failed");
-                        std::thread::sleep(Duration::from_millis(1));
+                        // A client's wake-up: its request is sent or follows (a pre-wake).
+                        Ok(true) => spin_until = Instant::now() + wake_spin,
+                        Ok(false) => {}
+                        Err(e) => {
+                            // EINTR from SIGTERM/SIGINT lands here; the next housekeeping stops.
+                            debug!(error = %e, "waiting for requests failed");
+                            std::thread::sleep(Duration::from_millis(1));
+                        }
                     }
                 }
             }

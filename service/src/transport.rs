@@ -65,7 +65,7 @@ impl Waker {
         let service = ports::open_request_ready(&node, name)?;
         let notifier = service
             .notifier_builder()
-            .default_event_id(ports::request_ready_id())
+            .default_event_id(ports::model_done_id())
             .create()
             .map_err(|e| TransportError::Port("model-thread notifier", format!("{e:?}")))?;
         Ok(Self {
@@ -183,16 +183,23 @@ impl Transport {
     }
 
     /// Sleeps until a client notifies `request-ready` or `timeout` passes.
-    pub fn wait_for_requests(&self, timeout: Duration) -> Result<(), TransportError> {
+    /// Sleeps until a notification or `timeout`; true when a client's notification (a
+    /// request's or a pre-wake) woke it, not only the model thread's.
+    pub fn wait_for_requests(&self, timeout: Duration) -> Result<bool, TransportError> {
+        let mut by_client = false;
         self.listener
-            .timed_wait(|_| {}, timeout)
-            .map(|_| ())
-            .map_err(TransportError::Wait)
+            .timed_wait(|e| by_client |= e.id != ports::model_done_id(), timeout)
+            .map_err(TransportError::Wait)?;
+        Ok(by_client)
     }
 
-    /// Forgets pending `request-ready` notifications (poll mode ignores them).
-    pub fn drain_notifications(&self) {
-        let _ = self.listener.try_wait(|_| {});
+    /// Forgets pending `request-ready` notifications (poll mode ignores them; blocking mode
+    /// before it sleeps, so that a request's own notification, taken by a spin, does not
+    /// wake it again for nothing); true when there were any.
+    pub fn drain_notifications(&self) -> bool {
+        let mut any = false;
+        let _ = self.listener.try_wait(|_| any = true);
+        any
     }
 
     /// Whether SIGTERM or SIGINT arrived.

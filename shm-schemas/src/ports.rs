@@ -22,6 +22,9 @@ pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 2;
 pub const REQUEST_READY_EVENT: usize = 1;
 /// Event id the service sends on `response-ready`.
 pub const RESPONSE_READY_EVENT: usize = 2;
+/// Event id on `request-ready` of the service's own model thread saying a batch is done
+/// (not a client's: the loop does not spin for a request after it).
+pub const MODEL_DONE_EVENT: usize = 3;
 
 /// The step request-response service type.
 pub type StepService =
@@ -105,6 +108,11 @@ pub fn open_response_ready(
 /// The request-ready event id.
 pub fn request_ready_id() -> EventId {
     EventId::new(REQUEST_READY_EVENT)
+}
+
+/// The model-done event id (the service's model thread to its loop).
+pub fn model_done_id() -> EventId {
+    EventId::new(MODEL_DONE_EVENT)
 }
 
 /// The response-ready event id.

@@ -270,6 +270,33 @@ fn a_restarted_service_gives_a_typed_error_then_serves_again() {
 }
 
 #[test]
+fn prewakes_with_and_without_a_request_leave_serving_as_it_was() {
+    let domain = unique_domain("prewake");
+    let _service = ServiceProcess::spawn(SERVICE, &domain, "prewake", &[]);
+    let mut client = connect(&domain, "prewake").unwrap();
+    let mut ep = SyntheticEpisode::new(8, proprio_dim());
+    let plain = run_steps(&mut client, &mut ep, 3, false);
+    // Pre-wakes that no request follows (the service spins, then sleeps again), then steps
+    // each announced by one: the same answers, in order.
+    for _ in 0..5 {
+        client.prewake();
+        std::thread::sleep(Duration::from_millis(3));
+    }
+    let mut ep = SyntheticEpisode::new(8, proprio_dim());
+    client.start_episode(Default::default());
+    let mut announced = Vec::new();
+    for _ in 0..3 {
+        client.prewake();
+        announced.extend(run_steps(&mut client, &mut ep, 1, false));
+    }
+    for (a, b) in plain.iter().zip(&announced) {
+        assert_eq!(a.step_index, b.step_index);
+        assert_eq!(a.chunk, b.chunk);
+    }
+    assert!(client.health().is_ok());
+}
+
+#[test]
 fn sigterm_stops_the_service_cleanly() {
     let domain = unique_domain("term");
     let mut service = ServiceProcess::spawn(SERVICE, &domain, "term", &[]);
