@@ -265,6 +265,18 @@ class Client:
         self.episode_id, self._next_step, self._in_episode = episode_id, step_index + 1, True
         return result
 
+    def prewake(self) -> None:
+        """Tells a sleeping service that a step follows soon: call it when the next observation
+        starts to be prepared (as the simulator step returns). The service wakes and spins for
+        the request (`wake_spin_us`, 2 ms by default), so its wake-up (about 0.1 ms on a VM)
+        overlaps the preparation instead of following the send. One notification."""
+        try:
+            self._connected().notifier.notify()
+        except errors.SamtmError:
+            raise
+        except Exception:  # noqa: BLE001 - a polling service does not need it
+            pass
+
     def health(self) -> dict[str, int]:
         """The service's metrics (requests, errors, latency percentiles in ns, open sessions...)."""
         ports = self._connected()
