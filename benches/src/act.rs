@@ -47,6 +47,27 @@ pub struct ActArgs {
     /// Served steps per client mode (after 2 warm-up steps).
     #[arg(long, default_value_t = 20)]
     pub serve_steps: usize,
+    /// How client and service wait, for the serving rows: `block` (both sleep on their events,
+    /// the client anticipating the response: the defaults of both), `block-plain` (the same
+    /// without the client's anticipation: it sleeps until notified) and/or `poll` (both spin:
+    /// `serve --wait-mode poll`, `ClientWait::Poll`).
+    #[arg(long, value_delimiter = ',', default_value = "block")]
+    pub serve_wait: Vec<ServeWait>,
+    /// The service's compute threads (`serve --threads`) for the serving rows.
+    #[arg(long, default_value_t = 2)]
+    pub serve_threads: usize,
+}
+
+/// How the serving rows' client and service wait.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ServeWait {
+    /// Both sleep on their events; the client wakes on a timer just before the response is
+    /// due (`ClientConfig::anticipate`, the default).
+    Block,
+    /// Both sleep on their events; the client until the service notifies it.
+    BlockPlain,
+    /// Both spin.
+    Poll,
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -198,23 +219,27 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
                 .collect();
             // The wire order: external cameras first, each role in the config's order.
             views.sort_by_key(|v| v.role as u32);
-            serving.push((
-                n,
-                serve_overhead(service, &py.dir, &views, &state, args.serve_steps)?,
-            ));
+            for &wait in &args.serve_wait {
+                serving.push((
+                    n,
+                    serve_overhead(service, &py.dir, &views, &state, args, wait)?,
+                ));
+            }
         }
     }
     println!("(LeRobot on torch {torch_version})");
     if !serving.is_empty() {
         println!();
         println!("Serving overhead, Rust client (round trip minus the service's model time), us:");
-        println!("| cameras | frames | model p50 ms | overhead p50 | p99 |");
-        println!("|---|---|---|---|---|");
+        println!(
+            "| cameras | wait | frames | model p50 ms | overhead p50 | p99 | of it in the service, p50 |"
+        );
+        println!("|---|---|---|---|---|---|---|");
         for (n, rows) in &serving {
             for r in rows {
                 println!(
-                    "| {n} | {} | {:.1} | {:.0} | {:.0} |",
-                    r.mode, r.model_ms, r.p50_us, r.p99_us
+                    "| {n} | {:?} | {} | {:.1} | {:.0} | {:.0} | {:.0} |",
+                    r.wait, r.mode, r.model_ms, r.p50_us, r.p99_us, r.service_rest_us
                 );
             }
         }
@@ -224,27 +249,39 @@ pub fn run(args: &ActArgs) -> anyhow::Result<()> {
 
 /// One client mode's overhead figures.
 struct Overhead {
+    wait: ServeWait,
     mode: &'static str,
     model_ms: f64,
     p50_us: f64,
     p99_us: f64,
+    /// The service's own time outside the model (validation, session, preprocessing,
+    /// ensembling and the response), p50: part of the overhead.
+    service_rest_us: f64,
 }
 
 /// Serves `dir` with `service` and steps it with the Rust client, the model every step
 /// (period 1), copying the frames (`step_into`) and writing them into the loan first (untimed:
-/// a camera driver would write there), in blocking mode.
+/// a camera driver would write there), both sides waiting as `wait` says.
 fn serve_overhead(
     service: &std::path::Path,
     dir: &std::path::Path,
     views: &[View<'_>],
     state: &[f32],
-    steps: usize,
+    args: &ActArgs,
+    wait: ServeWait,
 ) -> anyhow::Result<Vec<Overhead>> {
     let tag = format!("actbench{}", std::process::id());
+    let (service_wait, client_wait, anticipate) = match wait {
+        ServeWait::Block => ("blocking", ClientWait::Blocking, true),
+        ServeWait::BlockPlain => ("blocking", ClientWait::Blocking, false),
+        ServeWait::Poll => ("poll", ClientWait::Poll, false),
+    };
     let mut child = Command::new(service)
         .args(["serve", "--checkpoint"])
         .arg(dir)
-        .args(["--name", &tag, "--domain", &tag, "--threads", "2"])
+        .args(["--name", &tag, "--domain", &tag])
+        .args(["--threads", &args.serve_threads.to_string()])
+        .args(["--wait-mode", service_wait])
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::null())
         .spawn()
@@ -255,7 +292,8 @@ fn serve_overhead(
             domain: Some(tag.clone()),
             connect_timeout: std::time::Duration::from_secs(120),
             request_timeout: std::time::Duration::from_secs(30),
-            wait: ClientWait::Blocking,
+            wait: client_wait,
+            anticipate,
             ..ClientConfig::default()
         })?;
         client.start_episode(EpisodeOptions {
@@ -278,8 +316,8 @@ fn serve_overhead(
         let mut out = StepResult::default();
         let mut rows = Vec::new();
         for mode in ["copy", "in place"] {
-            let (mut over, mut model) = (Vec::new(), Vec::new());
-            for i in 0..steps + 2 {
+            let (mut over, mut model, mut service_rest) = (Vec::new(), Vec::new(), Vec::new());
+            for i in 0..args.serve_steps + 2 {
                 let elapsed = if mode == "copy" {
                     client.step_into(&obs, &mut out)?;
                     out.round_trip
@@ -294,18 +332,22 @@ fn serve_overhead(
                     t0.elapsed()
                 };
                 let policy_us = f64::from(out.timings_us[Stage::Policy as usize]);
+                let total_us = f64::from(out.timings_us[Stage::Total as usize]);
                 if i >= 2 {
                     over.push(elapsed.as_secs_f64() * 1e6 - policy_us);
+                    service_rest.push(total_us - policy_us);
                     model.push(policy_us / 1e3);
                 }
             }
             over.sort_by(f64::total_cmp);
             let p99 = over[((over.len() - 1) as f64 * 0.99).round() as usize];
             rows.push(Overhead {
+                wait,
                 mode,
                 model_ms: median(model),
                 p50_us: median(over),
                 p99_us: p99,
+                service_rest_us: median(service_rest),
             });
         }
         Ok(rows)
