@@ -568,11 +568,15 @@ pub unsafe extern "C" fn samtm_health(
     })
 }
 
-/// The ABI's version: the protocol version times 100 plus this library's revision, so a
-/// Python client can refuse a library built from another protocol.
+/// Revision of this C ABI (the structs and signatures above); raise it with any change, and
+/// `_ABI_REVISION` in client/python/samtm/native.py with it.
+pub const ABI_REVISION: u32 = 1;
+
+/// The ABI's version: the protocol version times 100 plus `ABI_REVISION`, so a Python client
+/// refuses a library built from another protocol or another ABI.
 #[no_mangle]
 pub extern "C" fn samtm_native_version() -> u32 {
-    samtm_shm_schemas::PROTOCOL_VERSION * 100 + 1
+    samtm_shm_schemas::PROTOCOL_VERSION * 100 + ABI_REVISION
 }
 
 #[cfg(test)]

@@ -28,6 +28,9 @@ from .schema import PROTOCOL_VERSION, check_layout, enum, load_layout
 
 _ERR_LEN = 512
 _NUM_STAGES = 8
+# samtm_native_version() = protocol version * 100 + this ABI revision (`samtm-native`'s lib.rs):
+# a library of another revision has other structs and is refused.
+_ABI_REVISION = 1
 
 # Status codes of samtm-native (`SAMTM_ERR_*`), in its order.
 _ERRORS = {
@@ -111,9 +114,11 @@ def load_library() -> Any:
         )
     lib = ctypes.CDLL(str(path))
     lib.samtm_native_version.restype = ctypes.c_uint32
-    if lib.samtm_native_version() // 100 != PROTOCOL_VERSION:
+    version = lib.samtm_native_version()
+    if version != PROTOCOL_VERSION * 100 + _ABI_REVISION:
         raise NativeUnavailable(
-            f"{path} speaks protocol {lib.samtm_native_version() // 100}, this client {PROTOCOL_VERSION}: rebuild it"
+            f"{path} is version {version}, this client needs {PROTOCOL_VERSION * 100 + _ABI_REVISION} "
+            "(protocol * 100 + ABI revision): rebuild it with `cargo build --release -p samtm-native`"
         )
     p, u32, err = ctypes.c_void_p, ctypes.c_uint32, [ctypes.c_char_p, ctypes.c_size_t]
     lib.samtm_connect.argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_double, ctypes.c_double,

@@ -113,7 +113,8 @@ class Connection:
         import samtm
 
         if self.client is None:
-            self.client = samtm.Client(
+            make = samtm.NativeClient if self.args.client == "native" else samtm.Client
+            self.client = make(
                 self.args.service, timeout=self.args.timeout, domain=self.args.domain,
                 wait=self.args.wait, connect_timeout=self.args.reconnect_timeout,
                 views=dict(self.args.view_roles),
@@ -154,6 +155,8 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     try:
         for t in range(args.max_steps):
             images, seg, proprio = observer(obs)
+            if not args.no_prewake and t > 0:
+                client.prewake()  # the service wakes while the client prepares the request
             r = client.step(images=images, segmentation=seg, proprio=proprio,
                             episode_start=(t == 0), want_tracks=strip or args.trace_tracks, seed=seed,
                             period=args.period if t == 0 else 0,
@@ -251,6 +254,7 @@ def summarise(args, records: list[dict]) -> dict:
     return {
         "task": args.task,
         "service": args.service,
+        "client": {"kind": args.client, "wait": args.wait, "prewake": not args.no_prewake},
         "seeds": [records[0]["seed"], records[-1]["seed"]] if records else [],
         "episodes": n,
         "successes": k,
@@ -287,6 +291,14 @@ def parse_args(argv):
     p.add_argument("--reconnect-timeout", type=float, default=60.0,
                    help="seconds to wait for the service at an episode start")
     p.add_argument("--wait", choices=["block", "poll"], default="block")
+    p.add_argument("--client", choices=["auto", "python", "native"], default="auto",
+                   help="samtm.Client (pure Python) or samtm.NativeClient (the Rust client via ctypes: "
+                        "libsamtm_native.so, `cargo build --release -p samtm-native`; about 0.6x the overhead "
+                        "beside this simulator); same actions. auto: native where the library is built")
+    p.add_argument("--no-prewake", action="store_true",
+                   help="do not tell the service, before each step's request is prepared, that it follows "
+                        "(Client.prewake: its wake-up then overlaps the client's preparation; it spins up to 2 ms "
+                        "for it; 40-55 us less overhead beside this simulator, README)")
     p.add_argument("--period", type=int, default=0, help="query period s for the episodes (0: checkpoint's)")
     p.add_argument("--decay", type=float, default=None,
                    help="ensembling decay m for the episodes, -10..10 (default: the checkpoint's)")
@@ -298,6 +310,10 @@ def parse_args(argv):
                         "the planner's horizon (for diagnosis; about 150 kB per 150-step episode)")
     p.add_argument("--log-every", type=int, default=0, help="log every N steps (0: episodes only)")
     args = p.parse_args(argv)
+    if args.client == "auto":
+        import samtm.native
+
+        args.client = "native" if samtm.native.library_path() is not None else "python"
     if args.episodes < 1 or args.strip_every < 1:
         p.error("--episodes and --strip-every must be >= 1")
     if args.seed_start < DEFAULT_SEED_START:
@@ -386,7 +402,8 @@ def evaluate(args, own) -> int:
         env = scene.make_env(args.task, "pd_ee_delta_pose", render=True)
         observer = Observer(env, task_cfg)
         args.view_roles = observer.views
-        log(f"env ready in {time.time() - t0:.1f} s; up to {args.max_steps} steps per episode")
+        log(f"env ready in {time.time() - t0:.1f} s; up to {args.max_steps} steps per episode; "
+            f"client {args.client} ({args.wait}{', pre-wake' if not args.no_prewake else ''})")
         conn = Connection(args)
         done = [json.load(open(path_of(s))) for s in seeds if s not in todo]
         outcome_strip = lambda ok: os.path.join(args.out, f"rollout_{'success' if ok else 'failure'}.png")  # noqa: E731
