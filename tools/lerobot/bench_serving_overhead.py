@@ -19,7 +19,7 @@ Prints a JSON line per server and a Markdown table. Run with the LeRobot venv's 
 (tools/lerobot/setup), which also reaches the shared venv's packages (samtm client, iceoryx2).
 
     bench_serving_overhead.py --service target/release/samtm-service [--cameras 2]
-        [--height 480 --width 640] [--steps 30] [--warmup 3]
+        [--height 480 --width 640] [--steps 30] [--warmup 3] [--native]
 """
 
 import argparse
@@ -123,9 +123,10 @@ def lerobot_overhead(folder, cams, images, state, steps, warmup, tmp):
             "model": stats([model[t] for t in range(warmup, warmup + steps)]), "overhead": stats(over)}
 
 
-def samtm_overhead(folder, cams, images, state, steps, warmup, service):
+def samtm_overhead(folder, cams, images, state, steps, warmup, service, native=False):
     import samtm
 
+    make = samtm.NativeClient if native else samtm.Client
     name, domain = f"ovh{uuid.uuid4().hex[:8]}", f"ovh{uuid.uuid4().hex[:8]}"
     proc = subprocess.Popen([service, "serve", "--checkpoint", str(folder), "--name", name,
                              "--domain", domain, "--threads", "2"],
@@ -142,7 +143,7 @@ def samtm_overhead(folder, cams, images, state, steps, warmup, service):
                     raise RuntimeError("samtm-service did not start")
         roles = {c: ("wrist" if "wrist" in c else "external") for c in cams}
         rts, model, phases = [], [], {"prepare": [], "wait": [], "parse": [], "service_total": []}
-        with samtm.Client(name, domain=domain, views=roles, timeout=30.0) as client:
+        with make(name, domain=domain, views=roles, timeout=30.0) as client:
             for t in range(warmup + steps):
                 r = client.step({c: images[c][t % len(state)] for c in cams}, proprio=state[t % len(state)],
                                 episode_start=True)
@@ -155,7 +156,8 @@ def samtm_overhead(folder, cams, images, state, steps, warmup, service):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
-    return {"server": "samtm-service", "round_trip": stats(rts), "model": stats(model),
+    return {"server": "samtm-service" + (" (NativeClient)" if native else ""), "round_trip": stats(rts),
+            "model": stats(model),
             "overhead": stats([a - b for a, b in zip(rts, model)]),
             "client_phases_p50_us": {k: statistics.median(v) for k, v in phases.items()}}
 
@@ -168,6 +170,8 @@ def main():
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--native", action="store_true",
+                    help="also samtm.NativeClient (libsamtm_native.so: $SAMTM_NATIVE_LIB or this clone's target/)")
     args = ap.parse_args()
     import torch
     torch.set_num_threads(2)
@@ -179,6 +183,9 @@ def main():
         folder = Path(tmp) / name
         rows = [lerobot_overhead(folder, list(cams), images, state, args.steps, args.warmup, tmp),
                 samtm_overhead(folder, list(cams), images, state, args.steps, args.warmup, args.service)]
+        if args.native:
+            rows.append(samtm_overhead(folder, list(cams), images, state, args.steps, args.warmup, args.service,
+                                       native=True))
     for r in rows:
         r.update(cameras=args.cameras, size=f"{args.width}x{args.height}", steps=args.steps)
         print(json.dumps(r))
@@ -188,8 +195,9 @@ def main():
     for r in rows:
         print(f"| {r['server']} | {r['round_trip']['p50_us'] / 1e3:.2f} | {r['model']['p50_us'] / 1e3:.2f} | "
               f"{r['overhead']['p50_us'] / 1e3:.3f} | {r['overhead']['p99_us'] / 1e3:.3f} |")
-    ratio = rows[0]["overhead"]["p50_us"] / max(rows[1]["overhead"]["p50_us"], 1e-9)
-    print(f"LeRobot / samtm overhead (p50): {ratio:.0f}x")
+    for r in rows[1:]:
+        ratio = rows[0]["overhead"]["p50_us"] / max(r["overhead"]["p50_us"], 1e-9)
+        print(f"LeRobot / {r['server']} overhead (p50): {ratio:.0f}x")
 
 
 if __name__ == "__main__":
