@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import errors
-from .request import plan_request, prepare_views
+from .request import plan_request, prepare_proprio, prepare_views, require_episode
 from .schema import (
     MESSAGE_LEN,
     PROTOCOL_VERSION,
@@ -173,17 +173,9 @@ class Client:
         """
         t_start = time.perf_counter()
         ports = self._connected()
-        if not episode_start and not self._in_episode:
-            raise errors.UnknownSession(
-                "no episode in progress on this client (never started, or lost after a service "
-                "error): pass episode_start=True"
-            )
+        require_episode(episode_start, self._in_episode)
         views = prepare_views(images, segmentation, self.views, self._roles, self._limits)
-        proprio_arr = np.ascontiguousarray(np.asarray(proprio, dtype="<f4").reshape(-1))
-        if proprio_arr.size > self._limits["max_proprio"]:
-            raise errors.InvalidInput(f"{proprio_arr.size} proprio values; at most {self._limits['max_proprio']}")
-        if not np.all(np.isfinite(proprio_arr)):
-            raise errors.InvalidInput("proprio contains NaN or infinity")
+        proprio_arr = prepare_proprio(proprio, self._limits)
         task_bytes, task_kind = self._task(task)
         plan = plan_request(views, proprio_arr.size, len(task_bytes))
 

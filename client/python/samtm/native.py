@@ -23,7 +23,7 @@ import numpy as np
 
 from . import errors
 from .client import DEFAULT_VIEWS, STAGES, StepResult
-from .request import prepare_views
+from .request import prepare_proprio, prepare_views, require_episode
 from .schema import PROTOCOL_VERSION, check_layout, enum, load_layout
 
 _ERR_LEN = 512
@@ -228,17 +228,9 @@ class NativeClient:
         """Sends one control step and waits for the action (see `Client.step`)."""
         t_start = time.perf_counter()
         handle = self._live()
-        if not episode_start and not self._in_episode:
-            raise errors.UnknownSession(
-                "no episode in progress on this client (never started, or lost after a service "
-                "error): pass episode_start=True"
-            )
+        require_episode(episode_start, self._in_episode)
         views = prepare_views(images, segmentation, self.views, self._roles, self._limits)
-        proprio_arr = np.ascontiguousarray(np.asarray(proprio, dtype="<f4").reshape(-1))
-        if proprio_arr.size > self._limits["max_proprio"]:
-            raise errors.InvalidInput(f"{proprio_arr.size} proprio values; at most {self._limits['max_proprio']}")
-        if not np.all(np.isfinite(proprio_arr)):
-            raise errors.InvalidInput("proprio contains NaN or infinity")
+        proprio_arr = prepare_proprio(proprio, self._limits)
         task_kind, task_ptr, task_len, task_keep = 0, None, 0, None
         if isinstance(task, str):
             task_keep = task.encode("utf-8")

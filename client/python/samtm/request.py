@@ -10,7 +10,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import InvalidInput
+from .errors import InvalidInput, UnknownSession
 
 
 @dataclass
@@ -96,6 +96,25 @@ def prepare_views(
         out.append(ViewInput(key, role, w, h, rgb, seg))
     out.sort(key=lambda v: v.role)
     return out
+
+
+def require_episode(episode_start: bool, in_episode: bool) -> None:
+    """A step outside an episode is refused before anything is sent."""
+    if not episode_start and not in_episode:
+        raise UnknownSession(
+            "no episode in progress on this client (never started, or lost after a service "
+            "error): pass episode_start=True"
+        )
+
+
+def prepare_proprio(proprio: Any, limits: Mapping[str, int]) -> np.ndarray:
+    """The proprio vector as contiguous little-endian f32, checked."""
+    arr = np.ascontiguousarray(np.asarray(proprio, dtype="<f4").reshape(-1))
+    if arr.size > limits["max_proprio"]:
+        raise InvalidInput(f"{arr.size} proprio values; at most {limits['max_proprio']}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInput("proprio contains NaN or infinity")
+    return arr
 
 
 def plan_request(views: list[ViewInput], proprio_len: int, task_len: int) -> RequestPlan:
