@@ -683,13 +683,33 @@ struct RowBatchNorm {
     relu: bool,
 }
 
+/// Element-wise sum of per-chunk partial sums, in chunk order. Training must give the same
+/// result for the same seed: rayon's `reduce` and `fold` group the chunks as the work
+/// stealing happens to split them, and floating-point addition is not associative, so
+/// their sums (and a whole run, through training's sensitivity) changed from run to run.
+fn sum_in_order<T: Copy + std::ops::AddAssign + num_traits::Zero>(
+    parts: Vec<Vec<T>>,
+    len: usize,
+) -> Vec<T> {
+    let mut parts = parts.into_iter();
+    let mut total = parts.next().unwrap_or_else(|| vec![T::zero(); len]);
+    for part in parts {
+        total.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+    }
+    total
+}
+
+/// Images per group of the k7 s2 conv's weight gradient (each group one task).
+const WGRAD_GROUP: usize = 4;
+
 /// Per-column (mean, biased variance) over the rows of an (n, d) matrix, accumulated in f64
 /// (a column can span hundreds of thousands of rows), in two passes.
 fn column_stats<T: Elem>(x: &[T], d: usize) -> (Vec<f64>, Vec<f64>) {
     let rows = x.len() / d.max(1);
     let per = rows_per_task(d) * d;
     let sum_cols = |f: &(dyn Fn(usize, T) -> f64 + Sync)| -> Vec<f64> {
-        x.par_chunks(per)
+        let parts: Vec<Vec<f64>> = x
+            .par_chunks(per)
             .map(|xs| {
                 let mut acc = vec![0f64; d];
                 for row in xs.chunks_exact(d) {
@@ -699,15 +719,8 @@ fn column_stats<T: Elem>(x: &[T], d: usize) -> (Vec<f64>, Vec<f64>) {
                 }
                 acc
             })
-            .reduce(
-                || vec![0f64; d],
-                |mut a, b| {
-                    for (x, y) in a.iter_mut().zip(b) {
-                        *x += y;
-                    }
-                    a
-                },
-            )
+            .collect();
+        sum_in_order(parts, d)
     };
     let n = rows.max(1) as f64;
     let mean: Vec<f64> = sum_cols(&|_, v| WithDType::to_f64(v))
@@ -859,15 +872,8 @@ fn row_batch_norm_bwd<T: Elem>(
             }
             acc
         })
-        .reduce(
-            || vec![T::zero(); 2 * d],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    *x += y;
-                }
-                a
-            },
-        );
+        .collect::<Vec<_>>();
+    let sums = sum_in_order(sums, 2 * d);
     let n = T::from(rows.max(1)).unwrap_or_else(T::one);
     let (dw, db) = sums.split_at(d);
     // dx = w * rstd * (g - mean(g) - xhat * mean(g * xhat)), column by column.
@@ -2573,30 +2579,28 @@ fn conv_wgrad<T: Elem>(
     };
     let (x, g) = (values::<T>(s1, l1)?, values::<T>(s2, l2)?);
     let scale = T::from(op.scale).unwrap_or_else(T::one);
-    let zero = || vec![T::zero(); m * k];
-    let total = (0..b)
+    // Images in fixed groups, each summed in order, then the groups in order: the same sum
+    // whatever the threads do (a rayon fold's groups follow the work stealing).
+    let groups: Vec<Vec<T>> = (0..b.div_ceil(WGRAD_GROUP))
         .into_par_iter()
-        .fold(
-            || (Vec::new(), zero(), zero()),
-            |(mut cols, mut acc, mut part), i| {
+        .map(|gi| {
+            let (mut cols, mut acc, mut part) =
+                (Vec::new(), vec![T::zero(); m * k], vec![T::zero(); m * k]);
+            for i in gi * WGRAD_GROUP..((gi + 1) * WGRAD_GROUP).min(b) {
                 unfold_k7s2p3(
                     &x[i * c * h * w..(i + 1) * c * h * w],
                     (c, h, w),
                     scale,
                     &mut cols,
                 );
-                let gi = MatRef::rows(&g[i * p * m..(i + 1) * p * m], p, m).t();
-                matmul_into(&mut part, gi, MatRef::rows(&cols, p, k), T::one());
+                let gt = MatRef::rows(&g[i * p * m..(i + 1) * p * m], p, m).t();
+                matmul_into(&mut part, gt, MatRef::rows(&cols, p, k), T::one());
                 acc.iter_mut().zip(&part).for_each(|(a, &v)| *a += v);
-                (cols, acc, part)
-            },
-        )
-        .map(|(_, acc, _)| acc)
-        .reduce(zero, |mut a, b| {
-            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-            a
-        });
-    Ok(total)
+            }
+            acc
+        })
+        .collect();
+    Ok(sum_in_order(groups, m * k))
 }
 
 impl CustomOp2 for ConvK7S2WeightGrad {
@@ -3320,6 +3324,62 @@ mod tests {
             .unwrap();
         assert!(g.get(xv.as_tensor()).is_none());
         assert!(g.get(wv.as_tensor()).is_some());
+    }
+
+    #[test]
+    fn parallel_gradient_sums_are_the_same_on_every_run() {
+        // Many threads and inputs large enough to be split into many tasks: the column sums
+        // of batch norm and layer norm and the conv's weight gradient must come out bit for
+        // bit the same each time (rayon's reduce gave sums that followed the work stealing).
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap();
+        let x = randn(&[64, 512, 6], 60).to_dtype(DType::F32).unwrap();
+        let (w, b) = (randn(&[6], 61), randn(&[6], 62));
+        let images = randn(&[24, 3, 16, 16], 63).to_dtype(DType::F32).unwrap();
+        let run = || {
+            let (wv, bv) = (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap());
+            let (wf, bf) = (
+                wv.as_tensor().to_dtype(DType::F32).unwrap(),
+                bv.as_tensor().to_dtype(DType::F32).unwrap(),
+            );
+            let ck = Var::from_tensor(&randn(&[5, 147], 64).to_dtype(DType::F32).unwrap()).unwrap();
+            let loss = (batch_norm_rows(&x, &wf, &bf, 1e-5, true)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                + layer_norm(&x, &wf, &bf, 1e-5)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                + conv_k7s2p3(&images, ck.as_tensor(), 1.0)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap())
+            .unwrap();
+            let g = loss.backward().unwrap();
+            [wv.as_tensor(), bv.as_tensor(), ck.as_tensor()].map(|v| {
+                g.get(v)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_dtype(DType::F64)
+                    .unwrap()
+                    .to_vec1::<f64>()
+                    .unwrap()
+            })
+        };
+        let first = pool.install(run);
+        for _ in 0..6 {
+            assert_eq!(pool.install(run), first);
+        }
     }
 
     #[test]
