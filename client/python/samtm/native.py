@@ -190,6 +190,7 @@ class NativeClient:
         self.episode_id = 0
         self._in_episode = False
         self._gone = False  # the service went away: a new connection at the next episode start
+        self._closed = False
 
     def _connect(self, timeout: float) -> int:
         handle = ctypes.c_void_p()
@@ -207,7 +208,8 @@ class NativeClient:
 
     def _live(self) -> int:
         if self._handle is None:
-            raise errors.ServiceGone("the client is closed")
+            raise errors.ServiceGone("the client is closed" if self._closed else
+                                     "the samtm service is gone; start an episode to connect again")
         return self._handle
 
     def step(
@@ -227,7 +229,8 @@ class NativeClient:
     ) -> StepResult:
         """Sends one control step and waits for the action (see `Client.step`)."""
         t_start = time.perf_counter()
-        handle = self._live()
+        if self._closed:
+            raise errors.ServiceGone("the client is closed")
         require_episode(episode_start, self._in_episode)
         views = prepare_views(images, segmentation, self.views, self._roles, self._limits)
         proprio_arr = prepare_proprio(proprio, self._limits)
@@ -260,11 +263,14 @@ class NativeClient:
             episode = ctypes.byref(e)
         if self._gone:
             # A new node and ports: those of the old service's time may never see the
-            # restarted one (`Client::reconnect` keeps the node).
-            self._lib.samtm_close(handle)
-            self._handle = None
-            handle = self._handle = self._connect(self._connect_timeout)
+            # restarted one (`Client::reconnect` keeps the node). If the service is not back
+            # yet this raises ServiceNotFound, and the next episode start tries again.
+            if self._handle is not None:
+                self._lib.samtm_close(self._handle)
+                self._handle = None
+            self._handle = self._connect(self._connect_timeout)
             self._gone = False
+        handle = self._live()
         resendable = self._in_episode and not episode_start
         self._in_episode = False
         t_call = time.perf_counter()
@@ -326,6 +332,7 @@ class NativeClient:
 
     def close(self) -> None:
         """Ends the session if one is open and releases the client."""
+        self._closed = True
         if self._handle is None:
             return
         if self._in_episode:

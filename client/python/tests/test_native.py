@@ -122,13 +122,18 @@ def test_native_timed_out_step_is_resent(make_service, checkpoint_config):
 def test_native_service_restart_gives_service_gone_then_serves_again(make_service, checkpoint_config):
     svc = make_service()
     images, seg, proprio = observation(checkpoint_config)
-    with native(svc, timeout=5.0) as c:
+    with native(svc, timeout=5.0, connect_timeout=1.0) as c:
         c.step(images, seg, proprio, episode_start=True)
         svc.stop(signal.SIGKILL)
         t0 = time.monotonic()
         with pytest.raises(samtm.ServiceGone):
             c.step(images, seg, proprio)
         assert time.monotonic() - t0 < 5.0, "a dead service must be noticed before the timeout"
+        # Not back yet: the episode start says so, and the client stays usable.
+        with pytest.raises(samtm.ServiceNotFound):
+            c.step(images, seg, proprio, episode_start=True)
+        with pytest.raises(samtm.ServiceGone, match="start an episode"):
+            c.health()
         svc.start()
         svc.wait_ready()
         with pytest.raises(samtm.UnknownSession):
