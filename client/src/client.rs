@@ -155,9 +155,10 @@ impl Client {
     pub fn connect(config: ClientConfig) -> Result<Self, ConnectError> {
         let domain_name = domain::resolve(config.domain.as_deref());
         let ipc_config = domain::client_config(&domain_name)?;
-        let signals = match config.handle_signals {
-            true => SignalHandlingMode::HandleTerminationRequests,
-            false => SignalHandlingMode::Disabled,
+        let signals = if config.handle_signals {
+            SignalHandlingMode::HandleTerminationRequests
+        } else {
+            SignalHandlingMode::Disabled
         };
         let node = NodeBuilder::new()
             .config(&ipc_config)
@@ -452,13 +453,11 @@ impl Client {
         out: &mut StepResult,
         started: Instant,
     ) -> Result<(), StepError> {
-        let plan = match self.config.anticipate {
-            true => ServiceTimes::plan(
-                self.service_times.expected(self.next_step),
-                self.config.spin_before_sleep,
-            ),
-            false => ServiceTimes::plan(None, self.config.spin_before_sleep),
+        let expected = match self.config.anticipate {
+            true => self.service_times.expected(self.next_step),
+            false => None,
         };
+        let plan = ServiceTimes::plan(expected, self.config.spin_before_sleep);
         let response = self.wait(pending, plan)?;
         let result = decode_step(&response, out);
         drop(response);
