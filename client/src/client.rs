@@ -68,7 +68,8 @@ pub struct ClientConfig {
     /// Blocking mode: sleep on a timer until just before the response is expected (from the
     /// service's recent times for this kind of step: model or stored chunk), then spin, so
     /// the client's wake-up happens while the service still works (`anticipate.rs`). The
-    /// spinning costs up to 1/32 of the expected time of one core per step.
+    /// spinning costs up to about 3/64 of the expected time (plus `spin_before_sleep`) of one
+    /// core per step.
     pub anticipate: bool,
     /// Let iceoryx2 catch SIGINT and SIGTERM (a wait then ends with an error). Off where the
     /// host process handles them itself (the Python extension: Ctrl+C raises
