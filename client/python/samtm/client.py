@@ -18,7 +18,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import errors
-from .request import plan_request, prepare_proprio, prepare_views, require_episode
+from .request import (
+    plan_request,
+    prepare_embedding,
+    prepare_model_name,
+    prepare_proprio,
+    prepare_views,
+    require_episode,
+)
 from .schema import (
     MESSAGE_LEN,
     PROTOCOL_VERSION,
@@ -179,10 +186,7 @@ class Client:
         task_bytes, task_kind = self._task(task)
         plan = plan_request(views, proprio_arr.size, len(task_bytes))
 
-        model_name = (model or "").encode("utf-8") if episode_start else b""
-        if len(model_name) >= self._limits["model_name_len"] or b"\0" in model_name:
-            raise errors.InvalidInput(
-                f"model name {model!r}: at most {self._limits['model_name_len'] - 1} bytes, no NUL")
+        model_name = prepare_model_name(model, self._limits) if episode_start else b""
         if episode_start:
             episode_id, step_index = self.episode_id + 1, 0
         else:
@@ -337,10 +341,7 @@ class Client:
         if isinstance(task, str):
             data, kind = task.encode("utf-8"), kinds["Text"]
         else:
-            emb = np.ascontiguousarray(np.asarray(task, dtype="<f4").reshape(-1))
-            if not np.all(np.isfinite(emb)):
-                raise errors.InvalidInput("task embedding contains NaN or infinity")
-            data, kind = emb.tobytes(), kinds["Embedding"]
+            data, kind = prepare_embedding(task).tobytes(), kinds["Embedding"]
         if len(data) > self._limits["max_task_bytes"]:
             raise errors.InvalidInput(f"task of {len(data)} bytes; at most {self._limits['max_task_bytes']}")
         return data, kind

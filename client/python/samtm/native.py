@@ -23,7 +23,7 @@ import numpy as np
 
 from . import errors
 from .client import DEFAULT_VIEWS, STAGES, StepResult
-from .request import prepare_proprio, prepare_views, require_episode
+from .request import prepare_embedding, prepare_model_name, prepare_proprio, prepare_views, require_episode
 from .schema import PROTOCOL_VERSION, check_layout, enum, load_layout
 
 _ERR_LEN = 512
@@ -239,9 +239,7 @@ class NativeClient:
             task_keep = task.encode("utf-8")
             task_kind, task_ptr, task_len = 2, ctypes.cast(ctypes.c_char_p(task_keep), ctypes.c_void_p), len(task_keep)
         elif task is not None:
-            task_keep = np.ascontiguousarray(np.asarray(task, dtype="<f4").reshape(-1))
-            if not np.all(np.isfinite(task_keep)):
-                raise errors.InvalidInput("task embedding contains NaN or infinity")
+            task_keep = prepare_embedding(task)
             task_kind, task_ptr, task_len = 1, task_keep.ctypes.data, task_keep.size
         # The overhead figure starts here, at the same point as `Client`'s (after the checks).
         t0 = time.perf_counter()
@@ -258,7 +256,8 @@ class NativeClient:
             e.seed = (self.episode_id + 1) if seed is None else int(seed) & 0xFFFF_FFFF_FFFF_FFFF
             e.chunk, e.period = int(chunk), int(period)
             e.has_decay, e.decay = (0, 0.0) if decay is None else (1, float(decay))
-            self._model_name = (model or "").encode("utf-8")
+            # Checked here as by `Client`: a NUL would cut the C string short.
+            self._model_name = prepare_model_name(model, self._limits)
             e.model = self._model_name
             episode = ctypes.byref(e)
         if self._gone:

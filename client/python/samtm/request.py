@@ -117,6 +117,22 @@ def prepare_proprio(proprio: Any, limits: Mapping[str, int]) -> np.ndarray:
     return arr
 
 
+def prepare_model_name(model: str | None, limits: Mapping[str, int]) -> bytes:
+    """A model name for an episode start as its UTF-8 bytes (b"": the service's default)."""
+    name = (model or "").encode("utf-8")
+    if len(name) >= limits["model_name_len"] or b"\0" in name:
+        raise InvalidInput(f"model name {model!r}: at most {limits['model_name_len'] - 1} bytes, no NUL")
+    return name
+
+
+def prepare_embedding(task: Any) -> np.ndarray:
+    """A task embedding as contiguous little-endian f32, checked."""
+    emb = np.ascontiguousarray(np.asarray(task, dtype="<f4").reshape(-1))
+    if not np.all(np.isfinite(emb)):
+        raise InvalidInput("task embedding contains NaN or infinity")
+    return emb
+
+
 def plan_request(views: list[ViewInput], proprio_len: int, task_len: int) -> RequestPlan:
     """Byte offsets of every part of the request slice."""
     offsets = []

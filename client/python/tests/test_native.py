@@ -73,6 +73,8 @@ def test_native_errors_are_the_python_clients(service, checkpoint_config):
             c.step(images, seg, proprio[:2], episode_start=True)
         with pytest.raises(samtm.InvalidInput, match="serves one model"):
             c.step(images, seg, proprio, episode_start=True, model="m1")
+        with pytest.raises(samtm.InvalidInput, match="no NUL"):
+            c.step(images, seg, proprio, episode_start=True, model="m1\0x")
         if checkpoint_config["sampling"]["mode"] == "masks":
             with pytest.raises(samtm.MasksRequired):
                 c.step(images, None, proprio, episode_start=True)
