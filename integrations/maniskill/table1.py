@@ -12,6 +12,8 @@ Stages, in order; each is idempotent and picks up where it stopped (rerun the sa
   samtm50, eval-samtm50        sanity 2 (second half): SAMTM on as many demos
   samtm, atm, bc               the three policies on the first 5 demos (the table)
   eval-samtm, eval-atm, eval-bc   40 episodes each on seeds from 100000
+  samtmN, atmN, bcN (+ eval-)      with --curve N,...: the data-efficiency curve, each method on
+              the first N demos with the table's settings
   results     docs/results/table1/: results.md, results.json, success plot
 
 Bulk data (episodes, training runs, evaluation records) stays under --data; only the small
@@ -295,8 +297,27 @@ class Experiment:
             ("eval-atm", self.path("eval", "atm"), ev("atm", a.episodes), ["atm"]),
             ("eval-bc", self.path("eval", "bc"), ev("bc", a.episodes), ["bc"]),
             *self.seed_stages(),
+            *self.curve_stages(),
             ("results", None, self.results, []),
         ]
+
+    def curve_stages(self):
+        """With --curve N,M,...: each method again on the first N action-labelled demos with the
+        table's settings (steps, heads, planners; the next 3 demos validate), named `samtm25`,
+        `atm25`, `bc25` and evaluated on --curve-episodes episodes: the data-efficiency curve.
+        SAMTM and ATM first for every count (their plan heads train in seconds), BC last (its
+        CLS head trains the image encoder: about half an hour a run on this machine)."""
+        a, out = self.a, []
+        planner = {"samtm": ["planner-samtm"], "atm": ["planner-atm"], "bc": ["collect"]}
+        for group in (("samtm", "atm"), ("bc",)):
+            for n in a.curve:
+                for variant in group:
+                    name = f"{variant}{n}"
+                    train = lambda nm=name, v=variant, d=n: self.policy(nm, v, d, a.policy_steps, 3)  # noqa: E731
+                    out += [(name, self.path("policies", name), train, planner[variant]),
+                            (f"eval-{name}", self.path("eval", name),
+                             lambda nm=name: self.evaluate(nm, a.curve_episodes or a.episodes), [name])]
+        return out
 
     def seed_stages(self):
         """With --policy-seeds N: each method's policy again with training seeds 1..N-1
@@ -366,6 +387,17 @@ def schedule(stages, jobs: int, until: str | None, only: str | None, skip=()) ->
                 fut.result()  # a failed stage stops the driver; its error says which
                 finished.add(name)
                 log(f"{name}: finished")
+
+
+def demo_counts(text: str) -> list[int]:
+    """`10,25,50` -> [10, 25, 50]; each count at least 1 and listed once."""
+    try:
+        counts = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of demo counts: {text!r}")
+    if not counts or min(counts) < 1 or len(set(counts)) != len(counts):
+        raise argparse.ArgumentTypeError(f"demo counts must be distinct and at least 1: {text!r}")
+    return counts
 
 
 def parser() -> argparse.ArgumentParser:
@@ -464,6 +496,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sanity-episodes", type=int, default=20)
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--eval-seed-start", type=int, default=100_000)
+    p.add_argument("--curve", type=demo_counts, default=[], metavar="N,M,...",
+                   help="the data-efficiency curve: every method also trained on the first N demos "
+                        "(the table's settings) and evaluated; runs named samtmN, atmN, bcN")
+    p.add_argument("--curve-episodes", type=int, default=None,
+                   help="episodes per curve evaluation (default: --episodes)")
     p.add_argument("--horizon", type=int, default=150,
                    help="evaluation step cap, the same for every method (<= 2x the mean demo length: scripted "
                         "demos, mean 78 steps; 220 for the motion planner's 126)")
@@ -482,6 +519,9 @@ def main(argv=None) -> int:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         raise SystemExit(f"another table1 driver is running on {exp.data}")
+    if args.sanity_demos in args.curve or args.policy_demos in args.curve:
+        p.error(f"--curve repeats a count that the sanity runs ({args.sanity_demos}) or the table "
+                f"({args.policy_demos}) already train, with their own settings")
     stage_names = [s[0] for s in exp.stages()]
     skip = [n for n in (args.skip or "").split(",") if n]
     for name in (args.only, args.until, *skip):

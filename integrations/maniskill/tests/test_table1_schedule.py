@@ -231,3 +231,65 @@ def test_results_pool_the_policy_seeds(tmp_path):
     assert (pooled["samtm"]["successes"], pooled["samtm"]["episodes"]) == (3, 12)
     lo, hi = pooled["samtm"]["wilson95"]
     assert 0 < lo < 0.25 < hi < 1
+
+
+def test_curve_stages_train_each_method_on_n_demos_with_the_tables_settings(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(table1, "run", lambda cmd, log_path=None, env=None: calls.append(cmd))
+    monkeypatch.setattr(table1.Experiment, "policy_dims", lambda self, planner: "dims.json")
+    monkeypatch.setattr(table1.Experiment, "bc_planner_stub", lambda self: "stub")
+    args = table1.parser().parse_args(["--data", str(tmp_path), "--curve", "10,25", "--curve-episodes", "20",
+                                       "--policy-steps", "3000", "--sanity-steps", "6000"])
+    stages = table1.Experiment(args).stages()
+    names = [s[0] for s in stages]
+    # The plan-head methods for every count first, BC's slow runs after them; results last.
+    curve = [n for n in names if n.rstrip("0123456789") in ("samtm", "atm", "bc") and n[-1].isdigit()
+             and n not in ("bc50", "samtm50")]
+    assert curve == ["samtm10", "atm10", "samtm25", "atm25", "bc10", "bc25"]
+    assert names[-1] == "results"
+    by = {name: (fn, needs) for name, _, fn, needs in stages}
+    assert by["atm25"][1] == ["planner-atm"] and by["bc10"][1] == ["collect"]
+    by["atm25"][0]()
+    cmd = calls.pop()
+    assert {k: cmd[cmd.index(k) + 1] for k in ("--demos", "--steps", "--val-episodes", "--variant")} == \
+        {"--demos": "25", "--steps": "3000", "--val-episodes": "3", "--variant": "atm"}
+    by["eval-bc10"][0]()
+    cmd = calls.pop()
+    assert cmd[cmd.index("--episodes") + 1] == "20"
+
+
+def test_curve_counts_are_checked():
+    import argparse
+
+    assert table1.demo_counts("10, 25,50") == [10, 25, 50]
+    for bad in ("", "0,5", "10,10", "ten"):
+        try:
+            table1.demo_counts(bad)
+        except argparse.ArgumentTypeError:
+            continue
+        raise AssertionError(f"accepted {bad!r}")
+
+
+def test_curve_results_join_the_tables_rows_and_the_curve_runs(tmp_path):
+    import json
+
+    import curve_results
+
+    table, data, out = tmp_path / "table", tmp_path / "data", tmp_path / "out"
+    (table / "episodes").mkdir(parents=True)
+    ep = {"seed": 100000, "success": False, "steps": 150, "max_steps": 150, "error": None, "error_kind": None,
+          "model_runs": 150, "sim_steps_per_s": 6.0, "wall_seconds": 25.0}
+    (table / "episodes" / "samtm.json").write_text(json.dumps([ep, {**ep, "seed": 100001, "success": True}]))
+    for name, wins in (("samtm10", 3), ("bc10", 0)):
+        d = data / "eval" / name / "episodes"
+        d.mkdir(parents=True)
+        for i in range(4):
+            (d / f"{i}.json").write_text(json.dumps({**ep, "seed": 100000 + i, "success": i < wins}))
+    (data / "eval" / "samtm10x").mkdir()  # not a curve run
+    assert curve_results.main(["--data", str(data), "--table", str(table), "--out", str(out)]) == 0
+    summary = json.loads((out / "curve.json").read_text())
+    assert set(summary) == {"samtm5", "samtm10", "bc10"}
+    assert (summary["samtm5"]["successes"], summary["samtm10"]["successes"], summary["bc10"]["successes"]) == (1, 3, 0)
+    md = (out / "curve.md").read_text()
+    assert "| SAMTM (mask points) | 1/2 " in md and "| ATM (grid points) | not run | not run |" in md
+    assert (out / "curve.png").stat().st_size > 0
