@@ -269,6 +269,36 @@ fn a_restarted_service_gives_a_typed_error_then_serves_again() {
     assert!(served[0].model_ran && served[0].step_index == 0);
 }
 
+/// Two clients of one process across a restart: A, which saw ServiceGone, tries to reconnect
+/// before the service is back, B connects to the new service and goes, and A's old ports are
+/// served again (session 24 saw such a reconnect time out beside the Python client; not
+/// reproduced here).
+#[test]
+fn a_client_reconnects_after_a_failed_try_and_another_clients_visit() {
+    let domain = unique_domain("restart2");
+    let mut service = ServiceProcess::spawn(SERVICE, &domain, "restart2", &[]);
+    let mut a = connect(&domain, "restart2").unwrap();
+    let mut ep_a = SyntheticEpisode::new(6, proprio_dim());
+    run_steps(&mut a, &mut ep_a, 2, false);
+    service.signal(libc::SIGKILL);
+    service.wait_exit(Duration::from_secs(5)).unwrap();
+    ep_a.render(a.next_step());
+    let views = ep_a.views();
+    let err = a.step(&ep_a.observation(&views, false)).unwrap_err();
+    assert!(matches!(err, StepError::ServiceGone), "{err:?}");
+    // A tries before the service is back; then B connects and goes (as a readiness probe
+    // does); then A again.
+    assert!(a.reconnect(Duration::from_millis(300)).is_err());
+    let _service = ServiceProcess::spawn(SERVICE, &domain, "restart2", &[]);
+    let mut b = connect(&domain, "restart2").unwrap();
+    let mut ep_b = SyntheticEpisode::new(7, proprio_dim());
+    run_steps(&mut b, &mut ep_b, 2, false);
+    drop(b);
+    a.reconnect(Duration::from_secs(20)).unwrap();
+    let served = run_steps(&mut a, &mut ep_a, 2, false);
+    assert!(served[0].model_ran && served[0].step_index == 0);
+}
+
 #[test]
 fn prewakes_with_and_without_a_request_leave_serving_as_it_was() {
     let domain = unique_domain("prewake");
