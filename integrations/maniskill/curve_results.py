@@ -17,7 +17,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from table1_results import METHODS, PAPER, eval_of, training_of  # noqa: E402
+from table1_results import METHODS, eval_of, plot_efficiency, training_of  # noqa: E402
 from wilson import wilson_interval  # noqa: E402  (table1_results put eval/ on the path)
 
 
@@ -49,40 +49,6 @@ def curve_runs(data: str) -> dict[tuple[str, int], dict]:
     return runs
 
 
-def plot(path: str, points: dict[str, list[tuple[int, dict]]]) -> None:
-    import matplotlib
-    import numpy as np
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.4), dpi=110)
-    for i, (method, label) in enumerate(METHODS):
-        pts = sorted(points.get(method, []), key=lambda p: p[0])
-        if not pts:
-            continue
-        x = np.array([d for d, _ in pts], float) * (1 + 0.04 * (i - 1))  # side by side
-        y = np.array([r["success_rate"] for _, r in pts])
-        err = np.array([[r["success_rate"] - r["wilson95"][0], r["wilson95"][1] - r["success_rate"]]
-                        for _, r in pts]).T
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label, color=f"C{i}")
-        ax.plot([5], [PAPER[method]], marker="*", ms=10, ls="none", color=f"C{i}",
-                label="the paper (5 demos)" if i == len(METHODS) - 1 else None)
-    ticks = sorted({d for pts in points.values() for d, _ in pts})
-    ax.set_xscale("log")
-    ax.set_xticks(ticks, [str(t) for t in ticks])
-    ax.minorticks_off()
-    ax.set_xlabel("action-labelled demos (planners: all 250 videos)")
-    ax.set_ylabel("success rate (Wilson 95 %)")
-    ax.set_ylim(0, 1)
-    ax.set_title("PullCubeTool-v1: success against action-labelled demos", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp)
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="a `table1 --curve` folder")
@@ -101,7 +67,9 @@ def main(argv=None) -> int:
     for (method, demos), res in runs.items():
         points.setdefault(method, []).append((demos, res))
     os.makedirs(args.out, exist_ok=True)
-    plot(os.path.join(args.out, "curve.png"), points)
+    # The plot's runs by name, as table1_results names them (the table's 5-demo row: the method).
+    named = [(m if d == 5 else f"{m}{d}", r) for m, pts in points.items() for d, r in pts]
+    plot_efficiency(os.path.join(args.out, "curve.png"), named)
 
     counts = sorted({d for pts in points.values() for d, _ in pts})
     md = ["# Success against the number of action-labelled demos (PullCubeTool-v1)", "",
