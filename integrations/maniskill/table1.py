@@ -306,7 +306,7 @@ class Experiment:
         table's settings (steps, heads, planners; the next 3 demos validate), named `samtm25`,
         `atm25`, `bc25` and evaluated on --curve-episodes episodes: the data-efficiency curve.
         SAMTM and ATM first for every count (their plan heads train in seconds), BC last (its
-        CLS head trains the image encoder: about half an hour a run on this machine)."""
+        CLS head trains the image encoder: about 16 minutes a run, two side by side, in session 25)."""
         a, out = self.a, []
         planner = {"samtm": ["planner-samtm"], "atm": ["planner-atm"], "bc": ["collect"]}
         for group in (("samtm", "atm"), ("bc",)):
