@@ -250,6 +250,20 @@ fn a_killed_client_disturbs_no_other_and_its_session_is_released() {
     run_steps(&mut client, &mut ep, 2, false);
 }
 
+/// SIGKILLs the service and checks that the client's next step says ServiceGone.
+fn kill_and_expect_service_gone(
+    service: &mut ServiceProcess,
+    client: &mut samtm_client::Client,
+    ep: &mut SyntheticEpisode,
+) {
+    service.signal(libc::SIGKILL);
+    service.wait_exit(Duration::from_secs(5)).unwrap();
+    ep.render(client.next_step());
+    let views = ep.views();
+    let err = client.step(&ep.observation(&views, false)).unwrap_err();
+    assert!(matches!(err, StepError::ServiceGone), "{err:?}");
+}
+
 #[test]
 fn a_restarted_service_gives_a_typed_error_then_serves_again() {
     let domain = unique_domain("restart");
@@ -257,12 +271,7 @@ fn a_restarted_service_gives_a_typed_error_then_serves_again() {
     let mut client = connect(&domain, "restart").unwrap();
     let mut ep = SyntheticEpisode::new(6, proprio_dim());
     run_steps(&mut client, &mut ep, 2, false);
-    service.signal(libc::SIGKILL);
-    service.wait_exit(Duration::from_secs(5)).unwrap();
-    ep.render(client.next_step());
-    let views = ep.views();
-    let err = client.step(&ep.observation(&views, false)).unwrap_err();
-    assert!(matches!(err, StepError::ServiceGone), "{err:?}");
+    kill_and_expect_service_gone(&mut service, &mut client, &mut ep);
     let _service = ServiceProcess::spawn(SERVICE, &domain, "restart", &[]);
     client.reconnect(Duration::from_secs(60)).unwrap();
     let served = run_steps(&mut client, &mut ep, 2, false);
@@ -280,12 +289,7 @@ fn a_client_reconnects_after_a_failed_try_and_another_clients_visit() {
     let mut a = connect(&domain, "restart2").unwrap();
     let mut ep_a = SyntheticEpisode::new(6, proprio_dim());
     run_steps(&mut a, &mut ep_a, 2, false);
-    service.signal(libc::SIGKILL);
-    service.wait_exit(Duration::from_secs(5)).unwrap();
-    ep_a.render(a.next_step());
-    let views = ep_a.views();
-    let err = a.step(&ep_a.observation(&views, false)).unwrap_err();
-    assert!(matches!(err, StepError::ServiceGone), "{err:?}");
+    kill_and_expect_service_gone(&mut service, &mut a, &mut ep_a);
     // A tries before the service is back; then B connects and goes (as a readiness probe
     // does); then A again.
     assert!(a.reconnect(Duration::from_millis(300)).is_err());
