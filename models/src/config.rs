@@ -231,6 +231,13 @@ pub struct PolicyConfig {
     /// to scenes farther from the demos (the noise of DART-style imitation, on the plan). 0: off.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub head_plan_noise: f32,
+    /// With `head_plan_groups`: the horizon steps (1..horizon, increasing) whose group summary
+    /// the head reads, e.g. `[3, 7, 15]`; empty: every step. The summary of all 16 steps is
+    /// 192 inputs for about 400 training frames of 5 demos, mostly redundant (neighbouring
+    /// steps of one smooth plan); a few steps carry the same direction in fewer inputs for
+    /// the head to fit from 5 scenes (findings.md, session 26).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub head_plan_steps: Vec<usize>,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -304,7 +311,7 @@ impl PolicyConfig {
     /// `head_plan_groups` 3T values per group.
     pub fn head_track_dim(&self) -> usize {
         if self.head_plan && !self.head_plan_groups.is_empty() {
-            self.head_plan_groups.len() * self.horizon * 3
+            self.head_plan_groups.len() * self.plan_steps_read() * 3
         } else {
             self.total_points() * self.horizon * 2
         }
@@ -316,6 +323,14 @@ impl PolicyConfig {
         self.window
             .saturating_sub(1)
             .max(usize::from(self.head_proprio))
+    }
+    /// Horizon steps of the plan summary the head reads (`head_plan_steps`, or all).
+    pub fn plan_steps_read(&self) -> usize {
+        if self.head_plan_steps.is_empty() {
+            self.horizon
+        } else {
+            self.head_plan_steps.len()
+        }
     }
     /// Proprio values over all groups.
     pub fn proprio_dim(&self) -> usize {
@@ -447,6 +462,20 @@ impl PolicyConfig {
         }
         if !self.head_plan_groups.is_empty() {
             self.validate_plan_groups()?;
+        }
+        if !self.head_plan_steps.is_empty() {
+            let steps = &self.head_plan_steps;
+            if self.head_plan_groups.is_empty() {
+                return invalid("policy.head_plan_steps needs head_plan_groups".into());
+            }
+            let increasing = steps.windows(2).all(|w| w[0] < w[1]);
+            if !increasing || steps[0] == 0 || steps[steps.len() - 1] >= self.horizon {
+                return invalid(format!(
+                    "policy.head_plan_steps {steps:?} must increase within 1..{} (step 0's \
+                     displacement is always zero)",
+                    self.horizon
+                ));
+            }
         }
         if !(0.0..1.0).contains(&self.dropout) || !(0.0..1.0).contains(&self.drop_path) {
             return invalid("policy.dropout and drop_path must be in [0, 1)".into());

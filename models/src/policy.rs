@@ -420,9 +420,11 @@ impl TrackPolicy {
     }
 
     /// Per group of `head_plan_groups` (B, 3T): the group's mean displacement from the first
-    /// step (T x 2) and the change of its spread (T), all groups side by side.
+    /// step (T x 2) and the change of its spread (T), all groups side by side; with
+    /// `head_plan_steps` only those T steps.
     fn plan_summary(&self, tracks: &[Tensor], b: usize) -> Result<Tensor> {
-        let t = self.cfg.horizon;
+        let t = self.cfg.plan_steps_read();
+        let steps: Vec<u32> = self.cfg.head_plan_steps.iter().map(|&i| i as u32).collect();
         let mut parts = Vec::with_capacity(2 * self.cfg.head_plan_groups.len());
         let mut groups = self.cfg.head_plan_groups.iter();
         for tr in tracks {
@@ -444,6 +446,12 @@ impl TrackPolicy {
                     .mean(2)?
                     .sqrt()?; // (B, T)
                 let spread = spread.broadcast_sub(&spread.narrow(1, 0, 1)?)?;
+                let (moved, spread) = if steps.is_empty() {
+                    (moved, spread)
+                } else {
+                    let ix = Tensor::new(steps.as_slice(), tr.device())?;
+                    (moved.index_select(&ix, 1)?, spread.index_select(&ix, 1)?)
+                };
                 parts.push(moved.reshape((b, t * 2))?);
                 parts.push(spread);
                 start += size;
@@ -1054,6 +1062,55 @@ mod tests {
         assert!(cfg.policy.validate().is_ok());
         cfg.policy.head_plan_noise = f32::NAN;
         assert!(cfg.policy.validate().is_err());
+    }
+
+    /// `head_plan_steps` keeps exactly those steps' columns of the full plan summary (each
+    /// group's mean displacement and spread change), and the head is built for the narrower
+    /// input; steps out of order, step 0 or past the horizon are refused.
+    #[test]
+    fn plan_steps_select_the_summary_columns() {
+        let groups = vec![16, 8, 8, 32];
+        let full = plan_head_checkpoint(|p| p.head_plan_groups = groups.clone());
+        let picked = [3usize, 7];
+        let sel = plan_head_checkpoint(|p| {
+            p.head_plan_groups = groups.clone();
+            p.head_plan_steps = picked.to_vec();
+        });
+        let c = full.policy.config().clone();
+        assert_eq!(
+            sel.policy.config().head_input_dim() + 4 * 3 * 14,
+            c.head_input_dim()
+        );
+        let b = 2;
+        let (_, tracks, _, _) = random_step(&c, b);
+        let all = full.policy.head_tracks(&tracks, b).expect("full");
+        let some = sel.policy.head_tracks(&tracks, b).expect("selected");
+        let (all, some) = (
+            all.to_vec2::<f32>().expect("a"),
+            some.to_vec2::<f32>().expect("s"),
+        );
+        let t = c.horizon;
+        for (row_all, row_some) in all.iter().zip(&some) {
+            let mut expected = Vec::new();
+            for g in 0..groups.len() {
+                let base = g * 3 * t;
+                for &s in &picked {
+                    expected.extend_from_slice(&row_all[base + 2 * s..base + 2 * s + 2]);
+                }
+                for &s in &picked {
+                    expected.push(row_all[base + 2 * t + s]);
+                }
+            }
+            assert_eq!(row_some, &expected);
+        }
+        let mut cfg = c.clone();
+        for bad in [vec![7, 3], vec![0, 3], vec![3, t], vec![3, 3]] {
+            cfg.head_plan_steps = bad;
+            assert!(cfg.validate().is_err(), "{:?}", cfg.head_plan_steps);
+        }
+        cfg.head_plan_steps = vec![3, 7];
+        cfg.head_plan_groups.clear();
+        assert!(cfg.validate().is_err());
     }
 
     /// A samtm-small SAMTM checkpoint with a plan head, changed further by `set`.

@@ -118,6 +118,7 @@ impl Preset {
                 head_linear: false,
                 head_plan_without_change: false,
                 head_plan_noise: 0.0,
+                head_plan_steps: Vec::new(),
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -157,6 +158,7 @@ impl Preset {
                 head_linear: false,
                 head_plan_without_change: false,
                 head_plan_noise: 0.0,
+                head_plan_steps: Vec::new(),
             },
         };
         if variant == Variant::Bc {

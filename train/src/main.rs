@@ -314,6 +314,10 @@ struct PolicyCmd {
     /// the head's standardised plan input (robustness to the planner's errors; 0 = off).
     #[arg(long, default_value_t = 0.0, requires_all = ["head_plan", "head_track_norm"])]
     head_plan_noise: f32,
+    /// With --head-plan-summary: the horizon steps (1..horizon, increasing, comma-separated)
+    /// whose group summary the head reads, e.g. 3,7,15; default: every step.
+    #[arg(long, value_delimiter = ',', requires = "head_plan_summary")]
+    head_plan_steps: Vec<usize>,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -427,6 +431,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_linear = cmd.head_linear;
     args.head_plan_without_change = cmd.head_plan_without_change;
     args.head_plan_noise = cmd.head_plan_noise;
+    args.head_plan_steps = cmd.head_plan_steps.clone();
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -91,6 +91,10 @@ pub struct PolicyArgs {
     /// Sets `PolicyConfig::head_plan_noise` (noise on the head's plan input in training).
     #[serde(default)]
     pub head_plan_noise: f32,
+    /// Sets `PolicyConfig::head_plan_steps` (the horizon steps of the plan summary the head
+    /// reads; empty: all).
+    #[serde(default)]
+    pub head_plan_steps: Vec<usize>,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -134,6 +138,7 @@ impl PolicyArgs {
             head_linear: false,
             head_plan_without_change: false,
             head_plan_noise: 0.0,
+            head_plan_steps: Vec::new(),
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             train,
@@ -273,6 +278,9 @@ fn resolve_config(
     policy.head_plan_without_change |= args.head_plan_without_change;
     if args.head_plan_noise > 0.0 {
         policy.head_plan_noise = args.head_plan_noise;
+    }
+    if !args.head_plan_steps.is_empty() {
+        policy.head_plan_steps = args.head_plan_steps.clone();
     }
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;

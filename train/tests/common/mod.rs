@@ -339,6 +339,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_linear: false,
         head_plan_without_change: false,
         head_plan_noise: 0.0,
+        head_plan_steps: Vec::new(),
     }
 }
 
