@@ -234,8 +234,9 @@ pub struct PolicyConfig {
     /// With `head_plan_groups`: the horizon steps (1..horizon, increasing) whose group summary
     /// the head reads, e.g. `[3, 7, 15]`; empty: every step. The summary of all 16 steps is
     /// 192 inputs for about 400 training frames of 5 demos, mostly redundant (neighbouring
-    /// steps of one smooth plan); a few steps carry the same direction in fewer inputs for
-    /// the head to fit from 5 scenes (findings.md, session 26).
+    /// steps of one smooth plan), and a few steps carry the same direction in fewer inputs.
+    /// Measured at 5 demos: worse, 0/40 for `[15]` and `[3, 7, 15]` against 3/40 reading
+    /// every step (findings.md, session 26).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub head_plan_steps: Vec<usize>,
 }
