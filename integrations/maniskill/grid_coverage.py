@@ -23,6 +23,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+from grasp_check import close_step  # noqa: E402  (the first step whose gripper command is < 0)
 
 
 def double_grid(n: int) -> np.ndarray:
@@ -47,13 +48,6 @@ def grid_labels(seg: np.ndarray, points: np.ndarray) -> np.ndarray:
     return seg[:, py, px]
 
 
-def close_step(actions: np.ndarray | None) -> int | None:
-    if actions is None:
-        return None
-    idx = np.nonzero(np.asarray(actions)[:, -1] < 0.0)[0]
-    return int(idx[0]) if idx.size else None
-
-
 def coverage(files: list[str], n_points: int) -> dict:
     """Per view and class: grid points on the class per frame and frames with at least one,
     over all frames, before the first close and from it on."""
@@ -64,7 +58,8 @@ def coverage(files: list[str], n_points: int) -> dict:
     for path in files:
         meta, tensors = samtm_episode.read_episode(path)
         classes = {c["label"]: c["name"] for c in meta["classes"]}
-        close = close_step(tensors.get("actions"))
+        actions = tensors.get("actions")  # absent in action-free episodes: no phase split
+        close = close_step(actions) if actions is not None else None
         for view in meta["views"]:
             labels = grid_labels(tensors[f"obs/{view['name']}/seg"], points)
             t = labels.shape[0]
