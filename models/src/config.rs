@@ -239,6 +239,12 @@ pub struct PolicyConfig {
     /// every step (findings.md, session 26).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub head_plan_steps: Vec<usize>,
+    /// With `head_plan_groups`: indices (increasing) of the groups whose summary the head
+    /// reads, e.g. `[0, 3]` for SAMTM's gripper quota and the wrist grid; empty: every group.
+    /// The gripper's planned motion is what an inverse model of the plan maps to an action;
+    /// the tool's and the cube's let a head fitted on 5 scenes tell those scenes apart.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub head_plan_read_groups: Vec<usize>,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -312,7 +318,7 @@ impl PolicyConfig {
     /// `head_plan_groups` 3T values per group.
     pub fn head_track_dim(&self) -> usize {
         if self.head_plan && !self.head_plan_groups.is_empty() {
-            self.head_plan_groups.len() * self.plan_steps_read() * 3
+            self.plan_groups_read() * self.plan_steps_read() * 3
         } else {
             self.total_points() * self.horizon * 2
         }
@@ -331,6 +337,14 @@ impl PolicyConfig {
             self.horizon
         } else {
             self.head_plan_steps.len()
+        }
+    }
+    /// Groups of the plan summary the head reads (`head_plan_read_groups`, or all).
+    pub fn plan_groups_read(&self) -> usize {
+        if self.head_plan_read_groups.is_empty() {
+            self.head_plan_groups.len()
+        } else {
+            self.head_plan_read_groups.len()
         }
     }
     /// Proprio values over all groups.
@@ -475,6 +489,18 @@ impl PolicyConfig {
                     "policy.head_plan_steps {steps:?} must increase within 1..{} (step 0's \
                      displacement is always zero)",
                     self.horizon
+                ));
+            }
+        }
+        if !self.head_plan_read_groups.is_empty() {
+            let read = &self.head_plan_read_groups;
+            let increasing = read.windows(2).all(|w| w[0] < w[1]);
+            if !increasing || read[read.len() - 1] >= self.head_plan_groups.len() {
+                return invalid(format!(
+                    "policy.head_plan_read_groups {read:?} must increase within 0..{} (the \
+                     groups of head_plan_groups {:?})",
+                    self.head_plan_groups.len(),
+                    self.head_plan_groups
                 ));
             }
         }

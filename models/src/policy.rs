@@ -421,21 +421,26 @@ impl TrackPolicy {
 
     /// Per group of `head_plan_groups` (B, 3T): the group's mean displacement from the first
     /// step (T x 2) and the change of its spread (T), all groups side by side; with
-    /// `head_plan_steps` only those T steps.
+    /// `head_plan_steps` only those T steps, with `head_plan_read_groups` only those groups.
     fn plan_summary(&self, tracks: &[Tensor], b: usize) -> Result<Tensor> {
         let t = self.cfg.plan_steps_read();
         let steps: Vec<u32> = self.cfg.head_plan_steps.iter().map(|&i| i as u32).collect();
         let mut parts = Vec::with_capacity(2 * self.cfg.head_plan_groups.len());
-        let mut groups = self.cfg.head_plan_groups.iter();
+        let read = &self.cfg.head_plan_read_groups;
+        let mut groups = self.cfg.head_plan_groups.iter().enumerate();
         for tr in tracks {
             let n = tr.dim(2)?;
             let mut start = 0;
             while start < n {
-                let size = *groups.next().ok_or_else(|| ModelError::BadInput {
+                let (g, &size) = groups.next().ok_or_else(|| ModelError::BadInput {
                     name: "policy tracks (head_plan_groups)",
                     expected: format!("{} points in all", self.cfg.total_points()),
                     found: tr.dims().to_vec(),
                 })?;
+                if !read.is_empty() && !read.contains(&g) {
+                    start += size;
+                    continue;
+                }
                 let pos = tr.narrow(2, start, size)?; // (B, T, n, 2)
                 let centroid = pos.mean_keepdim(2)?; // (B, T, 1, 2)
                 let moved = centroid.broadcast_sub(&centroid.narrow(1, 0, 1)?)?;
@@ -1109,6 +1114,49 @@ mod tests {
             assert!(cfg.validate().is_err(), "{:?}", cfg.head_plan_steps);
         }
         cfg.head_plan_steps = vec![3, 7];
+        cfg.head_plan_groups.clear();
+        assert!(cfg.validate().is_err());
+    }
+
+    /// `head_plan_read_groups` keeps exactly those groups' columns of the full plan summary,
+    /// the head is built for the narrower input, and indices out of order or past the groups
+    /// are refused.
+    #[test]
+    fn read_groups_select_the_summary_columns() {
+        let groups = vec![16, 8, 8, 32];
+        let full = plan_head_checkpoint(|p| p.head_plan_groups = groups.clone());
+        let picked = [0usize, 3];
+        let sel = plan_head_checkpoint(|p| {
+            p.head_plan_groups = groups.clone();
+            p.head_plan_read_groups = picked.to_vec();
+        });
+        let c = full.policy.config().clone();
+        let t = c.horizon;
+        assert_eq!(
+            sel.policy.config().head_input_dim() + 2 * 3 * t,
+            c.head_input_dim()
+        );
+        let b = 2;
+        let (_, tracks, _, _) = random_step(&c, b);
+        let all = full.policy.head_tracks(&tracks, b).expect("full");
+        let some = sel.policy.head_tracks(&tracks, b).expect("selected");
+        let (all, some) = (
+            all.to_vec2::<f32>().expect("a"),
+            some.to_vec2::<f32>().expect("s"),
+        );
+        for (row_all, row_some) in all.iter().zip(&some) {
+            let mut expected = Vec::new();
+            for &g in &picked {
+                expected.extend_from_slice(&row_all[g * 3 * t..(g + 1) * 3 * t]);
+            }
+            assert_eq!(row_some, &expected);
+        }
+        let mut cfg = c.clone();
+        for bad in [vec![3, 0], vec![0, 4], vec![1, 1]] {
+            cfg.head_plan_read_groups = bad;
+            assert!(cfg.validate().is_err(), "{:?}", cfg.head_plan_read_groups);
+        }
+        cfg.head_plan_read_groups = vec![0];
         cfg.head_plan_groups.clear();
         assert!(cfg.validate().is_err());
     }

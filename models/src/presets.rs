@@ -119,6 +119,7 @@ impl Preset {
                 head_plan_without_change: false,
                 head_plan_noise: 0.0,
                 head_plan_steps: Vec::new(),
+                head_plan_read_groups: Vec::new(),
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -159,6 +160,7 @@ impl Preset {
                 head_plan_without_change: false,
                 head_plan_noise: 0.0,
                 head_plan_steps: Vec::new(),
+                head_plan_read_groups: Vec::new(),
             },
         };
         if variant == Variant::Bc {
