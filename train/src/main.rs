@@ -282,6 +282,14 @@ struct PolicyCmd {
     /// the planner's (as served): the head learns from clean plans, is scored on predicted ones.
     #[arg(long, conflicts_with = "oracle_tracks")]
     oracle_tracks_in_training: bool,
+    /// Pseudo-labels: a policy run trained with --oracle-tracks on the same demos (an inverse
+    /// model of the true tracks) labels the other episodes, which then train this policy
+    /// beside the demos; their own actions are never read (docs/training.md).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "oracle_tracks")]
+    pseudo_labels: Option<PathBuf>,
+    /// With --pseudo-labels: label at most this many episodes (default: all the others).
+    #[arg(long, requires = "pseudo_labels")]
+    pseudo_videos: Option<usize>,
     /// A BatchNorm on the head's track input (the tracks' spread is small in 0..1 image
     /// coordinates; docs/training.md).
     #[arg(long)]
@@ -318,6 +326,11 @@ struct PolicyCmd {
     /// whose group summary the head reads, e.g. 3,7,15; default: every step.
     #[arg(long, value_delimiter = ',', requires = "head_plan_summary")]
     head_plan_steps: Vec<usize>,
+    /// With --head-plan-summary: the groups (indices, comma-separated) whose summary the head
+    /// reads; SAMTM's are 0 gripper, 1 tool, 2 cube, 3 wrist grid, ATM's one grid per view.
+    /// Default: every group.
+    #[arg(long, value_delimiter = ',', requires = "head_plan_summary")]
+    head_plan_read_groups: Vec<usize>,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -423,6 +436,8 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.track_samplings = cmd.track_samplings;
     args.oracle_tracks = cmd.oracle_tracks;
     args.oracle_tracks_in_training = cmd.oracle_tracks_in_training;
+    args.pseudo_labels = cmd.pseudo_labels.clone();
+    args.pseudo_videos = cmd.pseudo_videos;
     args.head_track_norm = cmd.head_track_norm;
     args.spatial_token_norm = cmd.spatial_token_norm;
     args.head_plan = cmd.head_plan;
@@ -432,6 +447,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_plan_without_change = cmd.head_plan_without_change;
     args.head_plan_noise = cmd.head_plan_noise;
     args.head_plan_steps = cmd.head_plan_steps.clone();
+    args.head_plan_read_groups = cmd.head_plan_read_groups.clone();
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -9,7 +9,7 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::VarMap;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -17,7 +17,7 @@ use samtm_dataset::Episode;
 use samtm_models::{
     is_ignorable_atm_key, save_parts, varmap_tensors, CheckpointConfig, Normalization,
     PolicyConfig, PolicyWindowInput, QuaternionSpec, Stats, TensorMap, TrackPlanner, TrackPolicy,
-    Variant, WeightFile, PLANNER_FILE,
+    Variant, WeightFile, PLANNER_FILE, POLICY_FILE,
 };
 use samtm_sampler::{SamplingConfig, SamplingMode};
 use serde::{Deserialize, Serialize};
@@ -95,6 +95,10 @@ pub struct PolicyArgs {
     /// reads; empty: all).
     #[serde(default)]
     pub head_plan_steps: Vec<usize>,
+    /// Sets `PolicyConfig::head_plan_read_groups` (the plan summary's groups the head reads;
+    /// empty: all).
+    #[serde(default)]
+    pub head_plan_read_groups: Vec<usize>,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -105,6 +109,17 @@ pub struct PolicyArgs {
     /// plans and is scored on the planner's.
     #[serde(default)]
     pub oracle_tracks_in_training: bool,
+    /// Pseudo-labels: a policy run trained with `oracle_tracks` (an inverse model: the true
+    /// tracks' motion -> the action) labels the episodes outside the training and validation
+    /// demos, which then train this policy beside the demos (their own actions are never
+    /// read). The 250 videos teach the head how the planner's plans look in 250 scenes, with
+    /// actions inferred from the 5 demos (findings.md, session 27).
+    #[serde(default)]
+    pub pseudo_labels: Option<PathBuf>,
+    /// With `pseudo_labels`: at most this many episodes are labelled (the first, by file
+    /// name, after the training and validation demos); `None`: all of them.
+    #[serde(default)]
+    pub pseudo_videos: Option<usize>,
     pub train: LoopConfig,
 }
 
@@ -139,8 +154,11 @@ impl PolicyArgs {
             head_plan_without_change: false,
             head_plan_noise: 0.0,
             head_plan_steps: Vec::new(),
+            head_plan_read_groups: Vec::new(),
             oracle_tracks: false,
             oracle_tracks_in_training: false,
+            pseudo_labels: None,
+            pseudo_videos: None,
             train,
         }
     }
@@ -161,6 +179,9 @@ struct UsedEpisode {
     tracks: Vec<Vec<f32>>,
     /// Query-point samplings cached per frame.
     samplings: usize,
+    /// Steps x A actions inferred by the inverse model (`pseudo_labels`), read in place of
+    /// the episode's own; `None`: the episode's.
+    pseudo_actions: Option<Vec<f32>>,
 }
 
 struct PolicyTask {
@@ -175,6 +196,9 @@ struct PolicyTask {
     planner_tensors: TensorMap,
     device: Device,
     rgb: Vec<f32>,
+    /// Episodes trained on with pseudo-labels, and the labels' error where they are known.
+    pseudo_labelled: usize,
+    pseudo_label_mse: Option<f64>,
 }
 
 /// Final figures of a policy run.
@@ -191,6 +215,11 @@ pub struct PolicyReport {
     /// The same with each window's tracks taken from that other window (track-guided variants
     /// only): about `val_action_mse` when the policy ignores its tracks.
     pub val_swapped_tracks_mse: Option<f64>,
+    /// Episodes trained on with pseudo-labels (`pseudo_labels`; 0 without).
+    pub pseudo_labelled: usize,
+    /// Diagnosis: the pseudo-labels' MSE against the actions those episodes recorded (where
+    /// they did), in the inverse model's normalised units.
+    pub pseudo_label_mse: Option<f64>,
 }
 
 /// Mean and std per dimension of `rows` (each of length `dim`), std floored at `min_std`.
@@ -282,6 +311,9 @@ fn resolve_config(
     if !args.head_plan_steps.is_empty() {
         policy.head_plan_steps = args.head_plan_steps.clone();
     }
+    if !args.head_plan_read_groups.is_empty() {
+        policy.head_plan_read_groups = args.head_plan_read_groups.clone();
+    }
     policy.image_size = cfg.planner.image_size;
     policy.horizon = cfg.planner.horizon;
     policy.task_dim = cfg.planner.task_dim;
@@ -342,7 +374,7 @@ fn resolve_config(
 }
 
 impl PolicyTask {
-    fn new(args: PolicyArgs, device: Device) -> Result<Self, TrainError> {
+    fn new(args: PolicyArgs, device: Device, quiet: bool) -> Result<Self, TrainError> {
         let planner_cfg = CheckpointConfig::read(&args.planner)?;
         let set = EpisodeSet::open_dir(&args.data, None)?;
         crate::planner::check_views(&planner_cfg, &set)?;
@@ -411,7 +443,22 @@ impl PolicyTask {
         } else {
             1
         };
-        for &e in train_eps.iter().chain(&val_eps) {
+        let pseudo = match &args.pseudo_labels {
+            Some(dir) => {
+                let skip: Vec<usize> = train_eps.iter().chain(&val_eps).copied().collect();
+                let todo: Vec<usize> = (0..set.len())
+                    .filter(|e| !skip.contains(e))
+                    .take(args.pseudo_videos.unwrap_or(usize::MAX))
+                    .collect();
+                pseudo_label(dir, &args.data, &train_eps, &todo, &device, quiet)?
+            }
+            None => PseudoLabels::default(),
+        };
+        let pseudo_label_mse = pseudo.mse_vs_recorded;
+        let mut pseudo = pseudo.actions;
+        let pseudo_eps: Vec<usize> = pseudo.iter().map(|(e, _)| *e).collect();
+        let mut train_eps = train_eps;
+        for &e in train_eps.iter().chain(&val_eps).chain(&pseudo_eps) {
             if index_of.contains_key(&e) {
                 continue;
             }
@@ -419,25 +466,32 @@ impl PolicyTask {
             let tracks = if config.policy.zero_tracks {
                 Vec::new()
             } else {
+                let oracle =
+                    args.oracle_tracks || (args.oracle_tracks_in_training && !val_eps.contains(&e));
                 planner_tracks(
                     &set,
                     e,
-                    &planner,
+                    (!oracle).then_some(&planner),
                     &config,
                     &mut queries,
                     args.train.seed,
                     samplings,
-                    args.oracle_tracks || (args.oracle_tracks_in_training && !val_eps.contains(&e)),
                     &device,
                 )?
             };
+            let pseudo_actions = pseudo
+                .iter_mut()
+                .find(|(p, _)| *p == e)
+                .map(|(_, a)| std::mem::take(a));
             used.push(UsedEpisode {
                 index: e,
                 steps: set.episodes[e].num_steps(),
                 tracks,
                 samplings,
+                pseudo_actions,
             });
         }
+        train_eps.extend(&pseudo_eps);
         let starts = |eps: &[usize], stride: usize| -> Vec<WindowStart> {
             let mut v = Vec::new();
             for e in eps {
@@ -456,7 +510,8 @@ impl PolicyTask {
         let mut val = starts(&val_eps, val_total.div_ceil(args.max_val_windows.max(1)));
         val.truncate(args.max_val_windows);
         tracing::info!(
-            train_demos = train_eps.len(),
+            train_episodes = train_eps.len(),
+            pseudo_labelled = pseudo_eps.len(),
             val_episodes = val_eps.len(),
             windows = train.len(),
             window,
@@ -482,6 +537,8 @@ impl PolicyTask {
             planner_tensors,
             device,
             rgb: Vec::new(),
+            pseudo_labelled: pseudo_eps.len(),
+            pseudo_label_mse,
         })
     }
 
@@ -546,7 +603,11 @@ impl PolicyTask {
                 for j in 0..k {
                     // Chunks past the episode end repeat the last action.
                     let ta = (t + j).min(last);
-                    let a = ep.action(ta).ok_or_else(|| {
+                    let a = match &used.pseudo_actions {
+                        Some(all) => all.get(ta * a_dim..(ta + 1) * a_dim),
+                        None => ep.action(ta),
+                    };
+                    let a = a.ok_or_else(|| {
                         TrainError::Config(format!("{}: no action at {ta}", ep.path().display()))
                     })?;
                     let mut a = a.to_vec();
@@ -712,14 +773,15 @@ fn one_sampling() -> usize {
 fn planner_tracks(
     set: &EpisodeSet,
     e: usize,
-    planner: &TrackPlanner,
+    planner: Option<&TrackPlanner>,
     config: &CheckpointConfig,
     queries: &mut QueryBuilder,
     seed: u64,
     samplings: usize,
-    oracle: bool,
     device: &Device,
 ) -> Result<Vec<Vec<f32>>, TrainError> {
+    // No planner: the ground-truth tracks (what a perfect planner would predict).
+    let oracle = planner.is_none();
     let _span = tracing::debug_span!("planner_tracks", episode = e).entered();
     let ep = &set.episodes[e];
     let pc = &config.planner;
@@ -756,9 +818,9 @@ fn planner_tracks(
                 push_chw(&rgb, size, size, &mut images);
                 points.extend_from_slice(&q.xy);
             }
-            if oracle {
+            let Some(planner) = planner else {
                 continue;
-            }
+            };
             let b = chunk.len();
             let image = Tensor::from_vec(images, (b, 3, size, size), device)?;
             let pts = Tensor::from_vec(points, (b, n, 2), device)?;
@@ -769,6 +831,151 @@ fn planner_tracks(
         out.push(all);
     }
     Ok(out)
+}
+
+/// Actions inferred for episodes by an inverse model.
+#[derive(Default)]
+struct PseudoLabels {
+    /// (episode, steps x A actions in raw units).
+    actions: Vec<(usize, Vec<f32>)>,
+    /// Their MSE against the actions the episodes recorded, where they did (diagnosis).
+    mse_vs_recorded: Option<f64>,
+}
+
+/// Pseudo-labels: loads the policy run in `dir` (trained with `--oracle-tracks` on exactly the
+/// episodes `demos`) as an inverse model and infers, for every step of each episode of `todo`,
+/// the action from the step's true tracks.
+fn pseudo_label(
+    dir: &Path,
+    data: &Path,
+    demos: &[usize],
+    todo: &[usize],
+    device: &Device,
+    quiet: bool,
+) -> Result<PseudoLabels, TrainError> {
+    let _span = tracing::info_span!("pseudo_label", model = %dir.display()).entered();
+    let not_an_inverse_model = |why: &str| {
+        TrainError::Config(format!(
+            "--pseudo-labels {}: {why}; the inverse model is a policy run trained with \
+             --oracle-tracks on this run's demos",
+            dir.display()
+        ))
+    };
+    let mut args: PolicyArgs = crate::resume::stored_args(dir, "policy")?
+        .ok_or_else(|| not_an_inverse_model("no training snapshot (training/)"))?;
+    if !args.oracle_tracks {
+        return Err(not_an_inverse_model("trained on a planner's tracks"));
+    }
+    if args.pseudo_labels.is_some() {
+        return Err(not_an_inverse_model("trained on pseudo-labels itself"));
+    }
+    args.data = data.to_path_buf();
+    let mut idm = PolicyTask::new(args, device.clone(), true)?;
+    let mut seen: Vec<usize> = idm
+        .train
+        .iter()
+        .map(|w| idm.episodes[w.episode as usize].index)
+        .collect();
+    seen.dedup();
+    if seen != demos {
+        return Err(not_an_inverse_model(&format!(
+            "trained on episodes {seen:?}, this run's demos are {demos:?}"
+        )));
+    }
+    idm.varmap.load(dir.join(POLICY_FILE))?;
+    let bar = crate::progress::bar(todo.len() as u64, 0, "pseudo-labels", quiet);
+    let mut out = Vec::with_capacity(todo.len());
+    // Diagnosis only: how far the labels are from the actions the episodes recorded (where
+    // they did), in the inverse model's normalised units; nothing else reads those actions.
+    let (mut se, mut n) = (0f64, 0usize);
+    let stats = idm.config.normalization.actions.clone();
+    for &e in todo {
+        let labels = idm.label_episode(e)?;
+        let ep = &idm.set.episodes[e];
+        let a_dim = stats.mean.len();
+        for (t, label) in labels.chunks(a_dim).enumerate() {
+            if let Some(truth) = ep.action(t) {
+                let (mut l, mut r) = (label.to_vec(), truth.to_vec());
+                stats.normalize(&mut l);
+                stats.normalize(&mut r);
+                se += l
+                    .iter()
+                    .zip(&r)
+                    .map(|(x, y)| f64::from(x - y).powi(2))
+                    .sum::<f64>();
+                n += a_dim;
+            }
+        }
+        out.push((e, labels));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let mse_vs_recorded = (n > 0).then(|| se / n as f64);
+    tracing::info!(
+        episodes = todo.len(),
+        ?mse_vs_recorded,
+        "pseudo-labels (their error against the episodes' recorded actions, normalised)"
+    );
+    Ok(PseudoLabels {
+        actions: out,
+        mse_vs_recorded,
+    })
+}
+
+impl PolicyTask {
+    /// The actions this (inverse-model) policy infers for every step of episode `e` from the
+    /// step's true tracks: the first action of the chunk it predicts there, in raw units
+    /// (steps x A).
+    fn label_episode(&mut self, e: usize) -> Result<Vec<f32>, TrainError> {
+        let mut queries = QueryBuilder::new(self.config.sampling.clone())?;
+        let tracks = planner_tracks(
+            &self.set,
+            e,
+            None,
+            &self.config,
+            &mut queries,
+            self.args.train.seed,
+            1,
+            &self.device,
+        )?;
+        let steps = self.set.episodes[e].num_steps();
+        let a_dim = self.config.policy.action_dim;
+        let u = self.episodes.len();
+        // The targets are not used; zeros stand in, so that action-free episodes work too.
+        self.episodes.push(UsedEpisode {
+            index: e,
+            steps,
+            tracks,
+            samplings: 1,
+            pseudo_actions: Some(vec![0.0; steps * a_dim]),
+        });
+        let labels = self.first_actions(u);
+        self.episodes.pop();
+        labels
+    }
+
+    /// The first action of the chunk predicted at every step of used episode `u`, in raw units.
+    fn first_actions(&mut self, u: usize) -> Result<Vec<f32>, TrainError> {
+        let views = self.config.policy.num_views;
+        let steps = self.episodes[u].steps;
+        let starts: Vec<WindowStart> = (0..steps)
+            .map(|s| WindowStart {
+                episode: u as u32,
+                start: s as u32,
+            })
+            .collect();
+        let mut out = Vec::with_capacity(steps * self.config.policy.action_dim);
+        for chunk in starts.chunks(64) {
+            let augs = vec![SampleAugment::none(views); chunk.len()];
+            let (batch, _) = self.batch(chunk, &augs, &[])?;
+            let pred = self.forward(&batch, false)?; // (B, W, k, A)
+            for mut row in pred.i((.., 0, 0, ..))?.to_vec2::<f32>()? {
+                self.config.normalization.actions.denormalize(&mut row);
+                out.extend(row);
+            }
+        }
+        Ok(out)
+    }
 }
 
 impl Task for PolicyTask {
@@ -932,7 +1139,7 @@ pub fn train_policy(
     };
     let mut args = args;
     args.train = opts.extended(args.train)?;
-    let mut task = PolicyTask::new(args.clone(), Device::Cpu)?;
+    let mut task = PolicyTask::new(args.clone(), Device::Cpu, opts.quiet)?;
     let varmap = task.varmap.clone();
     let run = train_loop::run_task(&mut task, &varmap, &args.train, &args, out, opts)?;
     Ok(PolicyReport {
@@ -940,6 +1147,8 @@ pub fn train_policy(
         val_mean_action_mse: run.final_val_part("mean_action_mse"),
         val_swapped_images_mse: run.final_val_part("swapped_images_mse"),
         val_swapped_tracks_mse: run.final_val_part("swapped_tracks_mse"),
+        pseudo_labelled: task.pseudo_labelled,
+        pseudo_label_mse: task.pseudo_label_mse,
         config: task.config.clone(),
         run,
     })

@@ -341,3 +341,84 @@ fn the_track_guided_policy_uses_tracks_that_carry_the_action() {
         "with other windows' tracks {swapped} vs its own {track_guided}: the tracks are not read"
     );
 }
+
+/// Pseudo-labels: an inverse model (a track-guided policy trained on the true tracks of 20
+/// demos, `oracle_tracks`) labels the other episodes. On episodes that recorded actions the
+/// labels must be as close to them as the model's validation error says (the model's actions
+/// at the right steps, in raw units); on action-free videos a run trains on
+/// them as well. An inverse model trained on the planner's tracks, or on other demos, is
+/// refused with an error that says so.
+#[test]
+fn pseudo_labels_infer_the_videos_actions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = common::Spec {
+        action_offset: 3.0,
+        ..common::Spec::tiny_tracks_carry_the_action()
+    };
+    let (labelled, videos) = (tmp.path().join("labelled"), tmp.path().join("videos"));
+    common::write_dataset_with(&labelled, 34, 4, &spec);
+    common::write_dataset_labelled(&videos, 34, 24, 4, &spec);
+    let planner_dir = tmp.path().join("planner");
+    let mut pa = PlannerArgs::new(labelled.clone(), common::tiny_config(), loop_cfg(20, 2e-3));
+    pa.batch = 8;
+    pa.augment = AugmentConfig::off();
+    train_planner(pa, &planner_dir, QUIET).unwrap();
+    let args = |data: &std::path::Path, steps: u64| {
+        let mut qa = PolicyArgs::new(
+            data.to_path_buf(),
+            planner_dir.clone(),
+            Variant::Samtm,
+            loop_cfg(steps, 3e-3),
+        );
+        qa.demos = Some(20);
+        qa.val_episodes = 4;
+        qa.batch = 16;
+        qa.window = 1;
+        qa.augment = AugmentConfig::off();
+        qa
+    };
+    let idm = tmp.path().join("idm");
+    let mut qa = args(&labelled, 300);
+    qa.oracle_tracks = true;
+    let idm_report = train_policy(qa, &idm, QUIET).unwrap();
+    let base = idm_report.val_mean_action_mse.unwrap();
+
+    // 10 labelled episodes after the demos and the validation ones: labels against truth.
+    let mut qa = args(&labelled, 10);
+    qa.pseudo_labels = Some(idm.clone());
+    let report = train_policy(qa, &tmp.path().join("pl"), QUIET).unwrap();
+    let label_mse = report.pseudo_label_mse.unwrap();
+    eprintln!(
+        "pseudo-labels: MSE {label_mse:.5} against the recorded actions, mean-action baseline {base:.5}, inverse model's validation {:?}",
+        idm_report.val_action_mse
+    );
+    assert_eq!(report.pseudo_labelled, 10);
+    // As good as the inverse model is on its own validation demos (unseen episodes alike),
+    // and far better than the mean: misaligned steps or units would be neither.
+    let idm_val = idm_report.val_action_mse.unwrap();
+    assert!(
+        label_mse < 0.5 * base && label_mse < 1.5 * idm_val,
+        "pseudo-labels {label_mse}: not below half the mean-action baseline {base} or near \
+         the inverse model's validation {idm_val}"
+    );
+
+    // Action-free videos (24 labelled: 20 demos, 4 for validation, then 10 videos).
+    let mut qa = args(&videos, 10);
+    qa.pseudo_labels = Some(idm.clone());
+    let report = train_policy(qa, &tmp.path().join("pl-videos"), QUIET).unwrap();
+    assert_eq!(report.pseudo_labelled, 10);
+    assert_eq!(report.pseudo_label_mse, None);
+
+    // Refusals: not an inverse model, or one of other demos.
+    let not_oracle = tmp.path().join("not-oracle");
+    train_policy(args(&labelled, 10), &not_oracle, QUIET).unwrap();
+    let mut qa = args(&labelled, 10);
+    qa.pseudo_labels = Some(not_oracle);
+    let err = train_policy(qa, &tmp.path().join("refused1"), QUIET).unwrap_err();
+    assert!(err.to_string().contains("planner's tracks"), "{err}");
+    let mut qa = args(&labelled, 10);
+    qa.demos = Some(15);
+    qa.pseudo_labels = Some(idm);
+    let err = train_policy(qa, &tmp.path().join("refused2"), QUIET).unwrap_err();
+    assert!(err.to_string().contains("trained on episodes"), "{err}");
+}

@@ -40,6 +40,9 @@ pub struct Spec {
     /// Each episode's squares circle at a speed and direction of its own (`OMEGA` times
     /// +-[1.5, 3]): one frame does not show where square 1 goes next, its future track does.
     pub speed_varies: bool,
+    /// Added to every action value (0 in the standard layouts): a mean far from 0, which
+    /// actions read in normalised units instead of raw ones would miss.
+    pub action_offset: f32,
 }
 
 impl Spec {
@@ -54,6 +57,7 @@ impl Spec {
             action_dim: 2,
             proprio_shows_square: true,
             speed_varies: false,
+            action_offset: 0.0,
         }
     }
 
@@ -87,6 +91,7 @@ impl Spec {
             action_dim: 7,
             proprio_shows_square: true,
             speed_varies: false,
+            action_offset: 0.0,
         }
     }
 }
@@ -216,6 +221,12 @@ pub fn write_dataset(dir: &Path, n: usize, seed: u64) {
 
 /// Writes `n` episodes of layout `spec` into `dir`; all carry actions.
 pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
+    write_dataset_labelled(dir, n, n, seed, spec);
+}
+
+/// Writes `n` episodes of layout `spec` into `dir`; the first `labelled` carry actions, the
+/// others are action-free (videos).
+pub fn write_dataset_labelled(dir: &Path, n: usize, labelled: usize, seed: u64, spec: &Spec) {
     std::fs::create_dir_all(dir).unwrap();
     let classes: Vec<u8> = (1..=3u8).flat_map(|c| std::iter::repeat_n(c, 16)).collect();
     let size = spec.size;
@@ -236,9 +247,11 @@ pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
                 s.omega = omega;
             }
         }
-        let mut w =
-            EpisodeWriter::new(meta(e as u64, spec), vec![classes.clone(), classes.clone()])
-                .unwrap();
+        let mut m = meta(e as u64, spec);
+        if e >= labelled {
+            m.action_space = None;
+        }
+        let mut w = EpisodeWriter::new(m, vec![classes.clone(), classes.clone()]).unwrap();
         for t in 0..spec.steps {
             let a = render(&squares, t, false, size);
             let b = render(&squares, t, true, size);
@@ -268,12 +281,13 @@ pub fn write_dataset_with(dir: &Path, n: usize, seed: u64, spec: &Spec) {
                 proprio[..2].fill(0.0);
             }
             let scale = SIZE as f32 / size as f32;
-            let mut action = vec![0f32; spec.action_dim];
+            let mut action = vec![spec.action_offset; spec.action_dim];
             action[..2].copy_from_slice(&[
-                (x1 - x0) * scale * ACTION_SCALE,
-                (y1 - y0) * scale * ACTION_SCALE,
+                (x1 - x0) * scale * ACTION_SCALE + spec.action_offset,
+                (y1 - y0) * scale * ACTION_SCALE + spec.action_offset,
             ]);
-            w.push_step(&frames, &proprio, Some(&action)).unwrap();
+            w.push_step(&frames, &proprio, (e < labelled).then_some(&action[..]))
+                .unwrap();
         }
         w.finish(dir.join(format!("ep_{e:03}.safetensors")))
             .unwrap();
@@ -340,6 +354,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_plan_without_change: false,
         head_plan_noise: 0.0,
         head_plan_steps: Vec::new(),
+        head_plan_read_groups: Vec::new(),
     }
 }
 
