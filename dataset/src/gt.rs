@@ -9,7 +9,8 @@ pub enum GtSource {
     /// The track of tracked point `index`, the nearest visible point of the query's class at
     /// step t, `distance_px` pixels away, shifted to start at the query.
     Nearest { index: usize, distance_px: f32 },
-    /// Background query: it stands still (visible).
+    /// Background query in a view without tracked background points: it stands still
+    /// (visible).
     Background,
     /// The class has no visible tracked point at step t: a still track marked invisible
     /// (training should not supervise it).
@@ -21,7 +22,9 @@ pub enum GtSource {
 /// (2 * horizon, interleaved) and `out_visible` (horizon).
 ///
 /// The class decides the candidates: a mask point has its class; a grid point (class 0)
-/// takes the class of the pixel it falls on at step t, and stays still on background.
+/// takes the class of the pixel it falls on at step t. On background it follows the nearest
+/// tracked background point (class 0) where the view has them (a moving camera: the wrist
+/// view's table moves in its image), and stands still where it has none (a fixed camera).
 /// The track is the nearest visible same-class tracked point's track (pixel distance),
 /// translated so it starts exactly at the query: `q + p_i(t + k) - p_i(t)`; visibility is that
 /// point's.
@@ -63,7 +66,9 @@ pub fn ground_truth_track(
         }
         out_visible.fill(vis);
     };
-    if class == 0 {
+    // Background stands still in a view without tracked background points (a fixed camera);
+    // a moving camera's view tracks some (class 0), and the background follows them.
+    if class == 0 && !view.classes().contains(&0) {
         still(out_xy, out_visible, 1);
         return Ok(GtSource::Background);
     }

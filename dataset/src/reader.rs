@@ -86,7 +86,8 @@ impl Episode {
                 }
             };
             let class = tensors.get(&class_name, Dtype::U8, &[p])?;
-            check_labels(&class_name, &all[class.clone()], &table, false)?;
+            // Tracked background points (class 0) are allowed: a moving camera's background.
+            check_labels(&class_name, &all[class.clone()], &table, true)?;
             let points_name = names::track_points(&v.name);
             let points = F32Data::new(all, tensors.get(&points_name, Dtype::F32, &[t, p, 2])?);
             check_finite(&points_name, points.get(all))?;

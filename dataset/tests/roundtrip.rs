@@ -394,6 +394,59 @@ fn ground_truth_follows_the_nearest_same_class_point() {
     assert!(ground_truth_track(&v, 0, q, 1, 3, &mut xy, &mut vis).is_err());
 }
 
+/// A moving camera's view tracks background points (class 0): a background query follows the
+/// nearest one there, and stands still in a view that tracks none (a fixed camera).
+#[test]
+fn background_follows_tracked_background_points_where_a_view_has_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ep.safetensors");
+    // View "ext": one square point; view "hand": that point and two background points that
+    // move left one pixel per step (the camera moves right).
+    let mut w = EpisodeWriter::new(meta(false), vec![vec![1], vec![1, 0, 0]]).unwrap();
+    let px = |c: f32, r: f32| [(c + 0.5) / W as f32, (r + 0.5) / H as f32];
+    for t in 0..T {
+        let mut seg = vec![0u8; W * H];
+        seg[4 * W + 2] = 1;
+        let rgb = vec![0u8; W * H * 3];
+        let square = px(2.0, 4.0);
+        let hand: Vec<f32> = [square, px(10.0 - t as f32, 8.0), px(12.0 - t as f32, 1.0)]
+            .into_iter()
+            .flatten()
+            .collect();
+        let frames = [
+            Frame {
+                rgb: &rgb,
+                seg: &seg,
+                points: &square,
+                visible: &[1],
+            },
+            Frame {
+                rgb: &rgb,
+                seg: &seg,
+                points: &hand,
+                visible: &[1, 1, 1],
+            },
+        ];
+        w.push_step(&frames, &[0.0, 0.0, 0.0], None).unwrap();
+    }
+    w.finish(&path).unwrap();
+    let ep = Episode::open(&path).unwrap();
+    let (mut xy, mut vis) = (vec![0.0; 8], vec![0u8; 4]);
+    let q = [9.0 / W as f32, 7.5 / H as f32];
+    let src = ground_truth_track(&ep.view(1).unwrap(), 0, q, 0, 4, &mut xy, &mut vis).unwrap();
+    assert!(matches!(src, GtSource::Nearest { index: 1, .. }), "{src:?}");
+    for k in 0..4 {
+        let s = k.min(T - 1) as f32;
+        assert!((xy[2 * k] - (q[0] - s / W as f32)).abs() < 1e-6, "{k}");
+        assert!((xy[2 * k + 1] - q[1]).abs() < 1e-6);
+    }
+    assert_eq!(
+        ground_truth_track(&ep.view(0).unwrap(), 0, q, 0, 4, &mut xy, &mut vis).unwrap(),
+        GtSource::Background
+    );
+    assert!(xy.chunks(2).all(|c| c == q));
+}
+
 #[test]
 fn query_targets_combine_sampler_and_ground_truth() {
     use samtm_dataset::{sample_query_targets, QueryTargets, Sampler, SamplingConfig, Scratch};

@@ -20,7 +20,9 @@ simulator state before every step; it too stops --settle steps after the first s
 (3) A rendering env (external + hand camera, RGB + depth + segmentation, 128x128) is set to
 each recorded state and observed: RGB, class-label segmentation, proprio (TCP pose with the
 quaternion's sign canonicalised, fingers) and the projected surface points of the tracked
-bodies with z-buffer visibility. No physics runs while rendering, so the frames are exactly
+bodies with z-buffer visibility; the hand camera's view also tracks points on the table's top
+(class 0, the task file's "background" entry: its background moves in its image). No physics
+runs while rendering, so the frames are exactly
 the states the stored actions produced. With --no-actions the actions are not stored.
 One file per seed, `<task>_seed<NNNNNN>.safetensors`, written atomically; existing files and
 seeds listed in `failed.jsonl` are skipped (resumable).
@@ -127,7 +129,7 @@ def observe(env, lut, tracked) -> dict:
     obs = env.unwrapped.get_obs()
     world = tracked.world()
     frame = {}
-    for view, _ in VIEWS:
+    for view, role in VIEWS:
         sd, sp = obs["sensor_data"][view], obs["sensor_param"][view]
         rgb = sd["rgb"][0].cpu().numpy().astype(np.uint8)
         seg = lut[np.clip(sd["segmentation"][0, ..., 0].cpu().numpy().astype(np.int64), 0, len(lut) - 1)]
@@ -135,7 +137,7 @@ def observe(env, lut, tracked) -> dict:
         depth_m = depth.astype(np.float64) / (1000.0 if np.issubdtype(depth.dtype, np.integer) else 1.0)
         k = sp["intrinsic_cv"][0].cpu().numpy().astype(np.float64)
         e = sp["extrinsic_cv"][0].cpu().numpy().astype(np.float64)
-        pts, vis = scene.project(world, k, e, depth_m)
+        pts, vis = scene.project(world[tracked.view_mask(role)], k, e, depth_m)
         frame[view] = {"rgb": rgb, "seg": seg, "points": pts, "visible": vis}
     return frame, obs
 
@@ -303,7 +305,7 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
             "max_steps": args.max_steps,
         },
     }
-    writer = samtm_episode.EpisodeWriter(meta, {v: tracked.classes for v, _ in VIEWS})
+    writer = samtm_episode.EpisodeWriter(meta, {v: tracked.classes[tracked.view_mask(r)] for v, r in VIEWS})
     for t, (frame, act) in enumerate(zip(frames, actions)):
         writer.push_step(frame, rec.proprio[t], None if args.no_actions else act)
     return writer, success, len(frames)

@@ -71,7 +71,8 @@ def validate(meta: dict, tensors: dict) -> None:
         _check(n["class"] in tensors, f"missing tensor {n['class']!r}")
         p = tensors[n["class"]].shape[0]
         cls = get(n["class"], np.uint8, (p,))
-        _check(bool(table[cls].all()), f"tensor {n['class']!r} has labels outside the class table")
+        # 0: tracked background points (a moving camera's table).
+        _check(bool(((cls == 0) | table[cls]).all()), f"tensor {n['class']!r} has labels outside the class table")
         pts = get(n["points"], np.float32, (t, p, 2))
         _check(bool(np.isfinite(pts).all()), f"tensor {n['points']!r} is not finite")
         vis = get(n["visible"], np.uint8, (t, p))

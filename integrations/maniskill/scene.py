@@ -117,7 +117,10 @@ def body_mesh(body):
 
 
 class TrackedPoints:
-    """>= n surface points per tracked body, fixed in each body's frame."""
+    """>= n surface points per tracked body, fixed in each body's frame; and, for the views of
+    moving cameras, points on the background's upward surfaces (class 0; the task file's
+    "background" entry), so that a background query there follows the camera's motion instead
+    of standing still (the dataset's ground-truth rule, docs/dataset.md)."""
 
     def __init__(self, env, task_cfg: dict, per_body: int, seed: int):
         import trimesh
@@ -134,7 +137,23 @@ class TrackedPoints:
                 self.local.append(np.asarray(pts, np.float64))
                 classes.append(np.full(per_body, c["label"], np.uint8))
                 self.info.append({"body": name, "label": c["label"], "points": per_body})
+        objects = sum(len(p) for p in self.local)
+        bg = task_cfg.get("background")
+        for name in (bg or {}).get("track", []):
+            body = find_body(env, name)
+            pts = background_points(body, bg["points"], bg["xy_range"], seed + len(self.bodies))
+            self.bodies.append(body)
+            self.local.append(pts)
+            classes.append(np.zeros(len(pts), np.uint8))
+            self.info.append({"body": name, "label": 0, "points": len(pts), "views": list(MOVING_ROLES),
+                              "xy_range": bg["xy_range"]})
         self.classes = np.concatenate(classes)
+        self.is_object = np.arange(len(self.classes)) < objects
+
+    def view_mask(self, role: str) -> np.ndarray:
+        """Which points a view of `role` tracks: the objects, and the background for a moving
+        camera (a fixed camera's background stands still, the dataset's default)."""
+        return np.ones_like(self.is_object) if role in MOVING_ROLES else self.is_object
 
     def world(self) -> np.ndarray:
         """(P, 3) world positions now."""
@@ -143,6 +162,34 @@ class TrackedPoints:
             m = body.pose.to_transformation_matrix()[0].cpu().numpy().astype(np.float64)
             out.append(local @ m[:3, :3].T + m[:3, 3])
         return np.concatenate(out)
+
+
+MOVING_ROLES = ("wrist",)
+
+
+def background_points(body, n: int, xy_range, seed: int) -> np.ndarray:
+    """`n` points on the upward-facing surfaces of a static `body` (the table's top) whose world
+    x, y lie in `xy_range` ([[x0, x1], [y0, y1]]: the workspace a wrist camera sees), in the
+    body's frame."""
+    import trimesh
+
+    mesh = body_mesh(body)
+    if mesh is None:
+        raise SystemExit("background body has no mesh")
+    m = body.pose.to_transformation_matrix()[0].cpu().numpy().astype(np.float64)
+    (x0, x1), (y0, y1) = xy_range
+    kept, tries = [], 0
+    while sum(len(k) for k in kept) < n and tries < 20:
+        pts, faces = trimesh.sample.sample_surface(mesh, 20 * n, seed=seed + tries)
+        world = pts @ m[:3, :3].T + m[:3, 3]
+        up = (mesh.face_normals[faces] @ m[:3, :3].T)[:, 2] > 0.9
+        inside = (world[:, 0] >= x0) & (world[:, 0] <= x1) & (world[:, 1] >= y0) & (world[:, 1] <= y1)
+        kept.append(np.asarray(pts, np.float64)[up & inside])
+        tries += 1
+    pts = np.concatenate(kept)[:n]
+    if len(pts) < n:
+        raise SystemExit(f"background: only {len(pts)} of {n} points on upward faces in {xy_range}")
+    return pts
 
 
 def project(world: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray, depth_m: np.ndarray,
