@@ -4,7 +4,7 @@
 # development seeds 300000-300039 (disjoint from collection 0-335 and the table's 100000-100039).
 cd /work/main
 D=/work/data/t25
-T=/work/data/t26
+T=${T:-/work/data/t26}  # session 27 sets its own
 BASE=(--data $D/demos --planner $D/planners/samtm --variant samtm --demos 5 --val-episodes 3
   --batch 16 --window 2 --lr 0.002
   --warmup 50 --val-every 250 --checkpoint-every 50 --max-val-windows 256 --quiet

@@ -1,6 +1,6 @@
 """Tabulate session 26's head probes: validation, success on the dev seeds, reach."""
 import json, os, re, subprocess, sys
-T = "/work/data/t26"
+T = os.environ.get("T", "/work/data/t26")
 rows = sys.argv[1:]
 evals = [f"{T}/eval-{n}" for n in rows if os.path.exists(f"{T}/eval-{n}/summary.json")]
 g = f"{T}/grasp_probes.json"
