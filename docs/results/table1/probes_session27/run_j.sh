@@ -18,3 +18,6 @@ train idmbg --oracle-tracks --steps 6000
 set_arg --head-plan-noise 0.3
 train plbg --pseudo-labels $T/idmbg
 evalp plbg
+# Two more training seeds of plbg (its spread, as session 26's h1024s1/s2).
+train plbgs1 --pseudo-labels $T/idmbg --seed 1 & train plbgs2 --pseudo-labels $T/idmbg --seed 2; wait
+evalp plbgs1 & evalp plbgs2; wait
