@@ -686,7 +686,7 @@ pub fn train_planner(
 ) -> Result<PlannerReport, TrainError> {
     let _span = tracing::info_span!("train_planner", out = %out.display()).entered();
     let args = if opts.resume {
-        crate::resume::stored_args(out, "planner")?.unwrap_or(args)
+        crate::resume::resumed_args(out, "planner", args)?
     } else {
         args
     };

@@ -1133,7 +1133,7 @@ pub fn train_policy(
 ) -> Result<PolicyReport, TrainError> {
     let _span = tracing::info_span!("train_policy", out = %out.display()).entered();
     let args = if opts.resume {
-        crate::resume::stored_args(out, "policy")?.unwrap_or(args)
+        crate::resume::resumed_args(out, "policy", args)?
     } else {
         args
     };

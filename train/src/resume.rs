@@ -8,7 +8,9 @@ use serde::de::DeserializeOwned;
 use crate::error::TrainError;
 use crate::run_dir::{RunDir, TrainState};
 
-/// The arguments stored in `out`'s latest snapshot, if there is one.
+/// The arguments stored in `out`'s latest snapshot, if there is one. Also read by runs that
+/// only score or reuse a finished run (a planner's score, an inverse model), so resuming is
+/// logged by [`resumed_args`], not here.
 pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option<A>, TrainError> {
     if !out.join("training").is_dir() {
         return Ok(None);
@@ -27,9 +29,20 @@ pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option
             state.kind
         )));
     }
-    tracing::info!(step = state.step, "resuming with the stored arguments");
+    tracing::debug!(step = state.step, "read the stored arguments");
     let path = snapshot.join(crate::run_dir::STATE_FILE);
     serde_json::from_value(state.args)
         .map(Some)
         .map_err(|source| TrainError::Json { path, source })
+}
+
+/// `--resume`: the stored arguments of `out` when it holds a run, otherwise `args` (a fresh start).
+pub fn resumed_args<A: DeserializeOwned>(out: &Path, kind: &str, args: A) -> Result<A, TrainError> {
+    match stored_args(out, kind)? {
+        Some(stored) => {
+            tracing::info!("resuming with the stored arguments");
+            Ok(stored)
+        }
+        None => Ok(args),
+    }
 }
