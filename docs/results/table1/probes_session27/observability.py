@@ -53,6 +53,7 @@ def main():
         "external gripper": [(ext, 1)],
         "external gripper, tool, cube": [(ext, 1), (ext, 2), (ext, 3)],
         "wrist view, all tracked points": [(wrist, None)],
+        "wrist view, table points only (class 0; demos collected since session 27)": [(wrist, 0)],
         "external gripper + wrist view": [(ext, 1), (wrist, None)],
         "all of the above": [(ext, 1), (ext, 2), (ext, 3), (wrist, None)],
     }
@@ -63,6 +64,8 @@ def main():
     print("| groups (true tracks) | R^2 x / y / z, fitted on 5 demos | fitted on 32 demos |")
     print("|---|---|---|")
     for name, groups in sets.items():
+        if any(cls == 0 and not (eps[0][f"tracks/{view}/class"] == 0).any() for view, cls in groups):
+            continue  # demos collected before the background was tracked
         xs, ys = zip(*(features(e, groups) for e in eps))
         test_x, test_y = np.concatenate(xs[40:]), np.concatenate(ys[40:])
         five = r2(np.concatenate(xs[:5]), np.concatenate(ys[:5]), test_x, test_y, 1e-2)

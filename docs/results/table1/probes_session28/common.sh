@@ -1,0 +1,17 @@
+#!/bin/bash
+# Shared by run_l.sh .. run_o.sh (session 28): session 26's train/evalp helpers and the table's
+# SAMTM flags (BASE), with runs in $T, plus a flag setter and an evaluation on the table's seeds.
+export T=/work/data/t28
+source "$(dirname "${BASH_SOURCE[0]}")/../probes_session26/common.sh"
+set_arg() {  # set_arg KEY VALUE: BASE with KEY's value replaced
+  local i
+  for ((i = 0; i < ${#BASE[@]}; i++)); do
+    [ "${BASE[i]}" = "$1" ] && BASE[i + 1]=$2
+  done
+}
+evalt() {  # evalt RUN_DIR NAME: 40 episodes on the table's seeds 100000-100039
+  [ -e $T/table-$2/summary.json ] || SAMTM_SERVICE_BIN=target/release/samtm-service \
+    integrations/maniskill/evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 \
+    --checkpoint $1 --out $T/table-$2 --max-steps 150 --no-strip > $T/table-$2.log 2>&1; }
+# The re-collected demos (the wrist view's background tracked, session 27).
+set_arg --data /work/data/t27x/demos
