@@ -685,12 +685,7 @@ pub fn train_planner(
     opts: RunOptions,
 ) -> Result<PlannerReport, TrainError> {
     let _span = tracing::info_span!("train_planner", out = %out.display()).entered();
-    let args = if opts.resume {
-        crate::resume::resumed_args(out, "planner", args)?
-    } else {
-        args
-    };
-    let mut args = args;
+    let mut args = crate::resume::resumed_args(out, "planner", args, opts.resume)?;
     args.train = opts.extended(args.train)?;
     args.config.validate()?;
     let device = Device::Cpu;

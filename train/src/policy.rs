@@ -1132,12 +1132,7 @@ pub fn train_policy(
     opts: RunOptions,
 ) -> Result<PolicyReport, TrainError> {
     let _span = tracing::info_span!("train_policy", out = %out.display()).entered();
-    let args = if opts.resume {
-        crate::resume::resumed_args(out, "policy", args)?
-    } else {
-        args
-    };
-    let mut args = args;
+    let mut args = crate::resume::resumed_args(out, "policy", args, opts.resume)?;
     args.train = opts.extended(args.train)?;
     let mut task = PolicyTask::new(args.clone(), Device::Cpu, opts.quiet)?;
     let varmap = task.varmap.clone();

@@ -36,8 +36,17 @@ pub fn stored_args<A: DeserializeOwned>(out: &Path, kind: &str) -> Result<Option
         .map_err(|source| TrainError::Json { path, source })
 }
 
-/// `--resume`: the stored arguments of `out` when it holds a run, otherwise `args` (a fresh start).
-pub fn resumed_args<A: DeserializeOwned>(out: &Path, kind: &str, args: A) -> Result<A, TrainError> {
+/// The arguments a run goes on with: with `--resume` (`resume`) the stored arguments of `out`
+/// when it holds a run, otherwise `args` (a fresh start).
+pub fn resumed_args<A: DeserializeOwned>(
+    out: &Path,
+    kind: &str,
+    args: A,
+    resume: bool,
+) -> Result<A, TrainError> {
+    if !resume {
+        return Ok(args);
+    }
     match stored_args(out, kind)? {
         Some(stored) => {
             tracing::info!("resuming with the stored arguments");
