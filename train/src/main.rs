@@ -282,10 +282,11 @@ struct PolicyCmd {
     /// the planner's (as served): the head learns from clean plans, is scored on predicted ones.
     #[arg(long, conflicts_with = "oracle_tracks")]
     oracle_tracks_in_training: bool,
-    /// Pseudo-labels: a policy run trained with --oracle-tracks on the same demos (an inverse
-    /// model of the true tracks) labels the other episodes, which then train this policy
-    /// beside the demos; their own actions are never read (docs/training.md).
-    #[arg(long, value_name = "RUN_DIR", conflicts_with = "oracle_tracks")]
+    /// Pseudo-labels for the other episodes, which then train this policy beside the demos
+    /// (their own actions are never read; docs/training.md): a policy run trained with
+    /// --oracle-tracks on the same demos (an inverse model of the true tracks), or a labels
+    /// file fitted on the same demos (integrations/maniskill/ridge_labels.py).
+    #[arg(long, value_name = "RUN_DIR|FILE", conflicts_with = "oracle_tracks")]
     pseudo_labels: Option<PathBuf>,
     /// With --pseudo-labels: label at most this many episodes (default: all the others).
     #[arg(long, requires = "pseudo_labels")]

@@ -444,13 +444,18 @@ impl PolicyTask {
             1
         };
         let pseudo = match &args.pseudo_labels {
-            Some(dir) => {
+            Some(source) => {
                 let skip: Vec<usize> = train_eps.iter().chain(&val_eps).copied().collect();
                 let todo: Vec<usize> = (0..set.len())
                     .filter(|e| !skip.contains(e))
                     .take(args.pseudo_videos.unwrap_or(usize::MAX))
                     .collect();
-                pseudo_label(dir, &args.data, &train_eps, &todo, &device, quiet)?
+                let actions = if source.is_file() {
+                    labels_from_file(source, &set, &train_eps, &todo, a_dim)?
+                } else {
+                    pseudo_label(source, &args.data, &train_eps, &todo, &device, quiet)?
+                };
+                PseudoLabels::new(actions, &set, &config.normalization.actions)
             }
             None => PseudoLabels::default(),
         };
@@ -842,6 +847,118 @@ struct PseudoLabels {
     mse_vs_recorded: Option<f64>,
 }
 
+impl PseudoLabels {
+    /// Wraps the labels with their error against the actions the episodes recorded, in the
+    /// run's normalised units. Diagnosis only: nothing else reads those recorded actions.
+    fn new(actions: Vec<(usize, Vec<f32>)>, set: &EpisodeSet, stats: &Stats) -> Self {
+        let a_dim = stats.mean.len();
+        let (mut se, mut n) = (0f64, 0usize);
+        for (e, labels) in &actions {
+            let ep = &set.episodes[*e];
+            for (t, label) in labels.chunks(a_dim).enumerate() {
+                if let Some(truth) = ep.action(t) {
+                    let (mut l, mut r) = (label.to_vec(), truth.to_vec());
+                    stats.normalize(&mut l);
+                    stats.normalize(&mut r);
+                    se += l
+                        .iter()
+                        .zip(&r)
+                        .map(|(x, y)| f64::from(x - y).powi(2))
+                        .sum::<f64>();
+                    n += a_dim;
+                }
+            }
+        }
+        let mse_vs_recorded = (n > 0).then(|| se / n as f64);
+        tracing::info!(
+            episodes = actions.len(),
+            ?mse_vs_recorded,
+            "pseudo-labels (their error against the episodes' recorded actions, normalised)"
+        );
+        Self {
+            actions,
+            mse_vs_recorded,
+        }
+    }
+}
+
+/// The episode's name in a labels file: its file name without `.safetensors`.
+fn episode_key(ep: &Episode) -> String {
+    ep.path()
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+/// Pseudo-labels from a file written by an external labeller (e.g.
+/// `integrations/maniskill/ridge_labels.py`): a safetensors file with one F32 tensor (T, A)
+/// of raw actions per episode, named by the episode's file stem, and the metadata key
+/// `fitted_on`, a JSON list of the stems of the demos the labeller was fitted on, which must
+/// be exactly this run's demos (so that no other episode's actions were read).
+fn labels_from_file(
+    path: &Path,
+    set: &EpisodeSet,
+    demos: &[usize],
+    todo: &[usize],
+    a_dim: usize,
+) -> Result<Vec<(usize, Vec<f32>)>, TrainError> {
+    let _span = tracing::info_span!("labels_from_file", path = %path.display()).entered();
+    let bad =
+        |why: String| TrainError::Config(format!("--pseudo-labels {}: {why}", path.display()));
+    let bytes = std::fs::read(path).map_err(|source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let file = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    let fitted_on: Vec<String> = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("fitted_on"))
+        .ok_or_else(|| bad("no `fitted_on` metadata (the demos the labeller was fitted on)".into()))
+        .and_then(|j| {
+            serde_json::from_str(j)
+                .map_err(|e| bad(format!("`fitted_on` is not a JSON list ({e})")))
+        })?;
+    let demo_keys: Vec<String> = demos
+        .iter()
+        .map(|&e| episode_key(&set.episodes[e]))
+        .collect();
+    if fitted_on != demo_keys {
+        return Err(bad(format!(
+            "fitted on {fitted_on:?}, this run's demos are {demo_keys:?}"
+        )));
+    }
+    let mut out = Vec::with_capacity(todo.len());
+    for &e in todo {
+        let ep = &set.episodes[e];
+        let key = episode_key(ep);
+        let view = file
+            .tensor(&key)
+            .map_err(|_| bad(format!("no labels for episode {key}")))?;
+        let want = [ep.num_steps(), a_dim];
+        if view.dtype() != safetensors::Dtype::F32 || view.shape() != want {
+            return Err(bad(format!(
+                "{key}: {:?} {:?}, expected F32 {want:?}",
+                view.dtype(),
+                view.shape()
+            )));
+        }
+        let labels: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        if labels.iter().any(|v| !v.is_finite()) {
+            return Err(bad(format!("{key}: labels that are not finite")));
+        }
+        out.push((e, labels));
+    }
+    Ok(out)
+}
+
 /// Pseudo-labels: loads the policy run in `dir` (trained with `--oracle-tracks` on exactly the
 /// episodes `demos`) as an inverse model and infers, for every step of each episode of `todo`,
 /// the action from the step's true tracks.
@@ -852,7 +969,7 @@ fn pseudo_label(
     todo: &[usize],
     device: &Device,
     quiet: bool,
-) -> Result<PseudoLabels, TrainError> {
+) -> Result<Vec<(usize, Vec<f32>)>, TrainError> {
     let _span = tracing::info_span!("pseudo_label", model = %dir.display()).entered();
     let not_an_inverse_model = |why: &str| {
         TrainError::Config(format!(
@@ -885,41 +1002,12 @@ fn pseudo_label(
     idm.varmap.load(dir.join(POLICY_FILE))?;
     let bar = crate::progress::bar(todo.len() as u64, 0, "pseudo-labels", quiet);
     let mut out = Vec::with_capacity(todo.len());
-    // Diagnosis only: how far the labels are from the actions the episodes recorded (where
-    // they did), in the inverse model's normalised units; nothing else reads those actions.
-    let (mut se, mut n) = (0f64, 0usize);
-    let stats = idm.config.normalization.actions.clone();
     for &e in todo {
-        let labels = idm.label_episode(e)?;
-        let ep = &idm.set.episodes[e];
-        let a_dim = stats.mean.len();
-        for (t, label) in labels.chunks(a_dim).enumerate() {
-            if let Some(truth) = ep.action(t) {
-                let (mut l, mut r) = (label.to_vec(), truth.to_vec());
-                stats.normalize(&mut l);
-                stats.normalize(&mut r);
-                se += l
-                    .iter()
-                    .zip(&r)
-                    .map(|(x, y)| f64::from(x - y).powi(2))
-                    .sum::<f64>();
-                n += a_dim;
-            }
-        }
-        out.push((e, labels));
+        out.push((e, idm.label_episode(e)?));
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let mse_vs_recorded = (n > 0).then(|| se / n as f64);
-    tracing::info!(
-        episodes = todo.len(),
-        ?mse_vs_recorded,
-        "pseudo-labels (their error against the episodes' recorded actions, normalised)"
-    );
-    Ok(PseudoLabels {
-        actions: out,
-        mse_vs_recorded,
-    })
+    Ok(out)
 }
 
 impl PolicyTask {

@@ -422,3 +422,124 @@ fn pseudo_labels_infer_the_videos_actions() {
     let err = train_policy(qa, &tmp.path().join("refused2"), QUIET).unwrap_err();
     assert!(err.to_string().contains("trained on episodes"), "{err}");
 }
+
+/// Writes a labels file as `ridge_labels.py` does: one F32 (T, A) tensor per episode of
+/// `labels`, named by the episode's file stem, and `fitted_on` in the metadata.
+fn write_labels_file(
+    path: &std::path::Path,
+    fitted_on: &[String],
+    labels: &[(String, Vec<f32>, usize)],
+) {
+    let bytes: Vec<Vec<u8>> = labels
+        .iter()
+        .map(|(_, v, _)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = labels
+        .iter()
+        .zip(&bytes)
+        .map(|((name, v, a), b)| {
+            let shape = vec![v.len() / a, *a];
+            let view =
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape, b).unwrap();
+            (name.clone(), view)
+        })
+        .collect();
+    let meta = std::collections::HashMap::from([(
+        "fitted_on".to_string(),
+        serde_json::to_string(fitted_on).unwrap(),
+    )]);
+    safetensors::serialize_to_file(views, Some(meta), path).unwrap();
+}
+
+/// Pseudo-labels from a file (an external labeller's, e.g. `ridge_labels.py`): labels equal to
+/// the episodes' recorded actions have no error, labels one unit off have exactly the error
+/// that offset makes in the run's normalised units, and a file fitted on other demos, without
+/// an episode's labels or with the wrong shape is refused with an error that says which.
+#[test]
+fn pseudo_labels_from_a_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = common::Spec::tiny_tracks_carry_the_action();
+    let data = tmp.path().join("labelled");
+    common::write_dataset_with(&data, 30, 4, &spec);
+    let planner_dir = tmp.path().join("planner");
+    let mut pa = PlannerArgs::new(data.clone(), common::tiny_config(), loop_cfg(10, 2e-3));
+    pa.batch = 8;
+    pa.augment = AugmentConfig::off();
+    train_planner(pa, &planner_dir, QUIET).unwrap();
+    let mut files: Vec<_> = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    files.sort();
+    let stem = |p: &std::path::PathBuf| p.file_stem().unwrap().to_string_lossy().into_owned();
+    let demos: Vec<String> = files[..20].iter().map(stem).collect();
+    let recorded = |p: &std::path::PathBuf| {
+        let ep = samtm_dataset::Episode::open(p).unwrap();
+        let a = ep.action(0).unwrap().len();
+        let v: Vec<f32> = (0..ep.num_steps())
+            .flat_map(|t| ep.action(t).unwrap().to_vec())
+            .collect();
+        (stem(p), v, a)
+    };
+    // Episodes 24..29: after the 20 demos and the 4 validation ones.
+    let truth: Vec<_> = files[24..].iter().map(recorded).collect();
+    let run = |name: &str, labels: &std::path::Path| {
+        let mut qa = PolicyArgs::new(
+            data.clone(),
+            planner_dir.clone(),
+            Variant::Samtm,
+            loop_cfg(10, 3e-3),
+        );
+        qa.demos = Some(20);
+        qa.val_episodes = 4;
+        qa.batch = 8;
+        qa.window = 1;
+        qa.augment = AugmentConfig::off();
+        qa.pseudo_labels = Some(labels.to_path_buf());
+        train_policy(qa, &tmp.path().join(name), QUIET)
+    };
+
+    let exact = tmp.path().join("exact.safetensors");
+    write_labels_file(&exact, &demos, &truth);
+    let report = run("exact", &exact).unwrap();
+    assert_eq!(report.pseudo_labelled, 6);
+    assert!(
+        report.pseudo_label_mse.unwrap() < 1e-10,
+        "{:?}",
+        report.pseudo_label_mse
+    );
+
+    let off: Vec<_> = truth
+        .iter()
+        .map(|(n, v, a)| (n.clone(), v.iter().map(|x| x + 1.0).collect(), *a))
+        .collect();
+    let off_file = tmp.path().join("off.safetensors");
+    write_labels_file(&off_file, &demos, &off);
+    let report = run("off", &off_file).unwrap();
+    let ckpt = Checkpoint::load(&tmp.path().join("off"), &candle_core::Device::Cpu).unwrap();
+    let std = &ckpt.config.normalization.actions.std;
+    let want = std.iter().map(|s| 1.0 / f64::from(*s).powi(2)).sum::<f64>() / std.len() as f64;
+    let got = report.pseudo_label_mse.unwrap();
+    assert!(
+        (got - want).abs() < 1e-3 * want,
+        "MSE {got}, expected {want}"
+    );
+
+    let other_demos = tmp.path().join("other.safetensors");
+    write_labels_file(&other_demos, &demos[1..], &truth);
+    let err = run("refused1", &other_demos).unwrap_err();
+    assert!(err.to_string().contains("fitted on"), "{err}");
+    let missing = tmp.path().join("missing.safetensors");
+    write_labels_file(&missing, &demos, &truth[1..]);
+    let err = run("refused2", &missing).unwrap_err();
+    assert!(err.to_string().contains("no labels for episode"), "{err}");
+    let short: Vec<_> = truth
+        .iter()
+        .map(|(n, v, a)| (n.clone(), v[*a..].to_vec(), *a))
+        .collect();
+    let short_file = tmp.path().join("short.safetensors");
+    write_labels_file(&short_file, &demos, &short);
+    let err = run("refused3", &short_file).unwrap_err();
+    assert!(err.to_string().contains("expected F32"), "{err}");
+}

@@ -1,0 +1,142 @@
+"""Pseudo-labels for action-free videos from a linear inverse model of their tracks.
+
+    ridge_labels.py --demos DIR --out FILE [--num-demos 5] [--ridge 1e-3] [--score N]
+
+Fits one ridge regression on the first `--num-demos` episodes of DIR (by file name: the
+action-labelled demos of Table 1) from what the tracks show of the TCP's next move to the
+recorded action, and writes the action it infers for every step of every other episode
+into FILE, for `samtm-train policy --pseudo-labels FILE` (the other episodes' recorded
+actions are never read, except by `--score`, a diagnosis).
+
+Features per step t (the episodes' tracks of all their tracked points, as a point tracker on
+the videos would give; the groups are segmentation classes: gripper, tool and cube on the
+external camera, the table on the wrist camera, whose motion is the camera's own): each group's
+centroid displacement and spread change from t-1 to t and from t to t+h for h in 1, 2, 3, 7,
+15, the displacements times the centroid's image position (the image Jacobian changes across
+the image) and the centroid itself; plus the proprio without the TCP position (orientation and
+fingers, what a video's robot state gives; the rotation and gripper commands follow them).
+
+FILE: safetensors, one F32 (T, 7) tensor per labelled episode named by its file stem, and the
+metadata `fitted_on` (JSON list of the demos' stems) that samtm-train checks against its own
+demos. Written atomically (a temporary file renamed).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+EXT, WRIST = "base_camera", "hand_camera"
+# The wrist view's table points only: its gripper, tool and cube points add nothing (the
+# fingers stand still in that view; idm_probe.py, session 29).
+GROUPS = [(EXT, 1), (EXT, 2), (EXT, 3), (WRIST, 0)]
+HORIZONS = [-1, 1, 2, 3, 7, 15]
+TCP_POSITION = 3  # proprio[:3] is the TCP's world position, which videos do not give
+
+
+def group_features(ep, view, cls, horizons=HORIZONS, with_position=True):
+    """(T, F) per-step motion features of one group of tracked points."""
+    pts = ep[f"tracks/{view}/points"]
+    pts = pts[:, ep[f"tracks/{view}/class"] == cls]
+    steps = len(pts)
+    if pts.shape[1] == 0:
+        return np.zeros((steps, 0), np.float32)
+    centre = pts.mean(1)
+    spread = np.sqrt(((pts - centre[:, None]) ** 2).sum(-1).mean(1))
+    out = []
+    for h in horizons:
+        a = np.clip(np.arange(steps) + min(h, 0), 0, steps - 1)
+        b = np.clip(np.arange(steps) + max(h, 0), 0, steps - 1)
+        d = centre[b] - centre[a]
+        out += [d, (spread[b] - spread[a])[:, None]]
+        if with_position:
+            out += [d * centre[:, :1], d * centre[:, 1:]]
+    if with_position:
+        out.append(centre)
+    return np.concatenate(out, 1)
+
+
+def features(ep, groups=GROUPS, horizons=HORIZONS, with_position=True, proprio=True):
+    f = [group_features(ep, v, c, horizons, with_position) for v, c in groups]
+    if proprio:
+        f.append(ep["proprio"][:, TCP_POSITION:])
+    return np.concatenate(f, 1).astype(np.float64)
+
+
+class Ridge:
+    """Standardised inputs, an unpenalised bias, targets in the demos' normalised units."""
+
+    def __init__(self, x, y, ridge):
+        self.mu, self.sd = x.mean(0), x.std(0) + 1e-6
+        a = self._design(x)
+        reg = ridge * len(a) * np.eye(a.shape[1])
+        reg[-1, -1] = 0.0
+        self.w = np.linalg.solve(a.T @ a + reg, a.T @ y)
+
+    def _design(self, x):
+        return np.concatenate([(x - self.mu) / self.sd, np.ones((len(x), 1))], 1)
+
+    def __call__(self, x):
+        return self._design(x) @ self.w
+
+
+def action_stats(actions):
+    """Mean and std per action dim (std at least 1e-2, as samtm-train's `min_action_std`)."""
+    return actions.mean(0), np.maximum(actions.std(0), 1e-2)
+
+
+def fit(demos, ridge):
+    acts = np.concatenate([d["actions"] for d in demos])
+    mean, std = action_stats(acts)
+    model = Ridge(np.concatenate([features(d) for d in demos]), (acts - mean) / std, ridge)
+
+    def label(ep):
+        a = model(features(ep)) * std + mean
+        return np.clip(a, -1.0, 1.0).astype(np.float32)  # the controller's action range
+
+    return label, (mean, std)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--demos", required=True, help="the episodes folder (sorted by file name)")
+    ap.add_argument("--out", required=True, help="the labels file to write (.safetensors)")
+    ap.add_argument("--num-demos", type=int, default=5, help="action-labelled demos to fit on")
+    ap.add_argument("--ridge", type=float, default=1e-3)
+    ap.add_argument("--score", type=int, default=0,
+                    help="diagnosis: MSE of the labels against the first N other episodes' "
+                         "recorded actions, in the demos' normalised units")
+    args = ap.parse_args()
+    files = sorted(glob.glob(os.path.join(args.demos, "*.safetensors")))
+    if len(files) <= args.num_demos:
+        raise SystemExit(f"{args.demos}: {len(files)} episodes, need more than {args.num_demos}")
+    stem = lambda f: os.path.basename(f)[: -len(".safetensors")]
+    demos = [load_file(f) for f in files[: args.num_demos]]
+    label, (mean, std) = fit(demos, args.ridge)
+    out, se, n = {}, np.zeros(7), 0
+    for i, f in enumerate(files[args.num_demos:]):
+        ep = load_file(f)
+        out[stem(f)] = label(ep)
+        if i < args.score and "actions" in ep:
+            se += (((out[stem(f)] - ep["actions"]) / std) ** 2).sum(0)
+            n += len(ep["actions"])
+        print(f"\rlabelled {i + 1}/{len(files) - args.num_demos}", end="", flush=True)
+    print()
+    meta = {"fitted_on": json.dumps([stem(f) for f in files[: args.num_demos]]),
+            "labeller": f"ridge_labels.py ridge={args.ridge}"}
+    tmp = args.out + ".tmp"
+    save_file(out, tmp, metadata=meta)
+    os.replace(tmp, args.out)
+    print(f"wrote {args.out}: {len(out)} episodes")
+    if n:
+        per = se / n
+        print(f"labels' MSE against the recorded actions (normalised, {args.score} episodes): "
+              f"{per.mean():.4f}; per dim " + " ".join(f"{v:.4f}" for v in per))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,68 @@
+"""ridge_labels.py: on synthetic episodes whose action is a linear function of the external
+gripper's next motion and the proprio, the labels it writes for action-free videos match that
+function, the file names the demos it was fitted on, and the demos themselves get no labels."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import save_file
+
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, HERE)
+import ridge_labels as rl  # noqa: E402
+
+T = 40
+
+
+def episode(rng, with_actions):
+    """A gripper blob moving on a random smooth path in the external view, the wrist view's
+    table moving against it; the action's translation is the gripper's next move (scaled), its
+    rotation and gripper commands linear in the proprio (orientation, fingers)."""
+    vel = np.cumsum(rng.normal(0, 0.002, (T, 2)), 0)
+    centre = 0.5 + np.cumsum(vel, 0)
+    offsets = rng.normal(0, 0.02, (6, 2))
+    ext = np.concatenate([centre[:, None] + offsets[None], rng.uniform(0, 1, (1, 4, 2)).repeat(T, 0)], 1)
+    wrist = 0.5 - 2 * (centre[:, None] - 0.5) + rng.normal(0, 0.05, (1, 8, 2))
+    proprio = np.concatenate([rng.normal(0, 1, (T, 3)), rng.normal(0, 0.02, (T, 6))], 1)
+    nxt = np.minimum(np.arange(T) + 1, T - 1)
+    move = (centre[nxt] - centre) * 40
+    actions = np.concatenate([move, move[:, :1] * 0.5, proprio[:, 3:6] * 5, proprio[:, 8:9] * 20], 1)
+    ep = {
+        "proprio": proprio.astype(np.float32),
+        "tracks/base_camera/points": ext.astype(np.float32),
+        "tracks/base_camera/class": np.array([1] * 6 + [2] * 4, np.uint8),
+        "tracks/hand_camera/points": wrist.astype(np.float32),
+        "tracks/hand_camera/class": np.zeros(8, np.uint8),
+    }
+    if with_actions:
+        ep["actions"] = actions.astype(np.float32)
+    return ep, actions
+
+
+def test_labels_follow_the_tracks(tmp_path):
+    rng = np.random.default_rng(0)
+    truth = {}
+    for i in range(9):
+        ep, actions = episode(rng, with_actions=i < 5)
+        name = f"Synthetic-v0_seed{i:06d}"
+        save_file(ep, str(tmp_path / f"{name}.safetensors"))
+        truth[name] = actions
+    out = tmp_path / "labels.safetensors"
+    subprocess.run([sys.executable, os.path.join(HERE, "ridge_labels.py"), "--demos", str(tmp_path),
+                    "--out", str(out)], check=True, capture_output=True)
+    with safe_open(str(out), "np") as f:
+        meta = f.metadata()
+        keys = sorted(f.keys())
+        labels = {k: f.get_tensor(k) for k in keys}
+    assert json.loads(meta["fitted_on"]) == [f"Synthetic-v0_seed{i:06d}" for i in range(5)]
+    assert keys == [f"Synthetic-v0_seed{i:06d}" for i in range(5, 9)]
+    for k in keys:
+        a = np.clip(truth[k], -1, 1)
+        assert labels[k].shape == a.shape
+        err = ((labels[k] - a) ** 2).mean(0)
+        # every command is linear in the features here, so the fit is all but exact
+        assert (err < 0.05 * a.var(0) + 1e-6).all(), (k, err, a.var(0))
+    assert not (tmp_path / "labels.safetensors.tmp").exists()
