@@ -16,6 +16,7 @@ from safetensors.numpy import load_file
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "../../../../integrations/maniskill"))
 import ridge_labels as rl  # noqa: E402
 
+ALL = 255  # a proxy class: every tracked point of a view
 ALL_GROUPS = rl.GROUPS + [(rl.WRIST, 1), (rl.WRIST, 2), (rl.WRIST, 3)]
 VARIANTS = {
     "ridge_labels.py (external groups + wrist table, h -1 1 2 3 7 15, bilinear, proprio)": {},
@@ -23,6 +24,8 @@ VARIANTS = {
     "h -1 1 2 3": dict(horizons=[-1, 1, 2, 3]),
     "no bilinear terms": dict(with_position=False),
     "no proprio": dict(proprio=False),
+    "no masks: the wrist view's points, all together": dict(groups=[(rl.WRIST, ALL)]),
+    "no masks: every point of each view": dict(groups=[(rl.EXT, ALL), (rl.WRIST, ALL)]),
 }
 
 
@@ -60,6 +63,12 @@ def main():
                 off = np.stack([s, np.zeros_like(s)], -1)
                 proxy += [m - off, m + off]
                 pc += [c, c]
+            # and class ALL: every point of the view (ridge_labels.py's class None)
+            m = pts.mean(1)
+            s = np.sqrt(((pts - m[:, None]) ** 2).sum(-1).mean(1))
+            off = np.stack([s, np.zeros_like(s)], -1)
+            proxy += [m - off, m + off]
+            pc += [ALL, ALL]
             e[f"tracks/{view}/points"] = np.stack(proxy, 1)
             e[f"tracks/{view}/class"] = np.array(pc, np.uint8)
         eps.append(e)

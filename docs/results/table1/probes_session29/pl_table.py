@@ -1,0 +1,104 @@
+"""Session 29's table: BC, ATM and SAMTM on 5 demos + 242 pseudo-labelled videos (the ridge
+labels), on Table 1's episodes (seeds 100000-100039, horizon 150), three training seeds each.
+
+    T=/work/data/t29 python pl_table.py
+
+Reads $T/table-NAME/ (evaluate's output) for the runs below, writes into
+docs/results/table1/: pl_table.md and pl_table.json (success per training seed, pooled with
+its Wilson interval, the training run's validation), episodes_pl/NAME.json (the per-episode
+records without their traces) and pl_success.png (success per method beside the paper's).
+Missing runs are reported as missing.
+"""
+import json, os, re, sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+OUT = os.path.abspath(os.path.join(HERE, ".."))
+sys.path.insert(0, os.path.join(HERE, "../../../../integrations/maniskill/eval"))
+from wilson import wilson_interval  # noqa: E402
+
+T = os.environ.get("T", "/work/data/t29")
+PAPER = {"bc": 0.225, "atm": 0.550, "samtm": 0.650}
+ROWS = [  # method, label, runs (training seeds 0, 1, 2)
+    ("bc", "BC (tracks zeroed)", ["rlbc"]),
+    ("atm", "ATM (grid points)", ["rlatmh", "rlatmhs1", "rlatmhs2"]),
+    ("samtm", "SAMTM (mask points)", ["rlbgh", "rlbghs1", "rlbghs2"]),
+]
+
+
+def validation(name):
+    try:
+        log = open(f"{T}/policy-{name}.log").read()
+    except OSError:
+        return None
+    m = re.findall(r"validation action MSE ([0-9.]+)", log)
+    return float(m[-1]) if m else None
+
+
+def main():
+    os.makedirs(f"{OUT}/episodes_pl", exist_ok=True)
+    table, md = [], []
+    md += ["| method | seed 0 | seed 1 | seed 2 | pooled [Wilson 95 %] | validation (per seed) | paper |",
+           "|---|---|---|---|---|---|---|"]
+    for key, label, runs in ROWS:
+        cells, s_all, n_all, vals = [], 0, 0, []
+        for name in runs:
+            path = f"{T}/table-{name}/summary.json"
+            if not os.path.exists(path):
+                cells.append("missing")
+                continue
+            s = json.load(open(path))
+            cells.append(f"{s['successes']}/{s['episodes']}")
+            s_all += s["successes"]; n_all += s["episodes"]
+            eps = []
+            for f in sorted(os.listdir(f"{T}/table-{name}/episodes")):
+                d = json.load(open(f"{T}/table-{name}/episodes/{f}"))
+                d.pop("trace", None)
+                eps.append(d)
+            with open(f"{OUT}/episodes_pl/{name}.json.tmp", "w") as f:
+                json.dump(eps, f, indent=1)
+            os.replace(f"{OUT}/episodes_pl/{name}.json.tmp", f"{OUT}/episodes_pl/{name}.json")
+            vals.append(validation(name))
+        cells += ["not run"] * (3 - len(cells))
+        lo, hi = wilson_interval(s_all, n_all) if n_all else (None, None)
+        pooled = f"{s_all}/{n_all} = {s_all / n_all:.3f} [{lo:.2f}, {hi:.2f}]" if n_all else "-"
+        vtxt = " / ".join(f"{v:.4f}" for v in vals if v is not None)
+        md.append(f"| {label} | " + " | ".join(cells) + f" | {pooled} | {vtxt} | {PAPER[key]} |")
+        table.append({"method": key, "runs": runs, "per_seed": cells, "successes": s_all,
+                      "episodes": n_all, "wilson95": [lo, hi], "validation": vals})
+    with open(f"{OUT}/pl_table.md.tmp", "w") as f:
+        f.write("\n".join(md) + "\n")
+    os.replace(f"{OUT}/pl_table.md.tmp", f"{OUT}/pl_table.md")
+    with open(f"{OUT}/pl_table.json.tmp", "w") as f:
+        json.dump(table, f, indent=1)
+    os.replace(f"{OUT}/pl_table.json.tmp", f"{OUT}/pl_table.json")
+    plot(table)
+    print("\n".join(md))
+
+
+def plot(table):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 3.4), dpi=110)
+    for i, r in enumerate(table):
+        if r["episodes"]:
+            rate = r["successes"] / r["episodes"]
+            lo, hi = r["wilson95"]
+            ax.bar(i - 0.18, rate, 0.36, color="tab:blue", label="this repo (samtm), pooled over training seeds" if i == 0 else None)
+            ax.errorbar(i - 0.18, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=4)
+        ax.bar(i + 0.18, PAPER[r["method"]], 0.36, color="tab:gray", label="paper (Table 1)" if i == 0 else None)
+    ax.set_xticks(range(len(table)), [r["method"].upper() for r in table])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate (Wilson 95 %)")
+    ax.set_title("PullCubeTool-v1, 5 demos + 242 pseudo-labelled videos", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    tmp = f"{OUT}/pl_success.tmp.png"
+    fig.savefig(tmp)
+    os.replace(tmp, f"{OUT}/pl_success.png")
+
+
+if __name__ == "__main__":
+    main()
