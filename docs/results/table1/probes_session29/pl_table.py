@@ -6,7 +6,7 @@ labels), on Table 1's episodes (seeds 100000-100039, horizon 150), three trainin
 Reads $T/table-NAME/ (evaluate's output) for the runs below, writes into
 docs/results/table1/: pl_table.md and pl_table.json (success per training seed, pooled with
 its Wilson interval, the training run's validation), episodes_pl/NAME.json (the per-episode
-records without their traces) and pl_success.png (success per method beside the paper's).
+records without their per-step traces and latencies) and pl_success.png (success per method beside the paper's).
 Missing runs are reported as missing.
 """
 import json, os, re, sys
@@ -54,7 +54,8 @@ def main():
             eps = []
             for f in sorted(os.listdir(f"{T}/table-{name}/episodes")):
                 d = json.load(open(f"{T}/table-{name}/episodes/{f}"))
-                d.pop("trace", None)
+                for k in ("trace", "latencies_us", "phases_us", "service_us"):  # per step
+                    d.pop(k, None)
                 eps.append(d)
             with open(f"{OUT}/episodes_pl/{name}.json.tmp", "w") as f:
                 json.dump(eps, f, indent=1)
