@@ -28,7 +28,8 @@ import json
 import os
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+from safetensors import safe_open
+from safetensors.numpy import save_file
 
 EXT, WRIST = "base_camera", "hand_camera"
 # The wrist view's table points only: its gripper, tool and cube points add nothing (the
@@ -36,6 +37,14 @@ EXT, WRIST = "base_camera", "hand_camera"
 GROUPS = [(EXT, 1), (EXT, 2), (EXT, 3), (WRIST, 0)]
 HORIZONS = [-1, 1, 2, 3, 7, 15]
 TCP_POSITION = 3  # proprio[:3] is the TCP's world position, which videos do not give
+
+
+def load_episode(path):
+    """The tensors the features and the fit read (not the images): proprio, tracks, and the
+    actions where the file has them."""
+    with safe_open(path, "np") as f:
+        keys = [k for k in f.keys() if k in ("actions", "proprio") or k.startswith("tracks/")]
+        return {k: f.get_tensor(k) for k in keys}
 
 
 def group_features(ep, view, cls, horizons=HORIZONS, with_position=True):
@@ -116,11 +125,11 @@ def main():
     if len(files) <= args.num_demos:
         raise SystemExit(f"{args.demos}: {len(files)} episodes, need more than {args.num_demos}")
     stem = lambda f: os.path.basename(f)[: -len(".safetensors")]
-    demos = [load_file(f) for f in files[: args.num_demos]]
+    demos = [load_episode(f) for f in files[: args.num_demos]]
     label, (mean, std) = fit(demos, args.ridge)
     out, se, n = {}, np.zeros(7), 0
     for i, f in enumerate(files[args.num_demos:]):
-        ep = load_file(f)
+        ep = load_episode(f)
         out[stem(f)] = label(ep)
         if i < args.score and "actions" in ep:
             se += (((out[stem(f)] - ep["actions"]) / std) ** 2).sum(0)

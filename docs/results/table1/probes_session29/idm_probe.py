@@ -11,7 +11,6 @@ usage: idm_probe.py --demos DIR
 import argparse, glob, os, sys
 
 import numpy as np
-from safetensors.numpy import load_file
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "../../../../integrations/maniskill"))
 import ridge_labels as rl  # noqa: E402
@@ -29,15 +28,6 @@ VARIANTS = {
 }
 
 
-class Slim(dict):
-    """An episode with only what the features read (the images dropped)."""
-
-
-def slim(path):
-    ep = load_file(path)
-    return Slim({k: v for k, v in ep.items() if not k.startswith("obs/")})
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--demos", required=True)
@@ -46,7 +36,7 @@ def main():
     files = sorted(glob.glob(f"{args.demos}/*.safetensors"))[: args.num]
     eps = []
     for i, f in enumerate(files):
-        e = slim(f)
+        e = rl.load_episode(f)
         # Keep the centroid inputs small: per view only the class ids and the points' mean per
         # class are needed, so reduce the points to one per class now.
         for view in (rl.EXT, rl.WRIST):
