@@ -342,6 +342,27 @@ fn the_track_guided_policy_uses_tracks_that_carry_the_action() {
     );
 }
 
+/// The pseudo-label tests' SAMTM policy: 20 demos, the next 4 held out, windows of 1.
+fn pseudo_label_args(
+    data: &std::path::Path,
+    planner_dir: &std::path::Path,
+    steps: u64,
+    batch: usize,
+) -> PolicyArgs {
+    let mut qa = PolicyArgs::new(
+        data.to_path_buf(),
+        planner_dir.to_path_buf(),
+        Variant::Samtm,
+        loop_cfg(steps, 3e-3),
+    );
+    qa.demos = Some(20);
+    qa.val_episodes = 4;
+    qa.batch = batch;
+    qa.window = 1;
+    qa.augment = AugmentConfig::off();
+    qa
+}
+
 /// Pseudo-labels: an inverse model (a track-guided policy trained on the true tracks of 20
 /// demos, `oracle_tracks`) labels the other episodes. On episodes that recorded actions the
 /// labels must be as close to them as the model's validation error says (the model's actions
@@ -363,20 +384,8 @@ fn pseudo_labels_infer_the_videos_actions() {
     pa.batch = 8;
     pa.augment = AugmentConfig::off();
     train_planner(pa, &planner_dir, QUIET).unwrap();
-    let args = |data: &std::path::Path, steps: u64| {
-        let mut qa = PolicyArgs::new(
-            data.to_path_buf(),
-            planner_dir.clone(),
-            Variant::Samtm,
-            loop_cfg(steps, 3e-3),
-        );
-        qa.demos = Some(20);
-        qa.val_episodes = 4;
-        qa.batch = 16;
-        qa.window = 1;
-        qa.augment = AugmentConfig::off();
-        qa
-    };
+    let args =
+        |data: &std::path::Path, steps: u64| pseudo_label_args(data, &planner_dir, steps, 16);
     let idm = tmp.path().join("idm");
     let mut qa = args(&labelled, 300);
     qa.oracle_tracks = true;
@@ -485,17 +494,7 @@ fn pseudo_labels_from_a_file() {
     // Episodes 24..29: after the 20 demos and the 4 validation ones.
     let truth: Vec<_> = files[24..].iter().map(recorded).collect();
     let run = |name: &str, labels: &std::path::Path| {
-        let mut qa = PolicyArgs::new(
-            data.clone(),
-            planner_dir.clone(),
-            Variant::Samtm,
-            loop_cfg(10, 3e-3),
-        );
-        qa.demos = Some(20);
-        qa.val_episodes = 4;
-        qa.batch = 8;
-        qa.window = 1;
-        qa.augment = AugmentConfig::off();
+        let mut qa = pseudo_label_args(&data, &planner_dir, 10, 8);
         qa.pseudo_labels = Some(labels.to_path_buf());
         train_policy(qa, &tmp.path().join(name), QUIET)
     };
