@@ -50,8 +50,7 @@ def load_episode(path):
 def group_features(ep, view, cls, horizons=HORIZONS, with_position=True):
     """(T, F) per-step motion features of one group of tracked points."""
     pts = ep[f"tracks/{view}/points"]
-    if cls is not None:  # None: every tracked point of the view
-        pts = pts[:, ep[f"tracks/{view}/class"] == cls]
+    pts = pts[:, ep[f"tracks/{view}/class"] == cls]
     steps = len(pts)
     if pts.shape[1] == 0:
         return np.zeros((steps, 0), np.float32)

@@ -53,7 +53,7 @@ def main():
                 off = np.stack([s, np.zeros_like(s)], -1)
                 proxy += [m - off, m + off]
                 pc += [c, c]
-            # and class ALL: every point of the view (ridge_labels.py's class None)
+            # and class ALL: every point of the view
             m = pts.mean(1)
             s = np.sqrt(((pts - m[:, None]) ** 2).sum(-1).mean(1))
             off = np.stack([s, np.zeros_like(s)], -1)
