@@ -245,6 +245,16 @@ pub struct PolicyConfig {
     /// the tool's and the cube's let a head fitted on 5 scenes tell those scenes apart.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub head_plan_read_groups: Vec<usize>,
+    /// With `head_plan_groups`: the head also reads, for every group after the first of its
+    /// view (SAMTM's tool and cube beside the gripper on the external view), where the
+    /// group's centroid lies now relative to the centroid of the view's first group (2
+    /// values each). The offset from the gripper to the tool is what a reach has left to
+    /// go, in the image and independent of where the scene lies in it (a shift of the whole
+    /// view leaves it unchanged); with 5 demos alone a head could tell their scenes apart
+    /// by it, with pseudo-labelled videos it has hundreds (findings.md, session 30). A grid
+    /// view has one group, so ATM's grids add nothing.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub head_plan_relative: bool,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -318,7 +328,7 @@ impl PolicyConfig {
     /// `head_plan_groups` 3T values per group.
     pub fn head_track_dim(&self) -> usize {
         if self.head_plan && !self.head_plan_groups.is_empty() {
-            self.plan_groups_read() * self.plan_steps_read() * 3
+            self.plan_groups_read() * self.plan_steps_read() * 3 + 2 * self.plan_relative_groups()
         } else {
             self.total_points() * self.horizon * 2
         }
@@ -345,6 +355,15 @@ impl PolicyConfig {
             self.head_plan_groups.len()
         } else {
             self.head_plan_read_groups.len()
+        }
+    }
+    /// Groups whose centroid the head reads relative to their view's first group
+    /// (`head_plan_relative`: every group but the first of each view; 0 without it).
+    pub fn plan_relative_groups(&self) -> usize {
+        if self.head_plan_relative {
+            self.head_plan_groups.len().saturating_sub(self.num_views)
+        } else {
+            0
         }
     }
     /// Proprio values over all groups.
@@ -477,6 +496,9 @@ impl PolicyConfig {
         }
         if !self.head_plan_groups.is_empty() {
             self.validate_plan_groups()?;
+        }
+        if self.head_plan_relative && self.head_plan_groups.is_empty() {
+            return invalid("policy.head_plan_relative needs head_plan_groups".into());
         }
         if !self.head_plan_steps.is_empty() {
             let steps = &self.head_plan_steps;

@@ -462,7 +462,37 @@ impl TrackPolicy {
                 start += size;
             }
         }
+        if self.cfg.head_plan_relative {
+            parts.extend(self.plan_relative(tracks, b)?);
+        }
         Ok(Tensor::cat(&parts, 1)?)
+    }
+
+    /// `head_plan_relative`: per group after the first of its view, (B, 2), the centroid of
+    /// its points now (the tracks' first step) less the centroid of the view's first group.
+    fn plan_relative(&self, tracks: &[Tensor], b: usize) -> Result<Vec<Tensor>> {
+        let mut parts = Vec::new();
+        let mut sizes = self.cfg.head_plan_groups.iter();
+        for tr in tracks {
+            let n = tr.dim(2)?;
+            let now = tr.narrow(1, 0, 1)?; // (B, 1, n, 2)
+            let mut start = 0;
+            let mut first: Option<Tensor> = None;
+            while start < n {
+                let &size = sizes.next().ok_or_else(|| ModelError::BadInput {
+                    name: "policy tracks (head_plan_relative)",
+                    expected: format!("{} points in all", self.cfg.total_points()),
+                    found: tr.dims().to_vec(),
+                })?;
+                let centroid = now.narrow(2, start, size)?.mean(2)?.reshape((b, 2))?;
+                match &first {
+                    None => first = Some(centroid),
+                    Some(reference) => parts.push(centroid.sub(reference)?),
+                }
+                start += size;
+            }
+        }
+        Ok(parts)
     }
 
     /// Head: (R, tw) CLS outputs (none with `head_plan`), (R, head_track_dim) tracks and, with
@@ -1157,6 +1187,97 @@ mod tests {
             assert!(cfg.validate().is_err(), "{:?}", cfg.head_plan_read_groups);
         }
         cfg.head_plan_read_groups = vec![0];
+        cfg.head_plan_groups.clear();
+        assert!(cfg.validate().is_err());
+    }
+
+    /// `head_plan_relative` appends, per group after its view's first, the offset of the
+    /// group's centroid now from the first group's (here the tool's and the cube's from the
+    /// gripper's on the external view; the wrist grid adds none). A group moved as a whole
+    /// over the horizon then changes the actions, which the displacement summary alone does
+    /// not see; a shift of a whole view changes neither.
+    #[test]
+    fn relative_plan_reads_where_the_groups_lie() {
+        let groups = vec![16, 8, 8, 32];
+        let make = |relative: bool| {
+            plan_head_checkpoint(|p| {
+                p.head_track_norm = true;
+                p.head_plan_groups = groups.clone();
+                p.head_plan_relative = relative;
+            })
+        };
+        let (plain, relative) = (make(false), make(true));
+        let c = relative.policy.config().clone();
+        assert_eq!(
+            c.head_input_dim(),
+            plain.policy.config().head_input_dim() + 4
+        );
+        let b = 2;
+        let (images, tracks, proprio, task) = random_step(&c, b);
+        let with = relative.policy.head_tracks(&tracks, b).expect("relative");
+        let without = plain.policy.head_tracks(&tracks, b).expect("plain");
+        let (with, without) = (
+            with.to_vec2::<f32>().expect("w"),
+            without.to_vec2::<f32>().expect("p"),
+        );
+        let ext: Vec<Vec<Vec<Vec<f32>>>> = (0..b)
+            .map(|i| {
+                let t = tracks[0].i(i).expect("row");
+                (0..c.horizon)
+                    .map(|s| t.i(s).expect("step").to_vec2::<f32>().expect("pts"))
+                    .collect()
+            })
+            .collect();
+        let centroid = |i: usize, range: std::ops::Range<usize>, d: usize| -> f32 {
+            let n = range.len() as f32;
+            range.map(|p| ext[i][0][p][d]).sum::<f32>() / n
+        };
+        for i in 0..b {
+            let n = without[i].len();
+            assert_eq!(&with[i][..n], &without[i][..]);
+            let mut expected = Vec::new();
+            for range in [16..24, 24..32] {
+                for d in 0..2 {
+                    expected.push(centroid(i, range.clone(), d) - centroid(i, 0..16, d));
+                }
+            }
+            for (got, want) in with[i][n..].iter().zip(&expected) {
+                assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+            }
+        }
+        let act = |ck: &Checkpoint, tracks: &[Tensor]| -> Tensor {
+            let x = PolicyStepInput {
+                images: &images,
+                tracks,
+                proprio: &proprio,
+                task: &task,
+            };
+            let mut h = vec![PolicyHistory::new(); b];
+            ck.policy.step(&x, &mut h).expect("step")
+        };
+        // The tool's points moved by 0.1 in x at every step of the horizon.
+        let shift = Tensor::from_vec(
+            (0..c.points_of_view(0))
+                .flat_map(|p| [if (16..24).contains(&p) { 0.1f32 } else { 0.0 }, 0.0])
+                .collect::<Vec<_>>(),
+            (1, 1, c.points_of_view(0), 2),
+            &Device::Cpu,
+        )
+        .expect("shift");
+        let tool_moved = vec![
+            tracks[0].broadcast_add(&shift).expect("moved"),
+            tracks[1].clone(),
+        ];
+        let view_moved: Vec<Tensor> = tracks.iter().map(|t| (t + 0.2).expect("v")).collect();
+        for (ck, sees_the_tool) in [(&plain, false), (&relative, true)] {
+            let base = act(ck, &tracks);
+            assert_eq!(
+                max_abs_diff(&base, &act(ck, &tool_moved)) > 1e-4,
+                sees_the_tool
+            );
+            assert!(max_abs_diff(&base, &act(ck, &view_moved)) < 1e-4);
+        }
+        let mut cfg = c.clone();
         cfg.head_plan_groups.clear();
         assert!(cfg.validate().is_err());
     }

@@ -120,6 +120,7 @@ impl Preset {
                 head_plan_noise: 0.0,
                 head_plan_steps: Vec::new(),
                 head_plan_read_groups: Vec::new(),
+                head_plan_relative: false,
             },
             Preset::SamtmSmall => PolicyConfig {
                 image_size: 128,
@@ -161,6 +162,7 @@ impl Preset {
                 head_plan_noise: 0.0,
                 head_plan_steps: Vec::new(),
                 head_plan_read_groups: Vec::new(),
+                head_plan_relative: false,
             },
         };
         if variant == Variant::Bc {

@@ -332,6 +332,11 @@ struct PolicyCmd {
     /// Default: every group.
     #[arg(long, value_delimiter = ',', requires = "head_plan_summary")]
     head_plan_read_groups: Vec<usize>,
+    /// With --head-plan-summary: the head also reads where each mask group's centroid lies
+    /// now relative to its view's first group (SAMTM's tool and cube against the gripper on
+    /// the external view); a grid view adds nothing.
+    #[arg(long, requires = "head_plan_summary")]
+    head_plan_relative: bool,
     /// Floor of the action std in the normalisation (default 0.01, as for proprio).
     #[arg(long, default_value_t = 0.01)]
     min_action_std: f32,
@@ -449,6 +454,7 @@ fn run_policy(cmd: PolicyCmd) -> anyhow::Result<()> {
     args.head_plan_noise = cmd.head_plan_noise;
     args.head_plan_steps = cmd.head_plan_steps.clone();
     args.head_plan_read_groups = cmd.head_plan_read_groups.clone();
+    args.head_plan_relative = cmd.head_plan_relative;
     args.min_action_std = cmd.min_action_std;
     args.augment = cmd.opts.augment();
     if let Some(p) = &cmd.dims {

@@ -99,6 +99,10 @@ pub struct PolicyArgs {
     /// empty: all).
     #[serde(default)]
     pub head_plan_read_groups: Vec<usize>,
+    /// Sets `PolicyConfig::head_plan_relative` (with the plan summary, the head reads where
+    /// each mask group lies relative to its view's first group).
+    #[serde(default)]
+    pub head_plan_relative: bool,
     /// Diagnosis only: train and validate on the ground-truth tracks of the query points
     /// (what a perfect planner would predict) instead of the frozen planner's. Served, the
     /// checkpoint still runs its planner, so its closed-loop figures are not the oracle's.
@@ -155,6 +159,7 @@ impl PolicyArgs {
             head_plan_noise: 0.0,
             head_plan_steps: Vec::new(),
             head_plan_read_groups: Vec::new(),
+            head_plan_relative: false,
             oracle_tracks: false,
             oracle_tracks_in_training: false,
             pseudo_labels: None,
@@ -329,6 +334,7 @@ fn resolve_config(
     if args.head_plan_summary {
         policy.head_plan_groups = plan_groups(&cfg);
     }
+    policy.head_plan_relative |= args.head_plan_relative;
     let ep = &set.episodes[0];
     let proprio_dim = ep.proprio_dim();
     let groups = policy.proprio_dim();

@@ -355,6 +355,7 @@ pub fn tiny_policy() -> PolicyConfig {
         head_plan_noise: 0.0,
         head_plan_steps: Vec::new(),
         head_plan_read_groups: Vec::new(),
+        head_plan_relative: false,
     }
 }
 
