@@ -5,7 +5,11 @@
 //! Step 0 is the query point itself in the ground truth, so its error is what the policy's
 //! head loses of the current positions by reading them through the planner.
 //!
-//! `cargo run --release -p samtm-train --example planner_track_error -- CHECKPOINT_DIR EPISODE_DIR FIRST COUNT`
+//! `cargo run --release -p samtm-train --example planner_track_error -- CHECKPOINT_DIR EPISODE_DIR FIRST COUNT [train|val]`
+//!
+//! With `train` or `val`, only the episodes of FIRST..FIRST+COUNT on that side of the planner's
+//! own split (`samtm-train planner`'s default: 10 % validation, seed 0, over all episodes of
+//! EPISODE_DIR): how much better the planner knows the videos it was trained on.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -15,6 +19,7 @@ use samtm_models::Checkpoint;
 use samtm_train::episodes::EpisodeSet;
 use samtm_train::image_ops::{push_chw, rgb_to_f32};
 use samtm_train::queries::{query_seed, Queries, QueryBuilder};
+use samtm_train::split::split_episodes;
 
 /// Per horizon step: summed squared px error of the planner, of "standing still", and weight.
 #[derive(Default)]
@@ -31,16 +36,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = PathBuf::from(args.next().ok_or(usage)?);
     let first: usize = args.next().ok_or(usage)?.parse()?;
     let count: usize = args.next().ok_or(usage)?.parse()?;
+    let side = args.next();
     let dev = Device::Cpu;
     let ck = Checkpoint::load(&ckpt, &dev)?;
     let pc = &ck.config.planner;
     let (size, horizon) = (pc.image_size, pc.horizon);
-    let set = EpisodeSet::open_dir(&dir, Some(first + count))?;
+    let set = EpisodeSet::open_dir(&dir, None)?;
+    let split = split_episodes(set.len(), 0.1, 0);
+    let chosen = |e: usize| match side.as_deref() {
+        Some("train") => split.train.contains(&e),
+        Some("val") => split.val.contains(&e),
+        _ => true,
+    };
     let mut queries = QueryBuilder::new(ck.config.sampling.clone())?;
     let n = queries.points_per_view();
     let mut acc: BTreeMap<(usize, u8), Errors> = BTreeMap::new();
     let (mut q, mut rgb) = (Queries::default(), Vec::new());
-    for e in first..(first + count).min(set.len()) {
+    let mut used = 0;
+    for e in (first..(first + count).min(set.len())).filter(|&e| chosen(e)) {
+        used += 1;
         let ep = &set.episodes[e];
         for v in 0..ep.num_views() {
             let view = ep.view(v).ok_or("no view")?;
@@ -97,9 +111,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     println!(
-        "{}: episodes {first}..{}, RMS error in px (planner / still)",
+        "{}: episodes {first}..{} ({used} of them, {}), RMS error in px (planner / still)",
         ckpt.display(),
-        first + count
+        first + count,
+        side.as_deref().unwrap_or("all")
     );
     for (
         (v, l),
