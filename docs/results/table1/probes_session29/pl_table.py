@@ -1,9 +1,10 @@
 """Session 29's table: BC, ATM and SAMTM on 5 demos + 242 pseudo-labelled videos (the ridge
 labels), on Table 1's episodes (seeds 100000-100039, horizon 150), three training seeds each.
 
-    T=/work/data/t29 python pl_table.py
+    T=/work/data/t29 T30=/work/data/t30 python pl_table.py
 
-Reads $T/table-NAME/ (evaluate's output) for the runs below, writes into
+Reads $T/table-NAME/ (evaluate's output; $T30 for BC's seeds 1 and 2, session 30's run_d.sh)
+for the runs below, writes into
 docs/results/table1/: pl_table.md and pl_table.json (success per training seed, pooled with
 its Wilson interval, the training run's validation), episodes_pl/NAME.json (the per-episode
 records without their per-step traces and latencies) and pl_success.png (success per method beside the paper's).
@@ -19,17 +20,24 @@ sys.path.insert(0, os.path.join(HERE, "../../../../integrations/maniskill/eval")
 from wilson import wilson_interval  # noqa: E402
 
 T = os.environ.get("T", "/work/data/t29")
+T30 = os.environ.get("T30", "/work/data/t30")
 PAPER = {"bc": 0.225, "atm": 0.550, "samtm": 0.650}
 ROWS = [  # method, label, runs (training seeds 0, 1, 2)
-    ("bc", "BC (tracks zeroed)", ["rlbc"]),
+    ("bc", "BC (tracks zeroed)", ["rlbc", "t30:rlbcs1", "t30:rlbcs2"]),
     ("atm", "ATM (grid points)", ["rlatmh", "rlatmhs1", "rlatmhs2"]),
     ("samtm", "SAMTM (mask points)", ["rlbgh", "rlbghs1", "rlbghs2"]),
 ]
 
 
-def validation(name):
+def where(run):
+    """(data folder, run name) of a ROWS entry: NAME in $T, t30:NAME in $T30."""
+    return (T30, run[4:]) if run.startswith("t30:") else (T, run)
+
+
+def validation(run):
+    folder, name = where(run)
     try:
-        log = open(f"{T}/policy-{name}.log").read()
+        log = open(f"{folder}/policy-{name}.log").read()
     except OSError:
         return None
     m = re.findall(r"validation action MSE ([0-9.]+)", log)
@@ -43,8 +51,9 @@ def main():
            "|---|---|---|---|---|---|---|"]
     for key, label, runs in ROWS:
         cells, s_all, n_all, vals = [], 0, 0, []
-        for name in runs:
-            path = f"{T}/table-{name}/summary.json"
+        for run in runs:
+            folder, name = where(run)
+            path = f"{folder}/table-{name}/summary.json"
             if not os.path.exists(path):
                 cells.append("missing")
                 continue
@@ -52,15 +61,15 @@ def main():
             cells.append(f"{s['successes']}/{s['episodes']}")
             s_all += s["successes"]; n_all += s["episodes"]
             eps = []
-            for f in sorted(os.listdir(f"{T}/table-{name}/episodes")):
-                d = json.load(open(f"{T}/table-{name}/episodes/{f}"))
+            for f in sorted(os.listdir(f"{folder}/table-{name}/episodes")):
+                d = json.load(open(f"{folder}/table-{name}/episodes/{f}"))
                 for k in ("trace", "latencies_us", "phases_us", "service_us"):  # per step
                     d.pop(k, None)
                 eps.append(d)
             with open(f"{OUT}/episodes_pl/{name}.json.tmp", "w") as f:
                 json.dump(eps, f, indent=1)
             os.replace(f"{OUT}/episodes_pl/{name}.json.tmp", f"{OUT}/episodes_pl/{name}.json")
-            vals.append(validation(name))
+            vals.append(validation(run))
         cells += ["not run"] * (3 - len(cells))
         lo, hi = wilson_interval(s_all, n_all) if n_all else (None, None)
         pooled = f"{s_all}/{n_all} = {s_all / n_all:.3f} [{lo:.2f}, {hi:.2f}]" if n_all else "-"
