@@ -366,6 +366,20 @@ impl PolicyConfig {
             0
         }
     }
+    /// `head_plan_groups` as (view, first point within the view, size), in order; empty
+    /// without groups. `validate` keeps every group inside one view.
+    pub fn plan_group_spans(&self) -> Vec<(usize, usize, usize)> {
+        let mut spans = Vec::with_capacity(self.head_plan_groups.len());
+        let (mut view, mut start) = (0, 0);
+        for &size in &self.head_plan_groups {
+            if start >= self.points_of_view(view) {
+                (view, start) = (view + 1, 0);
+            }
+            spans.push((view, start, size));
+            start += size;
+        }
+        spans
+    }
     /// Proprio values over all groups.
     pub fn proprio_dim(&self) -> usize {
         self.proprio_dims.iter().sum()

@@ -427,40 +427,30 @@ impl TrackPolicy {
         let steps: Vec<u32> = self.cfg.head_plan_steps.iter().map(|&i| i as u32).collect();
         let mut parts = Vec::with_capacity(2 * self.cfg.head_plan_groups.len());
         let read = &self.cfg.head_plan_read_groups;
-        let mut groups = self.cfg.head_plan_groups.iter().enumerate();
-        for tr in tracks {
-            let n = tr.dim(2)?;
-            let mut start = 0;
-            while start < n {
-                let (g, &size) = groups.next().ok_or_else(|| ModelError::BadInput {
-                    name: "policy tracks (head_plan_groups)",
-                    expected: format!("{} points in all", self.cfg.total_points()),
-                    found: tr.dims().to_vec(),
-                })?;
-                if !read.is_empty() && !read.contains(&g) {
-                    start += size;
-                    continue;
-                }
-                let pos = tr.narrow(2, start, size)?; // (B, T, n, 2)
-                let centroid = pos.mean_keepdim(2)?; // (B, T, 1, 2)
-                let moved = centroid.broadcast_sub(&centroid.narrow(1, 0, 1)?)?;
-                let spread = pos
-                    .broadcast_sub(&centroid)?
-                    .sqr()?
-                    .sum(3)?
-                    .mean(2)?
-                    .sqrt()?; // (B, T)
-                let spread = spread.broadcast_sub(&spread.narrow(1, 0, 1)?)?;
-                let (moved, spread) = if steps.is_empty() {
-                    (moved, spread)
-                } else {
-                    let ix = Tensor::new(steps.as_slice(), tr.device())?;
-                    (moved.index_select(&ix, 1)?, spread.index_select(&ix, 1)?)
-                };
-                parts.push(moved.reshape((b, t * 2))?);
-                parts.push(spread);
-                start += size;
+        // `check_step` has checked the tracks' shapes against the views' point counts.
+        for (g, (v, start, size)) in self.cfg.plan_group_spans().into_iter().enumerate() {
+            if !read.is_empty() && !read.contains(&g) {
+                continue;
             }
+            let tr = &tracks[v];
+            let pos = tr.narrow(2, start, size)?; // (B, T, n, 2)
+            let centroid = pos.mean_keepdim(2)?; // (B, T, 1, 2)
+            let moved = centroid.broadcast_sub(&centroid.narrow(1, 0, 1)?)?;
+            let spread = pos
+                .broadcast_sub(&centroid)?
+                .sqr()?
+                .sum(3)?
+                .mean(2)?
+                .sqrt()?; // (B, T)
+            let spread = spread.broadcast_sub(&spread.narrow(1, 0, 1)?)?;
+            let (moved, spread) = if steps.is_empty() {
+                (moved, spread)
+            } else {
+                let ix = Tensor::new(steps.as_slice(), tr.device())?;
+                (moved.index_select(&ix, 1)?, spread.index_select(&ix, 1)?)
+            };
+            parts.push(moved.reshape((b, t * 2))?);
+            parts.push(spread);
         }
         if self.cfg.head_plan_relative {
             parts.extend(self.plan_relative(tracks, b)?);
@@ -472,24 +462,16 @@ impl TrackPolicy {
     /// its points now (the tracks' first step) less the centroid of the view's first group.
     fn plan_relative(&self, tracks: &[Tensor], b: usize) -> Result<Vec<Tensor>> {
         let mut parts = Vec::new();
-        let mut sizes = self.cfg.head_plan_groups.iter();
-        for tr in tracks {
-            let n = tr.dim(2)?;
-            let now = tr.narrow(1, 0, 1)?; // (B, 1, n, 2)
-            let mut start = 0;
-            let mut first: Option<Tensor> = None;
-            while start < n {
-                let &size = sizes.next().ok_or_else(|| ModelError::BadInput {
-                    name: "policy tracks (head_plan_relative)",
-                    expected: format!("{} points in all", self.cfg.total_points()),
-                    found: tr.dims().to_vec(),
-                })?;
-                let centroid = now.narrow(2, start, size)?.mean(2)?.reshape((b, 2))?;
-                match &first {
-                    None => first = Some(centroid),
-                    Some(reference) => parts.push(centroid.sub(reference)?),
-                }
-                start += size;
+        let mut first: Option<(usize, Tensor)> = None;
+        for (v, start, size) in self.cfg.plan_group_spans() {
+            let centroid = tracks[v]
+                .narrow(1, 0, 1)?
+                .narrow(2, start, size)?
+                .mean(2)?
+                .reshape((b, 2))?;
+            match &first {
+                Some((view, reference)) if *view == v => parts.push(centroid.sub(reference)?),
+                _ => first = Some((v, centroid)),
             }
         }
         Ok(parts)
