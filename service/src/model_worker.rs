@@ -90,27 +90,11 @@ fn run_job<E: Engine>(engine: &mut E, job: &mut Job<E::State>) {
                 .ok_or_else(|| EngineError::Input("query points missing".into()))?;
             inputs.push(EngineInput { step, query_points });
         }
-        // The whole pass runs on the compute pool: its parallel loops then split between the
-        // pool's threads without waking this thread for each of them (one hand-off each way
-        // per pass instead of one per loop: an ACT step 59-65 -> 50-56 ms on 2 cores). The
-        // pass's time outside the engine's own stages (the two hand-offs, chiefly) goes to its
-        // last stage, so that the stages add up to the pass.
-        let (states, out) = (&mut job.states, &mut job.out);
-        let started = std::time::Instant::now();
-        let mut result = if job.observe_only {
-            rayon::scope(|_| engine.observe(&inputs, states))
+        if job.observe_only {
+            engine.observe(&inputs, &mut job.states)
         } else {
-            rayon::scope(|_| engine.run(&inputs, states, out))
-        };
-        if let Ok(t) = &mut result {
-            let inside =
-                u64::from(t.preprocess_us) + u64::from(t.planner_us) + u64::from(t.policy_us);
-            let handoff = (started.elapsed().as_micros() as u64).saturating_sub(inside);
-            t.policy_us = t
-                .policy_us
-                .saturating_add(handoff.min(u64::from(u32::MAX)) as u32);
+            engine.run(&inputs, &mut job.states, &mut job.out)
         }
-        result
     }));
     job.result = result.unwrap_or_else(|_| {
         Err(EngineError::Model(
