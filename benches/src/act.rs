@@ -64,7 +64,7 @@ pub enum ServeWait {
     /// Both sleep on their events; the client wakes on a timer just before the response is
     /// due (`ClientConfig::anticipate`, the default).
     Block,
-    /// Both sleep on their events; the client until the service notifies it.
+    /// Both sleep on their events; the client until the service notifies it after the send.
     BlockPlain,
     /// Both spin.
     Poll,
@@ -352,7 +352,25 @@ fn serve_overhead(
         }
         Ok(rows)
     })();
+    stop(&mut child);
+    result
+}
+
+/// Stops the service with SIGTERM (so it ends cleanly and writes its timeline, if any), or
+/// kills it after 10 s.
+fn stop(child: &mut std::process::Child) {
+    // SAFETY: kill(2) on our own child's pid; no memory is involved.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let deadline = Instant::now() + std::time::Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if let Ok(Some(_)) = child.try_wait() {
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
     let _ = child.kill();
     let _ = child.wait();
-    result
 }

@@ -24,6 +24,7 @@ use samtm_shm_schemas::ports::{self, EventService, StepService};
 use samtm_shm_schemas::service_to_client::{
     RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN, RESP_FLAG_REPLAYED,
 };
+use samtm_shm_schemas::timeline::{self, Mark};
 use samtm_shm_schemas::{
     domain, names, RequestHeader, RequestKind, ResponseHeader, Status, NUM_METRICS,
     PROTOCOL_VERSION,
@@ -148,6 +149,15 @@ fn fresh_session_id() -> u64 {
             .map_or(0, |d| d.as_nanos()),
     );
     h.finish() | 1
+}
+
+impl Drop for Client {
+    /// Writes the timeline's marks (only with the `timeline` feature and `$SAMTM_TIMELINE`).
+    fn drop(&mut self) {
+        if let Err(e) = timeline::dump() {
+            tracing::warn!(error = %e, "writing the timeline failed");
+        }
+    }
 }
 
 impl Client {
@@ -414,7 +424,7 @@ impl Client {
         out: &mut StepResult,
         started: Instant,
     ) -> Result<(), StepError> {
-        let pending = self.send_initialised(request)?;
+        let pending = self.send_initialised(request, Some(self.next_step))?;
         self.finish_step(&pending, out, started)
     }
 
@@ -459,9 +469,11 @@ impl Client {
             false => None,
         };
         let plan = ServiceTimes::plan(expected, self.config.spin_before_sleep);
-        let response = self.wait(pending, plan)?;
+        let step = self.next_step;
+        let response = self.wait(pending, plan, Some(step))?;
         let result = decode_step(&response, out);
         drop(response);
+        timeline::mark(Mark::ClientDone, step);
         result?;
         if !out.replayed {
             let service = out.timings_us[samtm_shm_schemas::Stage::Total as usize];
@@ -496,7 +508,7 @@ impl Client {
             ..RequestHeader::default()
         };
         let pending = self.send_header_only(header)?;
-        let response = self.wait(&pending, self.short_wait())?;
+        let response = self.wait(&pending, self.short_wait(), None)?;
         check_status(response.user_header())?;
         let mut health = Health::default();
         let bytes = response.payload();
@@ -520,7 +532,7 @@ impl Client {
             ..RequestHeader::default()
         };
         let pending = self.send_header_only(header)?;
-        let response = self.wait(&pending, self.short_wait())?;
+        let response = self.wait(&pending, self.short_wait(), None)?;
         check_status(response.user_header())?;
         self.start_pending = true;
         self.next_step = 0;
@@ -533,7 +545,7 @@ impl Client {
         // SAFETY: the payload slice is empty, so there is no byte to initialise.
         #[allow(unsafe_code)]
         let request = unsafe { request.assume_init() };
-        self.send_initialised(request)
+        self.send_initialised(request, None)
     }
 
     /// Loans a request of `len` bytes carrying `header` (with this client's wake-up flags).
@@ -553,18 +565,28 @@ impl Client {
         Ok(request)
     }
 
-    fn send_initialised(&mut self, request: LoanedRequest) -> Result<Pending, StepError> {
+    /// Sends a written request and notifies the service (`step`: the step's index for the
+    /// timeline; None for health and end-session).
+    fn send_initialised(
+        &mut self,
+        request: LoanedRequest,
+        step: Option<u64>,
+    ) -> Result<Pending, StepError> {
+        let mark = |m| mark_step(step, m);
         // Forget wake-ups of earlier responses before waiting for this one (a syscall: only
         // blocking clients are woken, so only they drain).
         if self.config.wait == ClientWait::Blocking {
             let _ = self.listener.try_wait(|_| {});
         }
+        mark(Mark::ClientSend);
         let pending = request
             .send()
             .map_err(|e| StepError::Ipc(format!("send: {e:?}")))?;
+        mark(Mark::ClientSent);
         if self.config.notify_service {
             let _ = self.notifier.notify();
         }
+        mark(Mark::ClientNotified);
         Ok(pending)
     }
 
@@ -573,7 +595,14 @@ impl Client {
         ServiceTimes::plan(None, self.config.spin_before_sleep)
     }
 
-    fn wait(&self, pending: &Pending, plan: WaitPlan) -> Result<Resp, StepError> {
+    /// Waits for the response to `pending` as `plan` says (`step`: a step's, for the timeline).
+    fn wait(
+        &self,
+        pending: &Pending,
+        plan: WaitPlan,
+        step: Option<u64>,
+    ) -> Result<Resp, StepError> {
+        let mark = |m| mark_step(step, m);
         let sent = Instant::now();
         let sleep_until = sent + plan.sleep;
         let spin_until = sent + plan.spin_until;
@@ -588,7 +617,10 @@ impl Client {
         }
         loop {
             match pending.receive() {
-                Ok(Some(response)) => return Ok(response),
+                Ok(Some(response)) => {
+                    mark(Mark::ClientReceived);
+                    return Ok(response);
+                }
                 Ok(None) => {}
                 Err(e) => return Err(StepError::Ipc(format!("receive: {e:?}"))),
             }
@@ -620,7 +652,9 @@ impl Client {
                         until = until.min(sleep_until);
                     }
                     let timeout = until.saturating_duration_since(now);
-                    match self.listener.timed_wait(|_| {}, timeout) {
+                    let woken = self.listener.timed_wait(|_| {}, timeout);
+                    mark(Mark::ClientWoken);
+                    match woken {
                         Ok(_) => {}
                         // EINTR. SIGINT / SIGTERM (iceoryx2's handler notes them) end the step
                         // as before; anything else, e.g. this process stopped and continued
@@ -637,6 +671,13 @@ impl Client {
                 }
             }
         }
+    }
+}
+
+/// A timeline mark for a step's request (health and end-session requests have none).
+fn mark_step(step: Option<u64>, mark: Mark) {
+    if let Some(step) = step {
+        timeline::mark(mark, step);
     }
 }
 

@@ -17,6 +17,7 @@ use samtm_shm_schemas::payload::{write_f32s, ResponseLayout};
 use samtm_shm_schemas::service_to_client::{
     RESP_FLAG_HAS_TRACKS, RESP_FLAG_MODEL_RAN, RESP_FLAG_REPLAYED,
 };
+use samtm_shm_schemas::timeline::{self, Mark};
 use samtm_shm_schemas::validate::{self, StepRef, TaskRef};
 use samtm_shm_schemas::{
     domain, Metric, RequestHeader, RequestKind, ResponseHeader, Stage, Status, MAX_RESPONSE_BYTES,
@@ -243,6 +244,9 @@ impl<E: Engine> Server<E> {
                 };
                 received = true;
                 spin_until = Instant::now(); // what a wake-up announced has come
+                if request.user_header().kind == RequestKind::Step as u32 {
+                    timeline::mark(Mark::ServiceReceived, request.user_header().step_index);
+                }
                 self.handle(request, Instant::now());
             }
             if let Some(job) = self.executor.finished(false) {
@@ -290,7 +294,10 @@ impl<E: Engine> Server<E> {
                         .wait_for_requests(timeout.max(Duration::from_micros(1)))
                     {
                         // A client's wake-up: its request is sent or follows (a pre-wake).
-                        Ok(true) => spin_until = Instant::now() + wake_spin,
+                        Ok(true) => {
+                            timeline::mark(Mark::ServiceWoken, u64::MAX);
+                            spin_until = Instant::now() + wake_spin;
+                        }
                         Ok(false) => {}
                         Err(e) => {
                             // EINTR from SIGTERM/SIGINT lands here; the next housekeeping stops.
@@ -302,6 +309,9 @@ impl<E: Engine> Server<E> {
             }
         }
         self.run_pending();
+        if let Err(e) = timeline::dump() {
+            warn!(error = %e, "writing the timeline failed");
+        }
         info!(name = %self.config.name, requests = self.metrics.get(Metric::Requests),
               "service stopped");
         Ok(())
@@ -780,6 +790,9 @@ impl<E: Engine> Server<E> {
                 .add(Metric::ModelSteps, self.batch.len() as u64);
         }
         let ran = Instant::now();
+        for p in &self.batch {
+            timeline::mark(Mark::ModelDone, p.request.user_header().step_index);
+        }
         let result = std::mem::replace(&mut job.result, Ok(EngineTimings::default()));
         let mut states = std::mem::take(&mut job.states);
         let mut before = std::mem::take(&mut self.batch_before);
@@ -1039,12 +1052,20 @@ impl<E: Engine> Server<E> {
         let flags = request.user_header().flags;
         let listener = request.user_header().listener_id_u128();
         resp.timings_us[Stage::Total as usize] = us(received.elapsed());
+        let step = (resp.kind == RequestKind::Step as u32).then_some(resp.step_index);
+        let mark = |m| {
+            if let Some(step) = step {
+                timeline::mark(m, step);
+            }
+        };
         match request.loan_slice_uninit(body.len()) {
             Ok(mut loan) => {
+                mark(Mark::ServiceLoaned);
                 *loan.user_header_mut() = *resp;
                 if let Err(e) = loan.write_from_slice(body).send() {
                     debug!(?e, "sending a response failed (client gone?)");
                 }
+                mark(Mark::ServiceSent);
             }
             Err(e) => warn!(?e, "loaning a response failed"),
         }
@@ -1060,6 +1081,7 @@ impl<E: Engine> Server<E> {
         drop(request);
         if flags & FLAG_NOTIFY != 0 {
             self.transport.notify(listener);
+            mark(Mark::ServiceNotified);
         }
     }
 }

@@ -15,6 +15,7 @@ pub mod names;
 pub mod payload;
 pub mod ports;
 pub mod service_to_client;
+pub mod timeline;
 pub mod validate;
 
 pub use client_to_service::{RequestHeader, RequestKind, ViewDesc, ViewRole};
