@@ -572,7 +572,7 @@ impl Client {
         request: LoanedRequest,
         step: Option<u64>,
     ) -> Result<Pending, StepError> {
-        let mark = |m| mark_step(step, m);
+        let mark = |m| timeline::mark_step(step, m);
         // Forget wake-ups of earlier responses before waiting for this one (a syscall: only
         // blocking clients are woken, so only they drain).
         if self.config.wait == ClientWait::Blocking {
@@ -602,7 +602,7 @@ impl Client {
         plan: WaitPlan,
         step: Option<u64>,
     ) -> Result<Resp, StepError> {
-        let mark = |m| mark_step(step, m);
+        let mark = |m| timeline::mark_step(step, m);
         let sent = Instant::now();
         let sleep_until = sent + plan.sleep;
         let spin_until = sent + plan.spin_until;
@@ -671,13 +671,6 @@ impl Client {
                 }
             }
         }
-    }
-}
-
-/// A timeline mark for a step's request (health and end-session requests have none).
-fn mark_step(step: Option<u64>, mark: Mark) {
-    if let Some(step) = step {
-        timeline::mark(mark, step);
     }
 }
 

@@ -1053,11 +1053,7 @@ impl<E: Engine> Server<E> {
         let listener = request.user_header().listener_id_u128();
         resp.timings_us[Stage::Total as usize] = us(received.elapsed());
         let step = (resp.kind == RequestKind::Step as u32).then_some(resp.step_index);
-        let mark = |m| {
-            if let Some(step) = step {
-                timeline::mark(m, step);
-            }
-        };
+        let mark = |m| timeline::mark_step(step, m);
         match request.loan_slice_uninit(body.len()) {
             Ok(mut loan) => {
                 mark(Mark::ServiceLoaned);

@@ -102,6 +102,15 @@ pub fn mark(mark: Mark, step: u64) {
     let _ = (mark, step);
 }
 
+/// Records `mark` for a request that is a step's (`Some(index)`); nothing for the others
+/// (health, end-session), which have no step index to merge by.
+#[inline(always)]
+pub fn mark_step(step: Option<u64>, mark: Mark) {
+    if let Some(step) = step {
+        self::mark(mark, step);
+    }
+}
+
 /// Appends this process's marks to `$SAMTM_TIMELINE/<pid>.tsv` and forgets them (nothing
 /// without the feature or the variable).
 pub fn dump() -> std::io::Result<()> {
