@@ -9,13 +9,14 @@ use iceoryx2::identifiers::{UniqueNodeId, UniqueServerId};
 use iceoryx2::node::{Node, NodeBuilder, NodeState, NodeView};
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client as IpcClient;
-use iceoryx2::port::listener::{Listener, ListenerWaitError};
-use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::listener::{Listener, ListenerCreateError, ListenerWaitError};
+use iceoryx2::port::notifier::{Notifier, NotifierCreateError};
 use iceoryx2::prelude::SignalHandlingMode;
 use iceoryx2::prelude::{ipc, AllocationStrategy, CallbackProgression, PortFactory};
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::request_mut_uninit::RequestMutUninit;
 use iceoryx2::response::Response;
+use iceoryx2::service::port_factory::client::ClientCreateError;
 use samtm_shm_schemas::client_to_service::{
     FLAG_EPISODE_START, FLAG_NOTIFY, FLAG_OVERRIDE_DECAY, FLAG_WANT_TRACKS,
 };
@@ -139,6 +140,42 @@ fn ipc_err(what: &str, e: impl std::fmt::Debug) -> ConnectError {
     ConnectError::Ipc(format!("{what}: {e:?}"))
 }
 
+/// Creates the ports of a connecting client within its connect timeout.
+struct PortSlots<'a> {
+    name: &'a str,
+    deadline: Instant,
+    timeout: Duration,
+}
+
+impl PortSlots<'_> {
+    /// Creates one port, trying again while the service has no free slot for it. A full
+    /// service is often a passing state: a killed client's slots stay taken until the service
+    /// cleans up after it (every 250 ms), and a client started right after a kill must not
+    /// fail for that.
+    fn create<T, E: std::fmt::Debug>(
+        &self,
+        what: &'static str,
+        is_full: impl Fn(&E) -> bool,
+        mut create: impl FnMut() -> Result<T, E>,
+    ) -> Result<T, ConnectError> {
+        loop {
+            match create() {
+                Ok(port) => return Ok(port),
+                Err(e) if !is_full(&e) => return Err(ipc_err(what, e)),
+                Err(_) if Instant::now() >= self.deadline => {
+                    return Err(ConnectError::Full {
+                        name: self.name.to_owned(),
+                        what,
+                        limit: ports::MAX_CLIENTS,
+                        timeout: self.timeout,
+                    })
+                }
+                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+            }
+        }
+    }
+}
+
 fn fresh_session_id() -> u64 {
     use std::hash::{BuildHasher, Hasher};
     let mut h = std::collections::hash_map::RandomState::new().build_hasher();
@@ -179,21 +216,38 @@ impl Client {
         let step_service = ports::open_step_service(&node, &config.name)?;
         let request_ready = ports::open_request_ready(&node, &config.name)?;
         let response_ready = ports::open_response_ready(&node, &config.name)?;
-        let port = step_service
-            .client_builder()
-            .initial_max_slice_len(config.initial_request_bytes.max(1))
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(|e| ipc_err("client port", e))?;
-        let notifier = request_ready
-            .notifier_builder()
-            .default_event_id(ports::request_ready_id())
-            .create()
-            .map_err(|e| ipc_err("request-ready notifier", e))?;
-        let listener = response_ready
-            .listener_builder()
-            .create()
-            .map_err(|e| ipc_err("response-ready listener", e))?;
+        let slots = PortSlots {
+            name: &config.name,
+            deadline: Instant::now() + config.connect_timeout,
+            timeout: config.connect_timeout,
+        };
+        let port = slots.create(
+            "client port",
+            |e| *e == ClientCreateError::ExceedsMaxSupportedClients,
+            || {
+                step_service
+                    .client_builder()
+                    .initial_max_slice_len(config.initial_request_bytes.max(1))
+                    .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                    .create()
+            },
+        )?;
+        let notifier = slots.create(
+            "request-ready notifier",
+            |e| *e == NotifierCreateError::ExceedsMaxSupportedNotifiers,
+            || {
+                request_ready
+                    .notifier_builder()
+                    .default_event_id(ports::request_ready_id())
+                    .create()
+            },
+        )?;
+        let listener = slots.create(
+            "response-ready listener",
+            |e| *e == ListenerCreateError::ExceedsMaxSupportedListeners,
+            || response_ready.listener_builder().create(),
+        )?;
+        let connect_left = slots.deadline.saturating_duration_since(Instant::now());
         let listener_id = listener.id().value();
         let mut client = Self {
             config,
@@ -212,7 +266,7 @@ impl Client {
             next_step: 0,
             service_times: ServiceTimes::default(),
         };
-        client.wait_for_service(client.config.connect_timeout)?;
+        client.wait_for_service(connect_left)?;
         Ok(client)
     }
 

@@ -14,6 +14,21 @@ pub enum ConnectError {
     /// The services exist with other types or limits (another protocol version?).
     #[error(transparent)]
     Ports(#[from] samtm_shm_schemas::ports::PortsError),
+    /// The service had no free slot for this client's ports within the connect timeout: as
+    /// many clients as it takes are connected (or killed ones not yet cleaned up after).
+    #[error(
+        "samtm service {name:?} is full: no free {what} (at most {limit} clients) within {timeout:?}"
+    )]
+    Full {
+        /// Instance name.
+        name: String,
+        /// The port that found no slot.
+        what: &'static str,
+        /// Most clients at once.
+        limit: usize,
+        /// Connect timeout.
+        timeout: Duration,
+    },
     /// No service answered within the connect timeout.
     #[error("no samtm service {name:?} appeared within {timeout:?}")]
     Timeout {

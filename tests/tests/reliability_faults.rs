@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use reliability_support::*;
-use samtm_client::{EpisodeOptions, Metric, StepError};
+use samtm_client::{Client, ClientConfig, ConnectError, EpisodeOptions, Metric, StepError};
 use samtm_tests::{connect, proprio_dim, unique_domain, ClientProcess, SyntheticEpisode};
 
 fn count(var: &str, default: usize) -> usize {
@@ -349,6 +349,60 @@ fn sigterm_and_sigint_exit_cleanly_without_stale_files() {
         );
         assert!(left.is_empty(), "{tag}: stale files {left:?}");
     }
+}
+
+#[test]
+fn a_full_service_gives_a_typed_error_and_admits_a_client_once_a_slot_frees() {
+    let domain = unique_domain("crowded");
+    let name = "crowded";
+    let _service = ReadyService::start(&domain, name, &[]);
+    let mut clients: Vec<Client> = (0..samtm_shm_schemas::ports::MAX_CLIENTS)
+        .map(|_| connect(&domain, name).unwrap())
+        .collect();
+    let config = |timeout| ClientConfig {
+        name: name.to_owned(),
+        domain: Some(domain.clone()),
+        connect_timeout: timeout,
+        ..ClientConfig::default()
+    };
+    let started = Instant::now();
+    let refused = Client::connect(config(Duration::from_millis(300)));
+    let waited = started.elapsed();
+    let message = match refused {
+        Err(e @ ConnectError::Full { .. }) => e.to_string(),
+        other => panic!("expected ConnectError::Full, got {other:?}"),
+    };
+    assert!(message.contains("is full"), "{message}");
+    assert!(
+        waited >= Duration::from_millis(300),
+        "gave up after {waited:?}"
+    );
+    // A slot freed while the next client waits: it gets in and is served. (A client is not
+    // Send: the waiting one lives and dies on its own thread.)
+    let (admitted_at, freed_at) = std::thread::scope(|scope| {
+        let waiter = scope.spawn(|| {
+            let mut client = Client::connect(config(Duration::from_secs(20)))?;
+            let admitted_at = Instant::now();
+            let mut ep = SyntheticEpisode::new(5, proprio_dim());
+            ep.render(0);
+            let views = ep.views();
+            client
+                .step(&ep.observation(&views, false))
+                .map_err(|e| anyhow::anyhow!("step after admission: {e}"))?;
+            anyhow::Ok(admitted_at)
+        });
+        std::thread::sleep(Duration::from_millis(200));
+        let freed_at = Instant::now();
+        drop(clients.pop());
+        (waiter.join().unwrap().unwrap(), freed_at)
+    });
+    eprintln!(
+        "FIGURE full: {} clients; the next one refused with \"{message}\" after {:.0} ms; \
+         admitted {:.0} ms after a slot freed",
+        clients.len() + 1,
+        waited.as_secs_f64() * 1e3,
+        admitted_at.duration_since(freed_at).as_secs_f64() * 1e3
+    );
 }
 
 /// What is corrupted, the file the error must name, how.

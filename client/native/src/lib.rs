@@ -182,6 +182,7 @@ fn connect_code(e: &ConnectError) -> i32 {
         ConnectError::VersionMismatch { .. } | ConnectError::Ports(_) => SAMTM_ERR_VERSION,
         ConnectError::Domain(_) => SAMTM_ERR_INVALID_INPUT,
         ConnectError::Ipc(_) => SAMTM_ERR_IPC,
+        ConnectError::Full { .. } => SAMTM_ERR_REJECTED,
     }
 }
 

@@ -40,7 +40,7 @@ class InvalidInput(SamtmError):
 
 
 class Rejected(SamtmError):
-    """The service refused the request (too many sessions, shutting down)."""
+    """The service refused the client or the request (full, too many sessions, shutting down)."""
 
 
 class UnknownSession(Rejected):

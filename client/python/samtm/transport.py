@@ -12,7 +12,7 @@ from typing import Any
 
 import iceoryx2 as iox2
 
-from .errors import ServiceNotFound, VersionMismatch
+from .errors import Rejected, ServiceNotFound, VersionMismatch
 from .schema import RequestHeader, ResponseHeader
 
 # Open errors that mean "not there (yet)": retried until the connect timeout.
@@ -58,18 +58,28 @@ class Ports:
         self.step_service = self._retry(self._open_step, deadline)
         self.request_ready = self._retry(lambda: self._open_event("request_ready"), deadline)
         self.response_ready = self._retry(lambda: self._open_event("response_ready"), deadline)
-        self.client = (
-            self.step_service.client_builder()
+        self.client = self._create_port(
+            "client port",
+            lambda: self.step_service.client_builder()
             .initial_max_slice_len(64 * 1024)
             .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
-            .create()
+            .create(),
+            deadline,
+            timeout,
         )
-        self.notifier = (
-            self.request_ready.notifier_builder()
-            .default_event_id(iox2.EventId.new(layout["services"]["request_ready"]["event_id"]))
-            .create()
+        ready_id = iox2.EventId.new(layout["services"]["request_ready"]["event_id"])
+        self.notifier = self._create_port(
+            "request-ready notifier",
+            lambda: self.request_ready.notifier_builder().default_event_id(ready_id).create(),
+            deadline,
+            timeout,
         )
-        self.listener = self.response_ready.listener_builder().create()
+        self.listener = self._create_port(
+            "response-ready listener",
+            lambda: self.response_ready.listener_builder().create(),
+            deadline,
+            timeout,
+        )
         self.listener_id = int(self.listener.id.value)
         # A service that is starting creates the services before its server port: wait for it.
         while not self.server_connected():
@@ -78,6 +88,26 @@ class Ports:
                     f"samtm service {name!r} (domain {domain!r}) exists but no server is attached"
                 )
             time.sleep(0.02)
+
+    def _create_port(self, what: str, create: Any, deadline: float, timeout: float) -> Any:
+        """Creates one port, trying again while the service has no free slot for it.
+
+        A full service is often a passing state: a killed client's slots stay taken until the
+        service cleans up after it (every 250 ms).
+        """
+        while True:
+            try:
+                return create()
+            except (iox2.ClientCreateError, iox2.NotifierCreateError, iox2.ListenerCreateError) as e:
+                if not str(e).startswith("ExceedsMaxSupported"):
+                    raise
+                if time.monotonic() > deadline:
+                    limit = self.layout["services"]["step"]["max_clients"]
+                    raise Rejected(
+                        f"samtm service {self.name!r} is full: no free {what} "
+                        f"(at most {limit} clients) within {timeout:g} s"
+                    ) from e
+                time.sleep(0.005)
 
     def _retry(self, open_fn: Any, deadline: float) -> Any:
         while True:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -296,3 +298,39 @@ def test_too_many_sessions_is_rejected(make_service, checkpoint_config):
             b.step(images, seg, proprio, episode_start=True)
         a.end_episode()
         assert b.step(images, seg, proprio, episode_start=True).action.size
+
+
+def test_a_full_service_is_rejected_and_admits_a_client_once_a_killed_one_is_gone(
+    make_service, checkpoint_config
+):
+    svc = make_service()
+    limit = samtm.client.load_layout()["services"]["step"]["max_clients"]
+    # The last slot is held by another process, killed while the next client waits.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD_A_SLOT, svc.name, svc.domain], stdout=subprocess.PIPE, text=True
+    )
+    clients = []
+    try:
+        assert holder.stdout.readline().strip() == "connected"
+        clients = [connect(svc) for _ in range(limit - 1)]
+        started = time.monotonic()
+        with pytest.raises(samtm.Rejected, match="is full"):
+            connect(svc, connect_timeout=0.3)
+        assert time.monotonic() - started >= 0.3
+        threading.Timer(0.2, holder.kill).start()
+        with connect(svc, connect_timeout=20.0) as late:
+            images, seg, proprio = observation(checkpoint_config)
+            assert late.step(images, seg, proprio, episode_start=True).action.size
+    finally:
+        holder.kill()
+        holder.wait()
+        for c in clients:
+            c.close()
+
+
+HOLD_A_SLOT = """
+import sys, time, samtm
+client = samtm.Client(sys.argv[1], domain=sys.argv[2], connect_timeout=60.0)
+print("connected", flush=True)
+time.sleep(600)
+"""
