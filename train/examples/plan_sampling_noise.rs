@@ -117,9 +117,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     }
                     errors.single_n += 1.0;
                 }
-                for j in 0..3 {
-                    errors.mean[j] +=
-                        (mean[j][0] - mean[j][2]).powi(2) + (mean[j][1] - mean[j][3]).powi(2);
+                for (sum, m) in errors.mean.iter_mut().zip(&mean) {
+                    *sum += (m[0] - m[2]).powi(2) + (m[1] - m[3]).powi(2);
                 }
                 errors.mean_n += 1.0;
             }
