@@ -20,7 +20,7 @@ mod masks;
 mod sampler;
 mod seed;
 
-pub use config::{ClassQuota, EmptyMaskRule, SamplingConfig, SamplingMode, ViewRole};
+pub use config::{ClassQuota, EmptyMaskRule, PointDraw, SamplingConfig, SamplingMode, ViewRole};
 pub use error::{ConfigError, SampleError};
 pub use grid::{double_grid, write_double_grid};
 pub use labels::LabelMap;

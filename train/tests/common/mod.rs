@@ -373,6 +373,7 @@ pub fn sampling() -> SamplingConfig {
         grid_roles: vec![ViewRole::Wrist],
         empty_mask: EmptyMaskRule::Redistribute,
         min_mask_pixels: 1,
+        draw: Default::default(),
     }
 }
 
