@@ -113,21 +113,56 @@ class ScriptedPullCubeTool:
         return np.concatenate([step, rot, [wp.gripper]]).astype(np.float32), float(np.linalg.norm(err))
 
 
-def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400):
+class Pushes:
+    """Lateral pushes during the reach, so that the demos show the controller bringing the
+    gripper back onto its way (DART's remedy for a cloned policy's compounding error: its
+    training data then holds states off the nominal path and the way back from them). Each of
+    `count` pushes starts once the reach's remaining distance first falls under a threshold
+    drawn from [near, far] m and moves the TCP `size` m sideways (a random direction in the
+    table's plane) over `steps` steps; the executed action is the controller's plus the push,
+    and it is the executed action that is recorded. Drawn from the episode's seed."""
+
+    def __init__(self, seed: int, count: int, size: float, near: float = 0.03, far: float = 0.15, steps: int = 2):
+        rng = np.random.default_rng([seed, 0x5055])
+        self.thresholds = sorted(rng.uniform(near, far, count), reverse=True)
+        angles = rng.uniform(0, 2 * np.pi, count)
+        self.directions = [np.array([np.cos(a), np.sin(a), 0.0]) for a in angles]
+        self.per_step = size / steps / POS_SCALE
+        self.steps, self.next, self.left, self.now = steps, 0, 0, None
+
+    def add(self, wp_name: str, err: float, act: np.ndarray) -> np.ndarray:
+        if self.left == 0 and wp_name == "reach" and self.next < len(self.thresholds) \
+                and err < self.thresholds[self.next]:
+            self.now, self.left = self.directions[self.next], self.steps
+            self.next += 1
+        if self.left == 0:
+            return act
+        self.left -= 1
+        out = act.copy()
+        out[:3] += self.per_step * self.now
+        return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
+          pushes: int = 0, push_size: float = 0.04):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
-    stops it once the task has succeeded long enough). Returns the waypoint names and the step
+    stops it once the task has succeeded long enough), with `pushes` lateral pushes of
+    `push_size` m during the reach (`Pushes`; 0: none). Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
     env.reset(seed=seed)
     ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step)
+    push = Pushes(seed, pushes, push_size) if pushes > 0 else None
     reached, total = [], 0
     for wp in ctl.plan():
         held = 0
         for k in range(wp.max_steps):
             act, err = ctl.action(wp)
-            if err < wp.tol and not wp.until_success:
+            if err < wp.tol and not wp.until_success and (push is None or push.left == 0):
                 if held >= wp.hold:
                     break
                 held += 1
+            if push is not None:
+                act = push.add(wp.name, err, act)
             env.step(act)
             total += 1
             if total >= max_total:

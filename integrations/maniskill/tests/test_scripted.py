@@ -42,3 +42,26 @@ def test_scripted_controller_solves_seed_0_in_the_simulator():
     # Shorter than the task's registered 100-step limit (the motion planner needs 126+).
     assert rec.first_success is not None and rec.first_success < 100
     env.close()
+
+
+def test_pushes_fire_once_each_in_the_reach_and_move_the_tcp_their_size_sideways():
+    push = scripted.Pushes(seed=7, count=2, size=0.04, near=0.03, far=0.15, steps=2)
+    act = np.array([0.1, -0.2, -0.1, 0, 0, 0, 1], np.float32)
+    # Not in another waypoint, and not before the reach comes under the first threshold.
+    assert np.array_equal(push.add("descend", 0.0, act), act)
+    assert np.array_equal(push.add("reach", 0.2, act), act)
+    added, fired = np.zeros(3), 0
+    for err in np.linspace(0.2, 0.0, 60):
+        out = push.add("reach", err, act)
+        if not np.array_equal(out, act):
+            fired += 1
+            added += out[:3] - act[:3]
+            assert np.array_equal(out[3:], act[3:])  # rotation and gripper untouched
+    assert fired == 4  # 2 pushes of 2 steps
+    # Sideways (no height change), each push `size` m in pd_ee_delta_pose's 0.1 m units.
+    assert added[2] == 0
+    d0, d1 = push.directions
+    assert np.allclose(added[:2], (d0[:2] + d1[:2]) * 0.04 / scripted.POS_SCALE, atol=1e-6)
+    # The same seed draws the same pushes.
+    again = scripted.Pushes(seed=7, count=2, size=0.04)
+    assert again.thresholds == push.thresholds
