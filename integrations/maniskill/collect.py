@@ -2,7 +2,7 @@
 
     collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--source scripted|planner]
             [--lift L] [--speed V] [--settle K] [--no-actions] [--max-steps K]
-            [--pushes N] [--push-size M]
+            [--pushes N] [--push-size M] [--level-reach]
 
 With `--source scripted` (the default for PullCubeTool-v1) the demos come from scripted.py: a
 state-feedback controller that acts in pd_ee_delta_pose directly, in a state-only env,
@@ -234,14 +234,15 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
     return rec
 
 
-def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_size: float = 0.04):
+def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_size: float = 0.04,
+           level_reach: bool = False):
     """The scripted controller's episode in the state-only pd_ee_delta_pose env: (StepLog, None)
     or (None, reason)."""
     import scripted
 
     rec = StepLog(conv_env, settle, states=True)
     try:
-        scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size)
+        scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size, level_reach=level_reach)
     except Solved:
         return rec, None
     except RuntimeError as exc:
@@ -294,7 +295,8 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
         "extra": {
             "simulator": "mani_skill 3.0.1 physx_cpu",
             **({"scripted_lift": args.lift, "scripted_pushes": args.pushes,
-                "scripted_push_size": args.push_size} if args.source == "scripted" else {
+                "scripted_push_size": args.push_size, "scripted_level_reach": args.level_reach}
+               if args.source == "scripted" else {
                 "planner_control_mode": "pd_joint_pos",
                 "planner_speed": args.speed,
                 "planner_approach": task_cfg.get("approach")}),
@@ -356,6 +358,8 @@ def main(argv=None) -> int:
                    help="scripted: lateral pushes during the reach, which the controller corrects "
                         "(scripted.Pushes; the recorded action is the executed one; 0: none)")
     p.add_argument("--push-size", type=float, default=0.04, help="scripted: each push's sideways move (m)")
+    p.add_argument("--level-reach", action="store_true",
+                   help="scripted: reach level over the reach point at the start's height, then straight down")
     p.add_argument("--settle", type=int, default=5,
                    help="steps kept after the task first reports success (-1: the whole plan)")
     p.add_argument("--keep-failed", action="store_true", help="also write episodes whose replay did not succeed")
@@ -395,7 +399,8 @@ def main(argv=None) -> int:
             continue
         t_start = time.time()
         if args.source == "scripted":
-            rec, reason = script(conv_env, seed, args.settle, args.lift, args.pushes, args.push_size)
+            rec, reason = script(conv_env, seed, args.settle, args.lift, args.pushes, args.push_size,
+                                 args.level_reach)
             actions = rec.actions if rec is not None else None
         else:
             actions, reason = plan(plan_env, solve, seed, args.settle)

@@ -54,9 +54,10 @@ class ScriptedPullCubeTool:
     """The controller for one episode: `plan()` reads the waypoints from the scene at reset,
     `action()` steps towards one."""
 
-    def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0):
+    def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0, level_reach: bool = False):
         self.env, self.u = env, env.unwrapped
         self.lift, self.max_step, self.gain = lift, max_step, gain
+        self.level_reach = level_reach
 
     def grasp_pose(self):
         import sapien
@@ -88,7 +89,13 @@ class ScriptedPullCubeTool:
         # solution's diagonal descent from over the cube sweeps the tool into it.
         approach_p = np.array([hook_p[0], hook_p[1], lift_p[2]])
         pull_p = hook_p + np.array([-0.35, 0, 0])
-        return [
+        # With level_reach, first level over the reach point at the start's height, then
+        # straight down: the height no longer tells how far the reach has come in the plane.
+        over = []
+        if self.level_reach:
+            z0 = float(u.agent.tcp.pose.raw_pose[0, 2].cpu().numpy())
+            over = [Waypoint("over", [reach.p[0], reach.p[1], max(z0, reach.p[2])], q, 1.0, tol=0.01)]
+        return over + [
             Waypoint("reach", reach.p, q, 1.0, tol=0.01),
             Waypoint("descend", grasp.p, q, 1.0, tol=0.004),
             Waypoint("close", grasp.p, q, -1.0, tol=1.0, hold=4),
@@ -144,13 +151,14 @@ class Pushes:
 
 
 def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
-          pushes: int = 0, push_size: float = 0.04):
+          pushes: int = 0, push_size: float = 0.04, level_reach: bool = False):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough), with `pushes` lateral pushes of
-    `push_size` m during the reach (`Pushes`; 0: none). Returns the waypoint names and the step
+    `push_size` m during the reach (`Pushes`; 0: none), and with `level_reach` the reach split
+    into a level move over the reach point and a vertical one down to it. Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
     env.reset(seed=seed)
-    ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step)
+    ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step, level_reach=level_reach)
     push = Pushes(seed, pushes, push_size) if pushes > 0 else None
     reached, total = [], 0
     for wp in ctl.plan():

@@ -30,7 +30,8 @@ def test_quaternion_matrix_is_a_rotation_and_wxyz():
     assert np.allclose(r @ r.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(r), 1.0)
 
 
-def test_scripted_controller_solves_seed_0_in_the_simulator():
+@pytest.mark.parametrize("level_reach", [False, True])
+def test_scripted_controller_solves_seed_0_in_the_simulator(level_reach):
     pytest.importorskip("mani_skill")
     import collect
     import scene
@@ -38,9 +39,13 @@ def test_scripted_controller_solves_seed_0_in_the_simulator():
     env = scene.make_env("PullCubeTool-v1", "pd_ee_delta_pose", render=False)
     rec = collect.StepLog(env, 5, states=False)
     with pytest.raises(collect.Solved):
-        scripted.solve(rec.env, 0, lift=0.2)
+        scripted.solve(rec.env, 0, lift=0.2, level_reach=level_reach)
     # Shorter than the task's registered 100-step limit (the motion planner needs 126+).
     assert rec.first_success is not None and rec.first_success < 100
+    if level_reach:
+        # The first moves keep the height (level over the reach point), then it goes down.
+        z = np.array([a[2] for a in rec.actions[:5]])
+        assert np.all(np.abs(z) < 0.1), z
     env.close()
 
 
