@@ -87,6 +87,14 @@ fn default_min_pixels() -> u32 {
 }
 
 impl SamplingConfig {
+    /// The name of the quota whose class is `label` (`None` for the grid's 0 or no quota).
+    pub fn quota_name(&self, label: u8) -> Option<&str> {
+        self.quotas
+            .iter()
+            .find(|q| q.label == label)
+            .map(|q| q.name.as_str())
+    }
+
     /// PullCubeTool-v1 (paper): 16 gripper, 8 tool, 8 cube points; grid on the wrist view.
     /// Labels follow `integrations/maniskill/tasks/PullCubeTool-v1.json`.
     pub fn pull_cube_tool() -> Self {
@@ -163,5 +171,19 @@ impl SamplingConfig {
     /// Whether a view with this role samples the grid.
     pub fn uses_grid(&self, role: ViewRole) -> bool {
         self.mode == SamplingMode::Grid || self.grid_roles.contains(&role)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::SamplingConfig;
+
+    #[test]
+    fn quota_names_by_label() {
+        let cfg = SamplingConfig::pull_cube_tool();
+        assert_eq!(cfg.quota_name(1), Some("gripper"));
+        assert_eq!(cfg.quota_name(3), Some("cube"));
+        assert_eq!(cfg.quota_name(0), None);
+        assert_eq!(cfg.quota_name(9), None);
     }
 }

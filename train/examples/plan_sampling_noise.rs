@@ -131,13 +131,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         first + count
     );
     for (l, e) in &acc {
-        let name = ck
-            .config
-            .sampling
-            .quotas
-            .iter()
-            .find(|c| c.label == *l)
-            .map_or("grid", |c| c.name.as_str());
+        let name = ck.config.sampling.quota_name(*l).unwrap_or("grid");
         let cells: Vec<String> = (0..3)
             .map(|j| {
                 format!(

@@ -125,13 +125,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         },
     ) in &acc
     {
-        let name = ck
-            .config
-            .sampling
-            .quotas
-            .iter()
-            .find(|c| c.label == *l)
-            .map_or("grid", |c| c.name.as_str());
+        let name = ck.config.sampling.quota_name(*l).unwrap_or("grid");
         let cell = |k: usize| {
             format!(
                 "{:5.2}/{:5.2}",

@@ -466,10 +466,8 @@ impl PlannerTask {
             "grid".to_string()
         } else {
             cfg.sampling
-                .quotas
-                .iter()
-                .find(|q| q.label == label)
-                .map_or_else(|| format!("label{label}"), |q| q.name.clone())
+                .quota_name(label)
+                .map_or_else(|| format!("label{label}"), str::to_string)
         };
         format!("{view_name}/{class}")
     }
