@@ -19,6 +19,17 @@ use reliability_support::*;
 use samtm_client::{Client, ClientConfig, ConnectError, EpisodeOptions, Metric, StepError};
 use samtm_tests::{connect, proprio_dim, unique_domain, ClientProcess, SyntheticEpisode};
 
+/// The two tests that kill processes by the hundred and the one that times a rejoin take turns:
+/// on a 2-core machine the kill test's process churn stalled the restart test's clients past
+/// its 1 s bound (CI, session 33: 1.34 s, all four clients slow in the same restarts), which is
+/// the machine's load, not the rejoin the test is named after.
+static CHURN: Mutex<()> = Mutex::new(());
+
+fn churn_turn() -> std::sync::MutexGuard<'static, ()> {
+    // A test that failed while holding it must not fail the others.
+    CHURN.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn count(var: &str, default: usize) -> usize {
     std::env::var(var)
         .ok()
@@ -28,6 +39,7 @@ fn count(var: &str, default: usize) -> usize {
 
 #[test]
 fn killed_clients_disturb_no_other_and_leak_nothing() {
+    let _turn = churn_turn();
     let kills = count("SAMTM_RELIABILITY_KILLS", 100);
     let domain = unique_domain("kill9");
     let name = "kill9";
@@ -149,6 +161,7 @@ fn killed_clients_disturb_no_other_and_leak_nothing() {
 
 #[test]
 fn a_killed_and_restarted_service_is_rejoined_within_a_second() {
+    let _turn = churn_turn();
     let restarts = count("SAMTM_RELIABILITY_RESTARTS", 20);
     let domain = unique_domain("restart9");
     let name = "restart9";
