@@ -499,8 +499,10 @@ fn print_planner_validation(val: &samtm_train::train_loop::ValLoss) {
     for (name, mse) in &val.parts {
         if let Some(group) = name.strip_prefix("group_displacement_mse:") {
             let base = val.part(&format!("group_no_motion_displacement_mse:{group}"));
+            // A share of a motion that is not there is noise over noise (the fingers in the
+            // wrist view do not move in y): below 1e-8 (0.013 px RMS at 128 px) it is n/a.
             let share = |mse: f64, base: Option<f64>| {
-                base.filter(|b| *b > 0.0).map_or_else(
+                base.filter(|b| *b > 1e-8).map_or_else(
                     || "n/a".into(),
                     |b| format!("{:.0} %", 100.0 * (1.0 - mse / b)),
                 )
