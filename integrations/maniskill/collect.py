@@ -2,7 +2,7 @@
 
     collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--source scripted|planner]
             [--lift L] [--speed V] [--settle K] [--no-actions] [--max-steps K]
-            [--pushes N] [--push-size M] [--level-reach]
+            [--pushes N] [--push-size M] [--push-range NEAR,FAR] [--level-reach]
 
 With `--source scripted` (the default for PullCubeTool-v1) the demos come from scripted.py: a
 state-feedback controller that acts in pd_ee_delta_pose directly, in a state-only env,
@@ -235,14 +235,15 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
 
 
 def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_size: float = 0.04,
-           level_reach: bool = False):
+           level_reach: bool = False, push_range: tuple[float, float] = (0.03, 0.15)):
     """The scripted controller's episode in the state-only pd_ee_delta_pose env: (StepLog, None)
     or (None, reason)."""
     import scripted
 
     rec = StepLog(conv_env, settle, states=True)
     try:
-        scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size, level_reach=level_reach)
+        scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size, level_reach=level_reach,
+                       push_range=push_range)
     except Solved:
         return rec, None
     except RuntimeError as exc:
@@ -295,7 +296,8 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
         "extra": {
             "simulator": "mani_skill 3.0.1 physx_cpu",
             **({"scripted_lift": args.lift, "scripted_pushes": args.pushes,
-                "scripted_push_size": args.push_size, "scripted_level_reach": args.level_reach}
+                "scripted_push_size": args.push_size, "scripted_push_range": list(args.push_range),
+                "scripted_level_reach": args.level_reach}
                if args.source == "scripted" else {
                 "planner_control_mode": "pd_joint_pos",
                 "planner_speed": args.speed,
@@ -337,6 +339,17 @@ def progress(total: int, initial: int):
         return _Bar()
 
 
+def push_range(text: str) -> tuple[float, float]:
+    """`--push-range NEAR,FAR`: two distances in metres, 0 <= NEAR <= FAR."""
+    try:
+        near, far = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NEAR,FAR in metres, e.g. 0.01,0.04") from None
+    if not 0 <= near <= far:
+        raise argparse.ArgumentTypeError(f"{text!r}: needs 0 <= NEAR <= FAR")
+    return near, far
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="PullCubeTool-v1")
@@ -358,6 +371,9 @@ def main(argv=None) -> int:
                    help="scripted: lateral pushes during the reach, which the controller corrects "
                         "(scripted.Pushes; the recorded action is the executed one; 0: none)")
     p.add_argument("--push-size", type=float, default=0.04, help="scripted: each push's sideways move (m)")
+    p.add_argument("--push-range", type=push_range, default=(0.03, 0.15), metavar="NEAR,FAR",
+                   help="scripted: each push starts once the reach's remaining distance first falls "
+                        "under a threshold drawn from [NEAR, FAR] m")
     p.add_argument("--level-reach", action="store_true",
                    help="scripted: reach level over the reach point at the start's height, then straight down")
     p.add_argument("--settle", type=int, default=5,
@@ -400,7 +416,7 @@ def main(argv=None) -> int:
         t_start = time.time()
         if args.source == "scripted":
             rec, reason = script(conv_env, seed, args.settle, args.lift, args.pushes, args.push_size,
-                                 args.level_reach)
+                                 args.level_reach, args.push_range)
             actions = rec.actions if rec is not None else None
         else:
             actions, reason = plan(plan_env, solve, seed, args.settle)

@@ -151,15 +151,17 @@ class Pushes:
 
 
 def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
-          pushes: int = 0, push_size: float = 0.04, level_reach: bool = False):
+          pushes: int = 0, push_size: float = 0.04, level_reach: bool = False,
+          push_range: tuple[float, float] = (0.03, 0.15)):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough), with `pushes` lateral pushes of
-    `push_size` m during the reach (`Pushes`; 0: none), and with `level_reach` the reach split
+    `push_size` m during the reach (`Pushes`, each once the distance left falls under a threshold
+    drawn from `push_range`; 0: none), and with `level_reach` the reach split
     into a level move over the reach point and a vertical one down to it. Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
     env.reset(seed=seed)
     ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step, level_reach=level_reach)
-    push = Pushes(seed, pushes, push_size) if pushes > 0 else None
+    push = Pushes(seed, pushes, push_size, *push_range) if pushes > 0 else None
     reached, total = [], 0
     for wp in ctl.plan():
         held = 0

@@ -1,3 +1,4 @@
+import argparse
 import os
 import sys
 
@@ -5,6 +6,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import collect  # noqa: E402
 import scripted  # noqa: E402
 
 
@@ -47,6 +49,15 @@ def test_scripted_controller_solves_seed_0_in_the_simulator(level_reach):
         z = np.array([a[2] for a in rec.actions[:5]])
         assert np.all(np.abs(z) < 0.1), z
     env.close()
+
+
+def test_push_range_bounds_the_thresholds_and_the_flag_refuses_bad_ranges():
+    push = scripted.Pushes(seed=3, count=50, size=0.02, near=0.01, far=0.04)
+    assert all(0.01 <= t <= 0.04 for t in push.thresholds)
+    assert collect.push_range("0.01,0.04") == (0.01, 0.04)
+    for bad in ("0.04,0.01", "0.01", "a,b", "-0.1,0.2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            collect.push_range(bad)
 
 
 def test_pushes_fire_once_each_in_the_reach_and_move_the_tcp_their_size_sideways():
