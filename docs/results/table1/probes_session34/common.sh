@@ -7,8 +7,9 @@
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session29/common.sh"
 export T=/work/data/t34
 mkdir -p $T/logs
-# 1,024 tracked surface points per body (the default 256 leave the tool's points 5-6 px apart in
-# the wrist view near the grasp, past the 3 px a query's ground truth may be matched from).
+# 1,024 tracked surface points per body: with the default 256, only 5-31 % of the wrist view's
+# tool pixels have a tracked tool point within the 3 px a query's ground truth is matched from
+# once the tool fills the view (1,024: 19-75 %; wrist_coverage.py, wrist_coverage_*.txt).
 C=(integrations/maniskill/collect --task PullCubeTool-v1 --out $T/demos --points-per-body 1024)
 if [ ! -e $T/logs/collected ]; then
   "${C[@]}" --num 125 --seed-start 0 --max-seeds 192 > $T/logs/collect-0.log 2>&1 &
