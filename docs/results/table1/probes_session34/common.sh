@@ -5,22 +5,28 @@
 # sessions is gone from this machine, so the collection, the ridge labels and the policy dims
 # are made here again; planner-bg is the shipped checkpoint's planner (assets/checkpoint).
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session29/common.sh"
+# collect_labelled FLAGS...: the 250 demos into $T/demos with collect's FLAGS (2 collectors on
+# seed ranges, then one to fill up), and the ridge labels fitted on the first 5 ($LABELS); each
+# step skipped when its output exists; BASE's data set to them.
+collect_labelled() {
+  mkdir -p $T/logs
+  local C=(integrations/maniskill/collect --task PullCubeTool-v1 --out $T/demos "$@")
+  if [ ! -e $T/logs/collected ]; then
+    "${C[@]}" --num 125 --seed-start 0 --max-seeds 192 > $T/logs/collect-0.log 2>&1 &
+    "${C[@]}" --num 125 --seed-start 192 --max-seeds 192 > $T/logs/collect-1.log 2>&1 &
+    wait
+    "${C[@]}" --num 250 > $T/logs/collect.log 2>&1 && touch $T/logs/collected
+  fi
+  set_arg --data $T/demos
+  LABELS=$T/ridge-labels.safetensors
+  [ -e $LABELS ] || ~/.cache/samtm/venv/bin/python integrations/maniskill/ridge_labels.py \
+    --demos $T/demos --out $LABELS --score 245 > $T/ridge-labels.log 2>&1
+}
 export T=/work/data/t34
-mkdir -p $T/logs
 # 1,024 tracked surface points per body: with the default 256, only 5-31 % of the wrist view's
 # tool pixels have a tracked tool point within the 3 px a query's ground truth is matched from
 # once the tool fills the view (1,024: 19-75 %; wrist_coverage.py, wrist_coverage_*.txt).
-C=(integrations/maniskill/collect --task PullCubeTool-v1 --out $T/demos --points-per-body 1024)
-if [ ! -e $T/logs/collected ]; then
-  "${C[@]}" --num 125 --seed-start 0 --max-seeds 192 > $T/logs/collect-0.log 2>&1 &
-  "${C[@]}" --num 125 --seed-start 192 --max-seeds 192 > $T/logs/collect-1.log 2>&1 &
-  wait
-  "${C[@]}" --num 250 > $T/logs/collect.log 2>&1 && touch $T/logs/collected
-fi
-set_arg --data $T/demos
-LABELS=$T/ridge-labels.safetensors
-[ -e $LABELS ] || ~/.cache/samtm/venv/bin/python integrations/maniskill/ridge_labels.py \
-  --demos $T/demos --out $LABELS --score 245 > $T/ridge-labels.log 2>&1
+collect_labelled --points-per-body 1024
 # The shipped head's policy dimensions (session 29's rlbgh) with the head's flags off (BASE and
 # the run's flags set them; the plan groups follow the planner's sampling).
 [ -e $T/dims-samtm.json ] || python3 -c "

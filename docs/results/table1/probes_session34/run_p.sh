@@ -10,19 +10,7 @@
 source "$(dirname "$0")/common.sh"
 W=$T
 export T=/work/data/t34p
-mkdir -p $T/logs
-C=(integrations/maniskill/collect --task PullCubeTool-v1 --out $T/demos --points-per-body 1024
-  --pushes 2 --push-size 0.02 --push-range 0.015,0.05)
-if [ ! -e $T/logs/collected ]; then
-  "${C[@]}" --num 125 --seed-start 0 --max-seeds 192 > $T/logs/collect-0.log 2>&1 &
-  "${C[@]}" --num 125 --seed-start 192 --max-seeds 192 > $T/logs/collect-1.log 2>&1 &
-  wait
-  "${C[@]}" --num 250 > $T/logs/collect.log 2>&1 && touch $T/logs/collected
-fi
-set_arg --data $T/demos
-LABELS=$T/ridge-labels.safetensors
-[ -e $LABELS ] || ~/.cache/samtm/venv/bin/python integrations/maniskill/ridge_labels.py \
-  --demos $T/demos --out $LABELS --score 245 > $T/ridge-labels.log 2>&1
+collect_labelled --points-per-body 1024 --pushes 2 --push-size 0.02 --push-range 0.015,0.05
 for i in "${!PL[@]}"; do [ "${PL[i]}" = --init ] && PL[i + 1]=$W/planner-wm; done
 planner pw $T/demos docs/results/table1/probes_session34/sampling_wrist_masks.json
 set_arg --planner $T/planner-pw
