@@ -1101,6 +1101,26 @@ impl<'a, T> MatRef<'a, T> {
 
 /// dst (a.rows x b.cols, contiguous row-major) = alpha * a b, on the calling thread.
 fn matmul_into<T: Elem + 'static>(dst: &mut [T], a: MatRef<'_, T>, b: MatRef<'_, T>, alpha: T) {
+    gemm_into(dst, false, a, b, alpha);
+}
+
+/// As `matmul_into`, with dst contiguous column-major (element (i, j) at j * a.rows + i).
+fn matmul_into_col_major<T: Elem + 'static>(
+    dst: &mut [T],
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    alpha: T,
+) {
+    gemm_into(dst, true, a, b, alpha);
+}
+
+fn gemm_into<T: Elem + 'static>(
+    dst: &mut [T],
+    dst_col_major: bool,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    alpha: T,
+) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     // Checked, not assumed: these bounds are what makes the raw-pointer call below sound.
     assert!(
@@ -1117,7 +1137,9 @@ fn matmul_into<T: Elem + 'static>(dst: &mut [T], a: MatRef<'_, T>, b: MatRef<'_,
         return;
     }
     let signed = |v: usize| v as isize;
-    // SAFETY: dst holds exactly m x n elements written with row stride n and column stride 1;
+    let (dst_cs, dst_rs) = if dst_col_major { (m, 1) } else { (1, n) };
+    // SAFETY: dst holds exactly m x n elements, written with row stride dst_rs and column
+    // stride dst_cs (n, 1 row-major or 1, m column-major: every element inside dst);
     // a and b address only elements inside their slices (checked above); dst does not alias
     // a or b (it is a distinct &mut slice); read_dst is false, so dst's prior contents are
     // never read; Parallelism::None keeps the call on this thread (the caller parallelises).
@@ -1128,8 +1150,8 @@ fn matmul_into<T: Elem + 'static>(dst: &mut [T], a: MatRef<'_, T>, b: MatRef<'_,
             n,
             k,
             dst.as_mut_ptr(),
-            1,
-            signed(n),
+            signed(dst_cs),
+            signed(dst_rs),
             false,
             a.data.as_ptr(),
             signed(a.col_stride),
@@ -2288,6 +2310,29 @@ fn gather_patch_row<T: Elem>(
     }
 }
 
+/// The same row of patches, column-major: `out[kk * (W/p) + px]` (every element written) is
+/// value `kk` (of C p p) of patch `px`.
+fn gather_patch_row_cols<T: Elem>(
+    img: &[T],
+    (c, h, w): (usize, usize, usize),
+    (p, py): (usize, usize),
+    (scale, shift): (T, T),
+    out: &mut [T],
+) {
+    let per_row = w / p;
+    for px in 0..per_row {
+        for ci in 0..c {
+            for i in 0..p {
+                let at = ci * h * w + (py * p + i) * w + px * p;
+                let kk = (ci * p + i) * p;
+                for (j, &v) in img[at..at + p].iter().enumerate() {
+                    out[(kk + j) * per_row + px] = v * scale + shift;
+                }
+            }
+        }
+    }
+}
+
 fn patch_embed_fwd<T: Elem + 'static>(
     op: &PatchEmbed,
     s1: &CpuStorage,
@@ -2309,10 +2354,24 @@ fn patch_embed_fwd<T: Elem + 'static>(
         .enumerate()
         .for_each(|(i, o)| {
             let img = &x[i * c * h * w..(i + 1) * c * h * w];
-            with_scratch(|cols| {
+            // The patches column-major and the product column-major, then transposed into
+            // place: gemm then runs this (W/p x K) x (K x D) product without packing either
+            // operand when W/p is a multiple of its SIMD width. Row-major, it packed one on
+            // every call into a buffer sized from the CPU's caches (294,912 bytes per patch
+            // row on a 2 MiB-L2 EPYC: an allocation per request; tests/tests/zero_copy_candle.rs).
+            with_scratch(|buf| {
+                buf.clear();
+                buf.resize(per_row * (k + d), T::zero());
+                let (cols, prod) = buf.split_at_mut(per_row * k);
                 for (py, rows) in o.chunks_exact_mut(per_row * d).enumerate() {
-                    gather_patch_row(img, (c, h, w), (p, py), affine, cols);
-                    matmul_into(rows, MatRef::rows(cols, per_row, k), wmat, T::one());
+                    gather_patch_row_cols(img, (c, h, w), (p, py), affine, cols);
+                    let patches = MatRef::rows(cols, k, per_row).t();
+                    matmul_into_col_major(prod, patches, wmat, T::one());
+                    for (r, row) in rows.chunks_exact_mut(d).enumerate() {
+                        for (j, v) in row.iter_mut().enumerate() {
+                            *v = prod[j * per_row + r];
+                        }
+                    }
                 }
             })
         });
@@ -3278,6 +3337,29 @@ mod tests {
             .reshape((3, 6, 5))
             .unwrap();
         assert_close(&ours, &theirs, 1e-12);
+        // A row of 8 patches (gemm's SIMD width: its unpacked path) and 16, in f32 as served.
+        for (wide, tol) in [(32, 1e-5), (64, 1e-5)] {
+            let x = randn(&[2, 3, 8, wide], 52).to_dtype(DType::F32).unwrap();
+            let wf = randn(&[16, 48], 53).to_dtype(DType::F32).unwrap();
+            let per_row = wide / 4;
+            let ours = patch_embed(&x, &wf, 4, 0.5, -1.0).unwrap();
+            let theirs = x
+                .affine(0.5, -1.0)
+                .unwrap()
+                .reshape((2, 3, 2, 4, per_row, 4))
+                .unwrap()
+                .permute((0, 2, 4, 1, 3, 5))
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .reshape((2 * 2 * per_row, 48))
+                .unwrap()
+                .matmul(&wf.t().unwrap())
+                .unwrap()
+                .reshape((2, 2 * per_row, 16))
+                .unwrap();
+            assert_close(&ours, &theirs, tol);
+        }
         check_grads(&[randn(&[5, 48], 48)], |t| {
             patch_embed(&x, &t[0], 4, 0.5, -1.0).unwrap()
         });
