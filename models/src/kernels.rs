@@ -2291,42 +2291,32 @@ fn patch_dims(op: &PatchEmbed, images: &Layout, w: &Layout) -> candle_core::Resu
     }
 }
 
-/// Row `py` of `img`'s patches (C, H, W), scaled and shifted, into `out` (W/p rows of C p p).
+/// Row `py` of `img`'s patches (C, H, W), scaled and shifted, into `out` (every element
+/// written): row-major, `out[px * K + kk]` (W/p rows of K = C p p), or with `col_major`,
+/// `out[kk * (W/p) + px]`, value `kk` of patch `px`.
 fn gather_patch_row<T: Elem>(
     img: &[T],
     (c, h, w): (usize, usize, usize),
     (p, py): (usize, usize),
     (scale, shift): (T, T),
-    out: &mut Vec<T>,
-) {
-    out.clear();
-    for px in 0..w / p {
-        for ci in 0..c {
-            for i in 0..p {
-                let at = ci * h * w + (py * p + i) * w + px * p;
-                out.extend(img[at..at + p].iter().map(|&v| v * scale + shift));
-            }
-        }
-    }
-}
-
-/// The same row of patches, column-major: `out[kk * (W/p) + px]` (every element written) is
-/// value `kk` (of C p p) of patch `px`.
-fn gather_patch_row_cols<T: Elem>(
-    img: &[T],
-    (c, h, w): (usize, usize, usize),
-    (p, py): (usize, usize),
-    (scale, shift): (T, T),
     out: &mut [T],
+    col_major: bool,
 ) {
-    let per_row = w / p;
+    let (per_row, k) = (w / p, c * p * p);
     for px in 0..per_row {
         for ci in 0..c {
             for i in 0..p {
                 let at = ci * h * w + (py * p + i) * w + px * p;
+                let src = &img[at..at + p];
                 let kk = (ci * p + i) * p;
-                for (j, &v) in img[at..at + p].iter().enumerate() {
-                    out[(kk + j) * per_row + px] = v * scale + shift;
+                if col_major {
+                    for (j, &v) in src.iter().enumerate() {
+                        out[(kk + j) * per_row + px] = v * scale + shift;
+                    }
+                } else {
+                    for (o, &v) in out[px * k + kk..][..p].iter_mut().zip(src) {
+                        *o = v * scale + shift;
+                    }
                 }
             }
         }
@@ -2364,7 +2354,7 @@ fn patch_embed_fwd<T: Elem + 'static>(
                 buf.resize(per_row * (k + d), T::zero());
                 let (cols, prod) = buf.split_at_mut(per_row * k);
                 for (py, rows) in o.chunks_exact_mut(per_row * d).enumerate() {
-                    gather_patch_row_cols(img, (c, h, w), (p, py), affine, cols);
+                    gather_patch_row(img, (c, h, w), (p, py), affine, cols, true);
                     let patches = MatRef::rows(cols, k, per_row).t();
                     matmul_into_col_major(prod, patches, wmat, T::one());
                     for (r, row) in rows.chunks_exact_mut(d).enumerate() {
@@ -2398,10 +2388,8 @@ fn patch_unfold<T: Elem>(
         .enumerate()
         .for_each(|(i, o)| {
             let img = &x[i * c * h * w..(i + 1) * c * h * w];
-            let mut cols = Vec::with_capacity(row);
             for (py, dst) in o.chunks_exact_mut(row).enumerate() {
-                gather_patch_row(img, (c, h, w), (p, py), affine, &mut cols);
-                dst.copy_from_slice(&cols);
+                gather_patch_row(img, (c, h, w), (p, py), affine, dst, false);
             }
         });
     Ok(out)
@@ -3337,8 +3325,9 @@ mod tests {
             .reshape((3, 6, 5))
             .unwrap();
         assert_close(&ours, &theirs, 1e-12);
-        // A row of 8 patches (gemm's SIMD width: its unpacked path) and 16, in f32 as served.
-        for (wide, tol) in [(32, 1e-5), (64, 1e-5)] {
+        // Rows of 8 and 16 patches (multiples of gemm's SIMD width: its path without packing),
+        // in f32 as served.
+        for wide in [32, 64] {
             let x = randn(&[2, 3, 8, wide], 52).to_dtype(DType::F32).unwrap();
             let wf = randn(&[16, 48], 53).to_dtype(DType::F32).unwrap();
             let per_row = wide / 4;
@@ -3358,7 +3347,7 @@ mod tests {
                 .unwrap()
                 .reshape((2, 2 * per_row, 16))
                 .unwrap();
-            assert_close(&ours, &theirs, tol);
+            assert_close(&ours, &theirs, 1e-5);
         }
         check_grads(&[randn(&[5, 48], 48)], |t| {
             patch_embed(&x, &t[0], 4, 0.5, -1.0).unwrap()
