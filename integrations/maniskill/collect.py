@@ -43,6 +43,7 @@ sys.path.insert(0, HERE)
 
 import samtm_episode  # noqa: E402
 import scene  # noqa: E402
+import scripted  # noqa: E402
 
 VIEWS = [("base_camera", "external"), ("hand_camera", "wrist")]
 PROPRIO_NAMES = ["tcp_x", "tcp_y", "tcp_z", "tcp_qw", "tcp_qx", "tcp_qy", "tcp_qz",
@@ -235,11 +236,9 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
 
 
 def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_size: float = 0.04,
-           level_reach: bool = False, push_range: tuple[float, float] = (0.03, 0.15)):
+           level_reach: bool = False, push_range: tuple[float, float] = scripted.PUSH_RANGE):
     """The scripted controller's episode in the state-only pd_ee_delta_pose env: (StepLog, None)
     or (None, reason)."""
-    import scripted
-
     rec = StepLog(conv_env, settle, states=True)
     try:
         scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size, level_reach=level_reach,
@@ -371,7 +370,7 @@ def main(argv=None) -> int:
                    help="scripted: lateral pushes during the reach, which the controller corrects "
                         "(scripted.Pushes; the recorded action is the executed one; 0: none)")
     p.add_argument("--push-size", type=float, default=0.04, help="scripted: each push's sideways move (m)")
-    p.add_argument("--push-range", type=push_range, default=(0.03, 0.15), metavar="NEAR,FAR",
+    p.add_argument("--push-range", type=push_range, default=scripted.PUSH_RANGE, metavar="NEAR,FAR",
                    help="scripted: each push starts once the reach's remaining distance first falls "
                         "under a threshold drawn from [NEAR, FAR] m")
     p.add_argument("--level-reach", action="store_true",

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0.1 m
+# Where in the reach pushes start by default: a threshold of the distance left, drawn from (m).
+PUSH_RANGE = (0.03, 0.15)
 ROT_SCALE = 0.1  # ... and rotates it 0.1 rad
 
 
@@ -129,7 +131,8 @@ class Pushes:
     table's plane) over `steps` steps; the executed action is the controller's plus the push,
     and it is the executed action that is recorded. Drawn from the episode's seed."""
 
-    def __init__(self, seed: int, count: int, size: float, near: float = 0.03, far: float = 0.15, steps: int = 2):
+    def __init__(self, seed: int, count: int, size: float, near: float = PUSH_RANGE[0],
+                 far: float = PUSH_RANGE[1], steps: int = 2):
         rng = np.random.default_rng([seed, 0x5055])
         self.thresholds = sorted(rng.uniform(near, far, count), reverse=True)
         angles = rng.uniform(0, 2 * np.pi, count)
@@ -152,7 +155,7 @@ class Pushes:
 
 def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
           pushes: int = 0, push_size: float = 0.04, level_reach: bool = False,
-          push_range: tuple[float, float] = (0.03, 0.15)):
+          push_range: tuple[float, float] = PUSH_RANGE):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough), with `pushes` lateral pushes of
     `push_size` m during the reach (`Pushes`, each once the distance left falls under a threshold
