@@ -7,7 +7,7 @@ The environment is the collector's (`scene.make_env`: 128x128 external + hand ca
 from `tasks/<task>.json`, pd_ee_delta_pose), observed the way the collector records episodes
 (RGB, class-label segmentation, proprio = TCP pose + finger joints). Per episode one JSON file
 `episodes/seed<NNNNNN>.json` (seed, success, steps, latency statistics, and a per-step trace of
-proprio, action and actor positions; with `--trace-tracks` also every query point's predicted
+proprio, action and actor poses; with `--trace-tracks` also every query point's predicted
 displacement), written atomically;
 finished episodes are skipped on a rerun (resumable). A service error during an episode (a
 restart, a timeout) fails that episode and the evaluation goes on with a fresh connection.
@@ -145,9 +145,11 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     frames: list = []
     last_tracks = None
     # Per-step trace for closed-loop diagnosis (e.g. where the gripper closed relative to the
-    # tool): proprio sent, action applied, and the task's actors' positions before the step.
+    # tool): proprio sent, action applied, and the task's actors' poses before the step
+    # (positions; orientations as w, x, y, z quaternions: a held tool that tilts in the grasp).
     actors = {name: observer.actor(name) for name in observer.actor_names}
-    trace = {"proprio": [], "action": [], "actors": {name: [] for name in actors}}
+    trace = {"proprio": [], "action": [], "actors": {name: [] for name in actors},
+             "actor_quats": {name: [] for name in actors}}
     if args.trace_tracks:
         # Per step, per view and query point: the predicted track's last minus first position
         # (normalised image units); None on a step without a model run.
@@ -170,8 +172,9 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
             trace["proprio"].append([round(float(x), 5) for x in proprio])
             trace["action"].append([round(float(x), 4) for x in action])
             for name, actor in actors.items():
-                p = actor.pose.p[0].cpu().numpy()
-                trace["actors"][name].append([round(float(x), 5) for x in p])
+                pose = actor.pose
+                trace["actors"][name].append([round(float(x), 5) for x in pose.p[0].cpu().numpy()])
+                trace["actor_quats"][name].append([round(float(x), 4) for x in pose.q[0].cpu().numpy()])
             if args.trace_tracks:
                 moved = None if r.tracks is None else np.round(r.tracks[:, :, -1] - r.tracks[:, :, 0], 4).tolist()
                 trace["track_displacement"].append(moved)
