@@ -1,6 +1,7 @@
 """Pseudo-labels for action-free videos from a linear inverse model of their tracks.
 
     ridge_labels.py --demos DIR --out FILE [--num-demos 5] [--ridge 1e-3] [--score N]
+                    [--cap-translation]
 
 Fits one ridge regression on the first `--num-demos` episodes of DIR (by file name: the
 action-labelled demos of Table 1) from what the tracks show of the TCP's next move to the
@@ -15,6 +16,10 @@ centroid displacement and spread change from t-1 to t and from t to t+h for h in
 15, the displacements times the centroid's image position (the image Jacobian changes across
 the image) and the centroid itself; plus the proprio without the TCP position (orientation and
 fingers, what a video's robot state gives; the rotation and gripper commands follow them).
+
+With `--cap-translation`, a label's translation (the first 3 values) is scaled down where its
+norm exceeds the largest in the fitted demos: the scripted controller caps its step there, and
+a labelled move faster than any demo's teaches the policy a faster transport than the demos'.
 
 FILE: safetensors, one F32 (T, 7) tensor per labelled episode named by its file stem, and the
 metadata `fitted_on` (JSON list of the demos' stems) that samtm-train checks against its own
@@ -98,14 +103,23 @@ def action_stats(actions):
     return actions.mean(0), np.maximum(actions.std(0), 1e-2)
 
 
-def fit(demos, ridge):
+def cap_translation(actions, cap):
+    """`actions` with each row's translation (its first 3 values) scaled to norm <= `cap`."""
+    norm = np.linalg.norm(actions[:, :3], axis=1, keepdims=True)
+    out = actions.copy()
+    out[:, :3] *= np.minimum(1.0, cap / np.maximum(norm, 1e-12))
+    return out
+
+
+def fit(demos, ridge, cap=False):
     acts = np.concatenate([d["actions"] for d in demos])
     mean, std = action_stats(acts)
     model = Ridge(np.concatenate([features(d) for d in demos]), (acts - mean) / std, ridge)
+    top = float(np.linalg.norm(acts[:, :3], axis=1).max())
 
     def label(ep):
-        a = model(features(ep)) * std + mean
-        return np.clip(a, -1.0, 1.0).astype(np.float32)  # the controller's action range
+        a = np.clip(model(features(ep)) * std + mean, -1.0, 1.0)  # the controller's action range
+        return (cap_translation(a, top) if cap else a).astype(np.float32)
 
     return label, (mean, std)
 
@@ -119,13 +133,15 @@ def main():
     ap.add_argument("--score", type=int, default=0,
                     help="diagnosis: MSE of the labels against the first N other episodes' "
                          "recorded actions, in the demos' normalised units")
+    ap.add_argument("--cap-translation", action="store_true",
+                    help="scale a label's translation down to the largest norm in the fitted demos")
     args = ap.parse_args()
     files = sorted(glob.glob(os.path.join(args.demos, "*.safetensors")))
     if len(files) <= args.num_demos:
         raise SystemExit(f"{args.demos}: {len(files)} episodes, need more than {args.num_demos}")
     stem = lambda f: os.path.basename(f)[: -len(".safetensors")]
     demos = [load_episode(f) for f in files[: args.num_demos]]
-    label, (mean, std) = fit(demos, args.ridge)
+    label, (mean, std) = fit(demos, args.ridge, args.cap_translation)
     out, se, n = {}, np.zeros(7), 0
     for i, f in enumerate(files[args.num_demos:]):
         ep = load_episode(f)
@@ -136,7 +152,7 @@ def main():
         print(f"\rlabelled {i + 1}/{len(files) - args.num_demos}", end="", flush=True)
     print()
     meta = {"fitted_on": json.dumps([stem(f) for f in files[: args.num_demos]]),
-            "labeller": f"ridge_labels.py ridge={args.ridge}"}
+            "labeller": f"ridge_labels.py ridge={args.ridge}{' cap-translation' if args.cap_translation else ''}"}
     tmp = args.out + ".tmp"
     save_file(out, tmp, metadata=meta)
     os.replace(tmp, args.out)

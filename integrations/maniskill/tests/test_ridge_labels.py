@@ -66,3 +66,24 @@ def test_labels_follow_the_tracks(tmp_path):
         # every command is linear in the features here, so the fit is all but exact
         assert (err < 0.05 * a.var(0) + 1e-6).all(), (k, err, a.var(0))
     assert not (tmp_path / "labels.safetensors.tmp").exists()
+
+
+def test_cap_translation_bounds_the_labels_by_the_fitted_demos_largest_move():
+    rng = np.random.default_rng(1)
+    demos = [episode(rng, with_actions=True)[0] for _ in range(5)]
+    for d in demos:  # moves well inside the action range, as the scripted controller's
+        d["actions"][:, :3] *= 0.3
+    top = max(np.linalg.norm(d["actions"][:, :3], axis=1).max() for d in demos)
+    fast, _ = episode(rng, with_actions=False)
+    for view in ("base_camera", "hand_camera"):  # 3x the motion in both views
+        fast[f"tracks/{view}/points"] = 0.5 + 3 * (fast[f"tracks/{view}/points"] - 0.5)
+    free, _ = rl.fit(demos, 1e-3)
+    capped, _ = rl.fit(demos, 1e-3, cap=True)
+    a, b = free(fast), capped(fast)
+    na, nb = np.linalg.norm(a[:, :3], axis=1), np.linalg.norm(b[:, :3], axis=1)
+    assert na.max() > top * 1.2  # the uncapped labels do move faster than any demo
+    assert nb.max() <= top * (1 + 1e-5)
+    slow = na <= top  # rows under the cap are unchanged, the others keep their direction
+    assert np.allclose(a[slow], b[slow])
+    cos = (a[~slow, :3] * b[~slow, :3]).sum(1) / (na[~slow] * nb[~slow])
+    assert np.allclose(cos, 1, atol=1e-5) and np.allclose(a[:, 3:], b[:, 3:])
