@@ -1,7 +1,7 @@
 """Demonstrations with exact point tracks, written as samtm episode files.
 
     collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--source scripted|planner]
-            [--lift L] [--speed V] [--settle K] [--no-actions] [--max-steps K]
+            [--lift L] [--grasp-offset M] [--grasp-hold K] [--speed V] [--settle K] [--no-actions] [--max-steps K]
             [--pushes N] [--push-size M] [--push-range NEAR,FAR] [--level-reach]
 
 With `--source scripted` (the default for PullCubeTool-v1) the demos come from scripted.py: a
@@ -235,14 +235,12 @@ def convert(plan_env, conv_env, joint_actions, seed: int, settle: int):
     return rec
 
 
-def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_size: float = 0.04,
-           level_reach: bool = False, push_range: tuple[float, float] = scripted.PUSH_RANGE):
+def script(conv_env, seed: int, settle: int, **options):
     """The scripted controller's episode in the state-only pd_ee_delta_pose env: (StepLog, None)
-    or (None, reason)."""
+    or (None, reason); `options` are `scripted.solve`'s (lift, pushes, ...)."""
     rec = StepLog(conv_env, settle, states=True)
     try:
-        scripted.solve(rec.env, seed, lift=lift, pushes=pushes, push_size=push_size, level_reach=level_reach,
-                       push_range=push_range)
+        scripted.solve(rec.env, seed, **options)
     except Solved:
         return rec, None
     except RuntimeError as exc:
@@ -250,6 +248,13 @@ def script(conv_env, seed: int, settle: int, lift: float, pushes: int = 0, push_
     if rec.first_success is None:
         return None, "scripted controller: all waypoints reached without success"
     return rec, None
+
+
+def scripted_options(args) -> dict:
+    """collect's flags for `scripted.solve` (also recorded in each episode's metadata)."""
+    return {"lift": args.lift, "pushes": args.pushes, "push_size": args.push_size,
+            "push_range": args.push_range, "level_reach": args.level_reach,
+            "grasp_offset": args.grasp_offset, "grasp_hold": args.grasp_hold}
 
 
 def record(task, task_cfg, render_env, conv_env, rec, seed, args):
@@ -294,9 +299,8 @@ def record(task, task_cfg, render_env, conv_env, rec, seed, args):
         "source": "samtm-scripted" if args.source == "scripted" else "maniskill3-motionplanner",
         "extra": {
             "simulator": "mani_skill 3.0.1 physx_cpu",
-            **({"scripted_lift": args.lift, "scripted_pushes": args.pushes,
-                "scripted_push_size": args.push_size, "scripted_push_range": list(args.push_range),
-                "scripted_level_reach": args.level_reach}
+            **({f"scripted_{k}": list(v) if isinstance(v, tuple) else v
+                for k, v in scripted_options(args).items()}
                if args.source == "scripted" else {
                 "planner_control_mode": "pd_joint_pos",
                 "planner_speed": args.speed,
@@ -375,6 +379,11 @@ def main(argv=None) -> int:
                         "under a threshold drawn from [NEAR, FAR] m")
     p.add_argument("--level-reach", action="store_true",
                    help="scripted: reach level over the reach point at the start's height, then straight down")
+    p.add_argument("--grasp-offset", type=float, default=scripted.GRASP_OFFSET,
+                   help="scripted: the grasp's distance along the tool's handle from its end (m; the "
+                        "tool's centre of mass is 0.125 along it); the later waypoints move with it")
+    p.add_argument("--grasp-hold", type=int, default=0,
+                   help="scripted: steps held open at the grasp height before the fingers close")
     p.add_argument("--settle", type=int, default=5,
                    help="steps kept after the task first reports success (-1: the whole plan)")
     p.add_argument("--keep-failed", action="store_true", help="also write episodes whose replay did not succeed")
@@ -414,8 +423,7 @@ def main(argv=None) -> int:
             continue
         t_start = time.time()
         if args.source == "scripted":
-            rec, reason = script(conv_env, seed, args.settle, args.lift, args.pushes, args.push_size,
-                                 args.level_reach, args.push_range)
+            rec, reason = script(conv_env, seed, args.settle, **scripted_options(args))
             actions = rec.actions if rec is not None else None
         else:
             actions, reason = plan(plan_env, solve, seed, args.settle)

@@ -21,6 +21,10 @@ POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0
 # Where in the reach pushes start by default: a threshold of the distance left, drawn from (m).
 PUSH_RANGE = (0.03, 0.15)
 ROT_SCALE = 0.1  # ... and rotates it 0.1 rad
+# Where along the tool's handle the grasp is by default (m from the handle's end, the tool's
+# origin): the shipped solution's point, 10.6 cm from the tool's centre of mass (12.5 cm along
+# the handle), so the held tool tilts 41-46 degrees in the fingers on the way to the cube.
+GRASP_OFFSET = 0.02
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -56,12 +60,14 @@ class ScriptedPullCubeTool:
     """The controller for one episode: `plan()` reads the waypoints from the scene at reset,
     `action()` steps towards one."""
 
-    def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0, level_reach: bool = False):
+    def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0, level_reach: bool = False,
+                 grasp_offset: float = GRASP_OFFSET, grasp_hold: int = 0):
         self.env, self.u = env, env.unwrapped
         self.lift, self.max_step, self.gain = lift, max_step, gain
-        self.level_reach = level_reach
+        self.level_reach, self.grasp_offset, self.grasp_hold = level_reach, grasp_offset, grasp_hold
 
-    def grasp_pose(self):
+    def grasp_pose(self, offset: float | None = None):
+        """The grasp `offset` m (default: the controller's) along the handle from its end."""
         import sapien
         from mani_skill.examples.motionplanning.base_motionplanner.utils import (
             compute_grasp_info_by_obb, get_actor_obb)
@@ -72,7 +78,7 @@ class ScriptedPullCubeTool:
         closing_target = u.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
         info = compute_grasp_info_by_obb(obb, approaching=approaching, target_closing=closing_target, depth=0.03)
         pose = u.agent.build_grasp_pose(approaching, info["closing"], u.l_shape_tool.pose.sp.p)
-        return pose * sapien.Pose([0.02, 0, 0])
+        return pose * sapien.Pose([self.grasp_offset if offset is None else offset, 0, 0])
 
     def plan(self):
         """The waypoints, in order (the later ones from the cube's position at reset; the cube
@@ -86,7 +92,10 @@ class ScriptedPullCubeTool:
         cube = u.cube.pose.sp.p
         lift_p = grasp.p + np.array([0, 0, self.lift])
         behind_x = cube[0] - (u.hook_length + u.cube_half_size)
-        hook_p = np.array([behind_x, cube[1] - 0.067, cube[2]])
+        # The TCP's hook pose for the default grasp, moved with the grasp point along the
+        # handle, so that the held tool's hook lands where it does with the default grasp.
+        along = (grasp.p - self.grasp_pose(GRASP_OFFSET).p) * np.array([1.0, 1.0, 0.0])
+        hook_p = np.array([behind_x, cube[1] - 0.067, cube[2]]) + along
         # Straight above the hook pose, then straight down: with a low lift, the shipped
         # solution's diagonal descent from over the cube sweeps the tool into it.
         approach_p = np.array([hook_p[0], hook_p[1], lift_p[2]])
@@ -99,7 +108,10 @@ class ScriptedPullCubeTool:
             over = [Waypoint("over", [reach.p[0], reach.p[1], max(z0, reach.p[2])], q, 1.0, tol=0.01)]
         return over + [
             Waypoint("reach", reach.p, q, 1.0, tol=0.01),
-            Waypoint("descend", grasp.p, q, 1.0, tol=0.004),
+            # grasp_hold: steps held at the grasp height with the fingers open before they close, so
+            # that the close is not the step right after the descent (a policy that averages its
+            # chunks closes early, above the tool, where the two fall on the same steps).
+            Waypoint("descend", grasp.p, q, 1.0, tol=0.004, hold=self.grasp_hold),
             Waypoint("close", grasp.p, q, -1.0, tol=1.0, hold=4),
             Waypoint("lift", lift_p, q, -1.0, tol=0.015),
             Waypoint("approach", approach_p, q, -1.0, tol=0.015),
@@ -155,15 +167,19 @@ class Pushes:
 
 def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
           pushes: int = 0, push_size: float = 0.04, level_reach: bool = False,
-          push_range: tuple[float, float] = PUSH_RANGE):
+          push_range: tuple[float, float] = PUSH_RANGE, grasp_offset: float = GRASP_OFFSET,
+          grasp_hold: int = 0):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough), with `pushes` lateral pushes of
     `push_size` m during the reach (`Pushes`, each once the distance left falls under a threshold
     drawn from `push_range`; 0: none), and with `level_reach` the reach split
-    into a level move over the reach point and a vertical one down to it. Returns the waypoint names and the step
+    into a level move over the reach point and a vertical one down to it; the grasp
+    `grasp_offset` m along the handle from its end, held `grasp_hold` steps open at the grasp
+    height before the close. Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
     env.reset(seed=seed)
-    ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step, level_reach=level_reach)
+    ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step, level_reach=level_reach,
+                               grasp_offset=grasp_offset, grasp_hold=grasp_hold)
     push = Pushes(seed, pushes, push_size, *push_range) if pushes > 0 else None
     reached, total = [], 0
     for wp in ctl.plan():

@@ -51,6 +51,45 @@ def test_scripted_controller_solves_seed_0_in_the_simulator(level_reach):
     env.close()
 
 
+class _Watch:
+    """An env wrapper that logs, per step, the action and the TCP's and the tool's poses."""
+
+    def __init__(self, env):
+        self.env, self.unwrapped, self.log = env, env.unwrapped, []
+
+    def reset(self, **kw):
+        return self.env.reset(**kw)
+
+    def step(self, action):
+        u = self.unwrapped
+        tool = u.l_shape_tool.pose
+        self.log.append((np.asarray(action, np.float64).copy(), u.agent.tcp.pose.p[0].cpu().numpy(),
+                         tool.p[0].cpu().numpy(), tool.q[0].cpu().numpy()))
+        return self.env.step(action)
+
+
+def test_grasp_offset_moves_the_grasp_along_the_handle_and_the_hold_waits_before_the_close():
+    pytest.importorskip("mani_skill")
+    import collect
+    import scene
+
+    env = scene.make_env("PullCubeTool-v1", "pd_ee_delta_pose", render=False)
+    rec = collect.StepLog(env, 5, states=False)
+    watch = _Watch(rec.env)
+    with pytest.raises(collect.Solved):
+        scripted.solve(watch, 0, lift=0.2, grasp_offset=0.04, grasp_hold=3)
+    assert rec.first_success is not None and rec.first_success < 100
+    close = next(i for i, (a, *_rest) in enumerate(watch.log) if a[6] < 0)
+    _a, tcp, tool_p, tool_q = watch.log[close]
+    local = scripted._quat_to_matrix(tool_q).T @ (tcp - tool_p)
+    assert abs(local[0] - 0.04) < 0.005, local  # 4 cm along the handle from its end
+    assert abs(local[1]) < 0.005, local
+    # The 3 steps before the close: fingers open, the TCP at the grasp height already.
+    for a, tcp_before, *_rest in watch.log[close - 3: close]:
+        assert a[6] > 0 and abs(tcp_before[2] - tcp[2]) < 0.005
+    env.close()
+
+
 def test_push_range_bounds_the_thresholds_and_the_flag_refuses_bad_ranges():
     push = scripted.Pushes(seed=3, count=50, size=0.02, near=0.01, far=0.04)
     assert all(0.01 <= t <= 0.04 for t in push.thresholds)
