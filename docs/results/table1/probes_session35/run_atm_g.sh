@@ -1,0 +1,33 @@
+#!/bin/bash
+# Session 35: ATM's row on probe G's demos, as the table's ATM row is run (session 29's
+# rlatmh: the same head flags and labels as SAMTM's): the table's ATM planner (pl-atm, the grid
+# on both views) fine-tuned 3,000 steps on probe G's demos (planner-atm), ATM's head with the
+# capped ridge labels over three training seeds (atmg, atmgs1, atmgs2), the table's episodes.
+# --train-only stops before the evaluations.
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
+export T=/work/data/t35g
+ATM=docs/results/table1/checkpoints/pl-atm
+[ -e $T/sampling-grid.json ] || python3 -c "
+import json; json.dump(json.load(open('$ATM/config.json'))['sampling'], open('$T/sampling-grid.json', 'w'), indent=1)"
+[ -e $T/dims-atm.json ] || python3 -c "
+import json; p = json.load(open('$ATM/config.json'))['policy']
+p.update(head_plan=False, head_plan_groups=[], head_plan_height=False,
+         head_plan_without_change=False, head_plan_noise=0.0)
+json.dump(p, open('$T/dims-atm.json', 'w'), indent=1)"
+for ((i = 0; i < ${#PL[@]}; i++)); do
+  [ "${PL[i]}" = --init ] && PL[i + 1]=$ATM
+  [ "${PL[i]}" = --variant ] && PL[i + 1]=atm
+done
+planner atm $T/demos $T/sampling-grid.json
+set_arg --data $T/demos
+set_arg --planner $T/planner-atm
+set_arg --variant atm
+for r in atmg atmgs1 atmgs2; do [ -e $T/dims-$r.json ] || cp $T/dims-atm.json $T/dims-$r.json; done
+LAB=$T/ridge-labels-capped.safetensors
+train atmg --head-plan-height --pseudo-labels $LAB
+train atmgs1 --head-plan-height --pseudo-labels $LAB --seed 1
+train atmgs2 --head-plan-height --pseudo-labels $LAB --seed 2
+[ "$1" = --train-only ] && exit 0
+evalt $T/atmg atmg & evalt $T/atmgs1 atmgs1; wait
+evalt $T/atmgs2 atmgs2
+for r in atmg atmgs1 atmgs2; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
