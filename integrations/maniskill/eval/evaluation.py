@@ -103,11 +103,10 @@ class Observer:
 
 
 class Connection:
-    """The client of one service (`service`, default --service), re-created after a service
-    error so a restarted service is picked up."""
+    """The client, re-created after a service error so a restarted service is picked up."""
 
-    def __init__(self, args, service: str | None = None):
-        self.args, self.service = args, service
+    def __init__(self, args):
+        self.args = args
         self.client = None
 
     def get(self):
@@ -116,7 +115,7 @@ class Connection:
         if self.client is None:
             make = samtm.NativeClient if self.args.client == "native" else samtm.Client
             self.client = make(
-                self.service or self.args.service, timeout=self.args.timeout, domain=self.args.domain,
+                self.args.service, timeout=self.args.timeout, domain=self.args.domain,
                 wait=self.args.wait, connect_timeout=self.args.reconnect_timeout,
                 views=dict(self.args.view_roles),
             )
@@ -131,17 +130,12 @@ class Connection:
             self.client = None
 
 
-def run_episode(env, observer: Observer, conns: list[Connection], seed: int, args, strip: bool) -> tuple[dict, list]:
-    """One episode; returns its record and, if `strip`, the frames for the rollout strip. With
-    two connections (--after-close-checkpoint) both services get every observation, so both
-    policies' histories and ensemblers follow the episode, and the executed action is the
-    first's until its gripper command first closes (< 0), the second's from the next step on;
-    latencies and the strip's tracks are the first's."""
+def run_episode(env, observer: Observer, conn: Connection, seed: int, args, strip: bool) -> tuple[dict, list]:
+    """One episode; returns its record and, if `strip`, the frames for the rollout strip."""
     import samtm
     import torch
 
-    clients = [c.get() for c in conns]
-    client, active, switched_at = clients[0], 0, None
+    client = conn.get()
     t_wall = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     observer.reset()
@@ -169,18 +163,12 @@ def run_episode(env, observer: Observer, conns: list[Connection], seed: int, arg
                             episode_start=(t == 0), want_tracks=strip or args.trace_tracks, seed=seed,
                             period=args.period if t == 0 else 0,
                             decay=args.decay if t == 0 else None)
-            replies = [r] + [c.step(images=images, segmentation=seg, proprio=proprio, episode_start=(t == 0),
-                                    seed=seed, period=args.period if t == 0 else 0,
-                                    decay=args.decay if t == 0 else None) for c in clients[1:]]
             latencies.append(r.latency_us)
             service_us.append(r.timings_us["total"])
             phases.append((r.client_us["prepare"], r.client_us["wait"] - r.timings_us["total"],
                            r.client_us["parse"]))
             model_runs += int(r.model_ran)
-            # A copy out of shared memory, of the active policy's action.
-            action = np.clip(replies[active].action, -1.0, 1.0).astype(np.float32)
-            if active == 0 and len(replies) > 1 and action[-1] < 0:
-                active, switched_at = 1, t + 1
+            action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
             trace["proprio"].append([round(float(x), 5) for x in proprio])
             trace["action"].append([round(float(x), 4) for x in action])
             for name, actor in actors.items():
@@ -204,14 +192,12 @@ def run_episode(env, observer: Observer, conns: list[Connection], seed: int, arg
             if bool(np.asarray(info["success"]).reshape(-1)[0]):
                 success = True
                 break
-        for c in clients:
-            c.end_episode()
+        client.end_episode()
     except samtm.SamtmError as e:
         error, error_kind = str(e), type(e).__name__
         success = False
         log(f"seed {seed}: episode failed at step {steps}: {error_kind}: {error}")
-        for c in conns:
-            c.drop()
+        conn.drop()
     record = {
         "seed": seed,
         "task": args.task,
@@ -223,8 +209,6 @@ def run_episode(env, observer: Observer, conns: list[Connection], seed: int, arg
         "error": error,
         "error_kind": error_kind,
         "model_runs": model_runs,
-        # --after-close-checkpoint: the first step the second policy's action was executed at.
-        "after_close_switch_step": switched_at,
         "client_latency_us": stats(latencies),
         "service_total_us": stats(service_us),
         # Round trip minus the service's receive-to-send time: transport + Python client cost.
@@ -273,7 +257,6 @@ def summarise(args, records: list[dict]) -> dict:
     return {
         "task": args.task,
         "service": args.service,
-        "after_close_checkpoint": args.after_close_checkpoint,
         "client": {"kind": args.client, "wait": args.wait, "prewake": not args.no_prewake},
         "seeds": [records[0]["seed"], records[-1]["seed"]] if records else [],
         "episodes": n,
@@ -304,11 +287,6 @@ def parse_args(argv):
                         "instead of connecting to a running one (binary: $SAMTM_SERVICE_BIN, else "
                         "target/release or target/debug of this clone)")
     p.add_argument("--threads", type=int, default=1, help="compute threads of the service started by --checkpoint")
-    p.add_argument("--after-close-checkpoint", default=None, metavar="DIR",
-                   help="with --checkpoint, a diagnostic of two policies in one episode: a second service on DIR "
-                        "gets every observation as well, and its actions are executed from the step after "
-                        "--checkpoint's policy first closes the gripper (e.g. one head for the reach, another "
-                        "for the carry)")
     p.add_argument("--domain", default=None, help="samtm domain (default $SAMTM_DOMAIN or 'samtm')")
     p.add_argument("--out", required=True)
     p.add_argument("--max-steps", type=int, default=0, help="step cap per episode (default: the task's limit)")
@@ -341,8 +319,6 @@ def parse_args(argv):
         args.client = "native" if samtm.native.library_path() is not None else "python"
     if args.episodes < 1 or args.strip_every < 1:
         p.error("--episodes and --strip-every must be >= 1")
-    if args.after_close_checkpoint and not args.checkpoint:
-        p.error("--after-close-checkpoint needs --checkpoint (both services are started for the run)")
     if args.seed_start < DEFAULT_SEED_START:
         log(f"warning: seeds from {args.seed_start} may overlap the collection seeds (0 upward)")
     return args
@@ -366,16 +342,16 @@ def service_binary() -> str:
 class OwnService:
     """A samtm-service started for this evaluation (evaluate --checkpoint), stopped at exit."""
 
-    def __init__(self, checkpoint: str, args, suffix: str = ""):
+    def __init__(self, checkpoint: str, args):
         import subprocess
 
         if not os.path.exists(os.path.join(checkpoint, "config.json")):
-            raise SystemExit(f"{checkpoint}: no config.json there")
-        self.name = f"eval{os.getpid()}{suffix}"
+            raise SystemExit(f"--checkpoint {checkpoint}: no config.json there")
+        args.service = f"eval{os.getpid()}"
         args.domain = args.domain or f"eval{os.getpid()}"
-        self.log_path = os.path.join(args.out, f"service{suffix}.log")
+        self.log_path = os.path.join(args.out, "service.log")
         self.log = open(self.log_path, "a")
-        cmd = [service_binary(), "serve", "--checkpoint", checkpoint, "--name", self.name,
+        cmd = [service_binary(), "serve", "--checkpoint", checkpoint, "--name", args.service,
                "--domain", args.domain, "--threads", str(args.threads)]
         log(f"starting {' '.join(cmd)} (log: {self.log_path})")
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT)
@@ -399,21 +375,18 @@ class OwnService:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    own: list[OwnService] = []
+    own = None
+    if args.checkpoint:
+        os.makedirs(args.out, exist_ok=True)
+        own = OwnService(args.checkpoint, args)
     try:
-        if args.checkpoint:
-            os.makedirs(args.out, exist_ok=True)
-            own.append(OwnService(args.checkpoint, args))
-            args.service = own[0].name
-        if args.after_close_checkpoint:
-            own.append(OwnService(args.after_close_checkpoint, args, suffix="-after-close"))
         return evaluate(args, own)
     finally:
-        for service in own:
-            service.stop()
+        if own is not None:
+            own.stop()
 
 
-def evaluate(args, own: list) -> int:
+def evaluate(args, own) -> int:
     import scene
     from mani_skill.utils.registration import REGISTERED_ENVS
 
@@ -434,7 +407,7 @@ def evaluate(args, own: list) -> int:
         args.view_roles = observer.views
         log(f"env ready in {time.time() - t0:.1f} s; up to {args.max_steps} steps per episode; "
             f"client {args.client} ({args.wait}{', pre-wake' if not args.no_prewake else ''})")
-        conns = [Connection(args)] + [Connection(args, service.name) for service in own[1:]]
+        conn = Connection(args)
         done = [json.load(open(path_of(s))) for s in seeds if s not in todo]
         outcome_strip = lambda ok: os.path.join(args.out, f"rollout_{'success' if ok else 'failure'}.png")  # noqa: E731
         for i, seed in enumerate(todo):
@@ -443,12 +416,12 @@ def evaluate(args, own: list) -> int:
             # seed one as well.
             strip = not args.no_strip
             try:
-                record, frames = run_episode(env, observer, conns, seed, args, strip)
+                record, frames = run_episode(env, observer, conn, seed, args, strip)
             except Exception as e:  # connect failures: the service is not there
                 import samtm
 
-                for service in own:
-                    service.check()
+                if own is not None:
+                    own.check()
                 if isinstance(e, samtm.SamtmError):
                     log(f"cannot reach the service for seed {seed}: {e}; stopping (rerun to resume)")
                     return 2
@@ -468,8 +441,7 @@ def evaluate(args, own: list) -> int:
                 f"{' (' + record['error_kind'] + ')' if record['error'] else ''}; "
                 f"{record['sim_steps_per_s']} sim steps/s, client p50 {lat.get('p50')} us; "
                 f"so far {k}/{len(done)}")
-        for conn in conns:
-            conn.drop()
+        conn.drop()
         env.close()
     records = [json.load(open(path_of(s))) for s in seeds if os.path.exists(path_of(s))]
     summary = summarise(args, records)
