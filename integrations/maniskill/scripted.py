@@ -18,9 +18,9 @@ from __future__ import annotations
 import numpy as np
 
 POS_SCALE = 0.1  # pd_ee_delta_pose: a normalised action of 1 moves the target 0.1 m
+ROT_SCALE = 0.1  # ... and rotates it 0.1 rad
 # Where in the reach pushes start by default: a threshold of the distance left, drawn from (m).
 PUSH_RANGE = (0.03, 0.15)
-ROT_SCALE = 0.1  # ... and rotates it 0.1 rad
 # Where along the tool's handle the grasp is by default (m from the handle's end, the tool's
 # origin): the shipped solution's point, 10.6 cm from the tool's centre of mass (12.5 cm along
 # the handle), so the held tool tilts 41-46 degrees in the fingers on the way to the cube.
