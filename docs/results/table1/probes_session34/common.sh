@@ -3,7 +3,7 @@
 # the table's seeds, the table's SAMTM flags in BASE), on the 250 scripted demos collected
 # again (the same seeds and controller as /work/data/t27x), runs in $T. The data of earlier
 # sessions is gone from this machine, so the collection, the ridge labels and the policy dims
-# are made here again; planner-bg is the shipped checkpoint's planner (assets/checkpoint).
+# are made here again; planner-bg is the shipped checkpoint's planner until session 36 (checkpoints/pl-samtm).
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session29/common.sh"
 # collect_labelled FLAGS...: the 250 demos into $T/demos with collect's FLAGS (2 collectors on
 # seed ranges, then one to fill up), and the ridge labels fitted on the first 5 ($LABELS); each
@@ -30,14 +30,14 @@ collect_labelled --points-per-body 1024
 # The shipped head's policy dimensions (session 29's rlbgh) with the head's flags off (BASE and
 # the run's flags set them; the plan groups follow the planner's sampling).
 [ -e $T/dims-samtm.json ] || python3 -c "
-import json; p = json.load(open('assets/checkpoint/config.json'))['policy']
+import json; p = json.load(open('docs/results/table1/checkpoints/pl-samtm/config.json'))['policy']
 p.update(head_plan=False, head_plan_groups=[], head_plan_height=False,
          head_plan_without_change=False, head_plan_noise=0.0)
 json.dump(p, open('$T/dims-samtm.json', 'w'), indent=1)"
 # Session 27's planner fine-tuning recipe (3,000 steps, warm restart at lr 5e-4) from
 # planner-bg, on DATA with SAMPLING: planner NAME DATA SAMPLING.
 PL=(--preset samtm-small --variant samtm --dims docs/results/table1/planner_wide_noreg.json
-  --no-augment --init assets/checkpoint --steps 3000 --batch 32 --lr 5e-4 --warmup 100
+  --no-augment --init docs/results/table1/checkpoints/pl-samtm --steps 3000 --batch 32 --lr 5e-4 --warmup 100
   --val-every 500 --checkpoint-every 100 --max-val-samples 256 --quiet)
 planner() { name=$1 data=$2 sampling=$3; out=$T/planner-$name
   [ -e $out/planner.safetensors ] && grep -qs "^wrote" $T/planner-$name.log && return

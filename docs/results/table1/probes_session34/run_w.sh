@@ -11,7 +11,7 @@
 source "$(dirname "$0")/common.sh"
 planner wm $T/demos docs/results/table1/probes_session34/sampling_wrist_masks.json
 for r in base wm wmr; do [ -e $T/dims-$r.json ] || cp $T/dims-samtm.json $T/dims-$r.json; done
-set_arg --planner assets/checkpoint
+set_arg --planner docs/results/table1/checkpoints/pl-samtm
 train base --head-plan-height --pseudo-labels $LABELS
 set_arg --planner $T/planner-wm
 train wm --head-plan-height --pseudo-labels $LABELS

@@ -10,4 +10,4 @@ mkdir -p $T
 # The protocol's sampling (the shipped checkpoint's: masks on the external view, the grid on
 # the wrist view), for a planner fine-tuned as planner-bg was.
 [ -e $T/sampling-protocol.json ] || python3 -c "
-import json; json.dump(json.load(open('assets/checkpoint/config.json'))['sampling'], open('$T/sampling-protocol.json', 'w'), indent=1)"
+import json; json.dump(json.load(open('docs/results/table1/checkpoints/pl-samtm/config.json'))['sampling'], open('$T/sampling-protocol.json', 'w'), indent=1)"

@@ -14,7 +14,7 @@ LABELS=$T/ridge-labels-capped.safetensors
 [ -e $LABELS ] || ~/.cache/samtm/venv/bin/python integrations/maniskill/ridge_labels.py \
   --demos $S34/demos --out $LABELS --score 245 --cap-translation > $T/ridge-labels.log 2>&1
 for r in basec wmc; do [ -e $T/dims-$r.json ] || cp $S34/dims-samtm.json $T/dims-$r.json; done
-set_arg --planner assets/checkpoint
+set_arg --planner docs/results/table1/checkpoints/pl-samtm
 train basec --head-plan-height --pseudo-labels $LABELS
 evalp basec &
 set_arg --planner $S34/planner-wm
