@@ -5,7 +5,7 @@
 # capped ridge labels over three training seeds (atmg, atmgs1, atmgs2), the table's episodes.
 # --train-only stops before the evaluations.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
-export T=/work/data/t35g
+export T=${DATA:-/work/data/t35g}
 ATM=docs/results/table1/checkpoints/pl-atm
 [ -e $T/sampling-grid.json ] || python3 -c "
 import json; json.dump(json.load(open('$ATM/config.json'))['sampling'], open('$T/sampling-grid.json', 'w'), indent=1)"

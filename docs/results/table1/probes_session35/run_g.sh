@@ -11,7 +11,7 @@
 # planner fine-tuned 3,000 steps from planner-bg with the protocol's sampling (planner-g), the
 # shipped head's recipe on it (g). Dev seeds.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
-export T=/work/data/t35g
+export T=${DATA:-/work/data/t35g}
 mkdir -p $T
 [ -e $T/dims-samtm.json ] || cp $S34/dims-samtm.json $T/
 collect_labelled --points-per-body 1024 --grasp-offset 0.04 --grasp-hold 3

@@ -6,7 +6,7 @@
 # steps on probe G's demos with its sampling (planner-gw), the shipped head's recipe on it with
 # the capped labels (gw). Dev seeds.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
-export T=/work/data/t35g
+export T=${DATA:-/work/data/t35g}
 for ((i = 0; i < ${#PL[@]}; i++)); do [ "${PL[i]}" = --init ] && PL[i + 1]=$S34/planner-wm; done
 set_arg --data $T/demos
 planner gw $T/demos docs/results/table1/probes_session34/sampling_wrist_masks.json

@@ -2,7 +2,7 @@
 # Session 35: probe GW's head over three training seeds (gw, gws1, gws2) on the table's
 # episodes (seeds 100000-100039, horizon 150), as the table's rows are run; after run_gw.sh.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
-export T=/work/data/t35g
+export T=${DATA:-/work/data/t35g}
 set_arg --data $T/demos
 set_arg --planner $T/planner-gw
 for r in gws1 gws2; do [ -e $T/dims-$r.json ] || cp $T/dims-samtm.json $T/dims-$r.json; done

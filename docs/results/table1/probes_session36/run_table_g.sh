@@ -1,0 +1,40 @@
+#!/bin/bash
+# Session 36: the table's three rows on probe G's demos (session 35: `collect --grasp-offset 0.04
+# --grasp-hold 3 --points-per-body 1024`, seeds 0-347, in $T = /work/data/t35g), on the
+# protocol's sampling, three training seeds each, the table's episodes (100000-100039,
+# horizon 150):
+# - SAMTM: planner-g (planner-bg fine-tuned on these videos with the protocol's sampling: masks
+#   on the external view, the grid on the wrist view), the shipped head's recipe with the capped
+#   ridge labels (g from run_g.sh, gs1, gs2 here).
+# - ATM: run_atm_g.sh (atmg, atmgs1, atmgs2), already run in session 35.
+# - BC: the table's BC flags (session 29's rlbc, probes_session29/run_t.sh: tracks zeroed, its
+#   image encoder trained, about 30 min per seed alone) with the same capped labels, its
+#   dimensions and planner stub from the table's BC checkpoint (checkpoints/pl-bc; BC never runs
+#   the planner) (bcg, bcgs1, bcgs2).
+# Every step is skipped when its output exists; BC_ONLY=1 or SAMTM_ONLY=1 runs one half.
+source "$(dirname "${BASH_SOURCE[0]}")/../probes_session35/common.sh"
+export T=${DATA:-/work/data/t35g}
+LAB=$T/ridge-labels-capped.safetensors
+BC=docs/results/table1/checkpoints/pl-bc
+[ -e $T/dims-bc.json ] || python3 -c "
+import json; json.dump(json.load(open('$BC/config.json'))['policy'], open('$T/dims-bc.json', 'w'), indent=1)"
+bc() {  # bc NAME SEED
+  grep -qs "^wrote checkpoint" $T/policy-$1.log || target/release/samtm-train policy \
+    --data $T/demos --planner $BC --out $T/$1 --variant bc \
+    --demos 5 --val-episodes 3 --dims $T/dims-bc.json --steps 3000 \
+    --batch 16 --window 2 --lr 0.002 --warmup 50 --val-every 250 --checkpoint-every 50 \
+    --max-val-windows 256 --quiet --hide-proprio-group 1 --min-action-std 0.1 --head-proprio \
+    --head-track-norm --no-augment --pseudo-labels $LAB --seed $2 \
+    $([ -d $T/$1/training ] && echo --resume) > $T/policy-$1.log 2>&1
+  evalt $T/$1 $1; }
+samtm() {
+  set_arg --data $T/demos
+  set_arg --planner $T/planner-g
+  for r in gs1 gs2; do [ -e $T/dims-$r.json ] || cp $T/dims-samtm.json $T/dims-$r.json; done
+  train gs1 --head-plan-height --pseudo-labels $LAB --seed 1
+  train gs2 --head-plan-height --pseudo-labels $LAB --seed 2
+  evalt $T/g g; evalt $T/gs1 gs1; evalt $T/gs2 gs2; }
+if [ -n "$BC_ONLY" ]; then bc bcg 0 & bc bcgs1 1; wait; bc bcgs2 2
+elif [ -n "$SAMTM_ONLY" ]; then samtm
+else samtm & bc bcg 0 & bc bcgs1 1; wait; bc bcgs2 2; fi
+for r in g gs1 gs2 bcg bcgs1 bcgs2; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
