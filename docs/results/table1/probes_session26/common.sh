@@ -2,7 +2,7 @@
 # Shared by run_a.sh .. run_d.sh (session 26): the table's SAMTM policy flags at 5 demos, a
 # train step (skipped when its log says it finished) and a 40-episode evaluation on the
 # development seeds 300000-300039 (disjoint from collection 0-335 and the table's 100000-100039).
-cd /work/main
+cd "$(dirname "${BASH_SOURCE[0]}")/../../../.."  # the repository root
 D=/work/data/t25
 T=${T:-/work/data/t26}  # session 27 sets its own
 BASE=(--data $D/demos --planner $D/planners/samtm --variant samtm --demos 5 --val-episodes 3

@@ -8,7 +8,7 @@
 #   ridge labels (g from run_g.sh, gs1, gs2 here).
 # - ATM: run_atm_g.sh (atmg, atmgs1, atmgs2), already run in session 35.
 # - BC: the table's BC flags (session 29's rlbc, probes_session29/run_t.sh: tracks zeroed, its
-#   image encoder trained, about 30 min per seed alone) with the same capped labels, its
+#   image encoder trained, 9 min per seed alone) with the same capped labels, its
 #   dimensions and planner stub from the table's BC checkpoint (checkpoints/pl-bc; BC never runs
 #   the planner) (bcg, bcgs1, bcgs2).
 # Every step is skipped when its output exists; BC_ONLY=1 or SAMTM_ONLY=1 runs one half.
