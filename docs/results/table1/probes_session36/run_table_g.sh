@@ -7,26 +7,9 @@
 #   on the external view, the grid on the wrist view), the shipped head's recipe with the capped
 #   ridge labels (g from run_g.sh, gs1, gs2 here).
 # - ATM: run_atm_g.sh (atmg, atmgs1, atmgs2), already run in session 35.
-# - BC: the table's BC flags (session 29's rlbc, probes_session29/run_t.sh: tracks zeroed, its
-#   image encoder trained, 9 min per seed alone) with the same capped labels, its
-#   dimensions and planner stub from the table's BC checkpoint (checkpoints/pl-bc; BC never runs
-#   the planner) (bcg, bcgs1, bcgs2).
+# - BC: the table's BC flags with the same capped labels (common.sh's bc: bcg, bcgs1, bcgs2).
 # Every step is skipped when its output exists; BC_ONLY=1 or SAMTM_ONLY=1 runs one half.
-source "$(dirname "${BASH_SOURCE[0]}")/../probes_session35/common.sh"
-export T=${DATA:-/work/data/t35g}
-LAB=$T/ridge-labels-capped.safetensors
-BC=docs/results/table1/checkpoints/pl-bc
-[ -e $T/dims-bc.json ] || python3 -c "
-import json; json.dump(json.load(open('$BC/config.json'))['policy'], open('$T/dims-bc.json', 'w'), indent=1)"
-bc() {  # bc NAME SEED
-  grep -qs "^wrote checkpoint" $T/policy-$1.log || target/release/samtm-train policy \
-    --data $T/demos --planner $BC --out $T/$1 --variant bc \
-    --demos 5 --val-episodes 3 --dims $T/dims-bc.json --steps 3000 \
-    --batch 16 --window 2 --lr 0.002 --warmup 50 --val-every 250 --checkpoint-every 50 \
-    --max-val-windows 256 --quiet --hide-proprio-group 1 --min-action-std 0.1 --head-proprio \
-    --head-track-norm --no-augment --pseudo-labels $LAB --seed $2 \
-    $([ -d $T/$1/training ] && echo --resume) > $T/policy-$1.log 2>&1
-  evalt $T/$1 $1; }
+source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 samtm() {
   set_arg --data $T/demos
   set_arg --planner $T/planner-g
