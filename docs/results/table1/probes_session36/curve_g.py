@@ -1,6 +1,6 @@
-"""The data-efficiency curve on probe G's demos (run_curve_g.sh): success on the table's
-episodes (seeds 100000-100039, horizon 150; seed 0 of each) against the number of
-action-labelled demos, SAMTM and ATM (BC's points not run). Missing runs are left out.
+"""The data-efficiency curve on probe G's demos (run_curve_g.sh, run_curve_bc_g.sh): success
+on the table's episodes (seeds 100000-100039, horizon 150; seed 0 of each) against the number
+of action-labelled demos, for SAMTM, ATM and BC. Missing runs are left out.
 
     T=/work/data/t35g ~/.cache/samtm/venv/bin/python curve_g.py
 
@@ -17,7 +17,8 @@ T = os.environ.get("T", "/work/data/t35g")
 OUT = pl_table.OUT
 COUNTS = [5, 10, 25, 50]
 METHODS = {"samtm": ("SAMTM", lambda n: "g" if n == 5 else f"gn{n}"),
-           "atm": ("ATM", lambda n: "atmg" if n == 5 else f"atmgn{n}")}
+           "atm": ("ATM", lambda n: "atmg" if n == 5 else f"atmgn{n}"),
+           "bc": ("BC", lambda n: "bcg" if n == 5 else f"bcgn{n}")}
 
 
 def main():
