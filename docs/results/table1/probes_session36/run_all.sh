@@ -13,7 +13,9 @@
 # 3. run_table_g.sh: SAMTM's seeds 1 and 2, BC's three seeds, their evaluations;
 # 4. the GW row (off the protocol) where session 34's planner-wm is there: run_gw.sh, run_gwt.sh;
 # 5. sanity 1 on these demos (replay_check.py), the rollout strips (strips.sh) and the table
-#    (g_table.py: g_table.md/.json, episodes_g/, g_success.png in docs/results/table1/).
+#    (g_table.py: g_table.md/.json, episodes_g/, g_success.png in docs/results/table1/);
+# 6. the data-efficiency curve (run_curve_g.sh, run_curve_bc_g.sh, curve_g.py).
+# About 4 hours from nothing on 2 cores for steps 1-5, 2 more for the curve.
 # The helpers they source (probes_session34/common.sh) also make session 34's collection in
 # /work/data/t34 (13 min with 2 collectors) and a folder /work/data/t35 for the protocol's
 # sampling file; session 34's planner-wm (GW only) comes from probes_session34/run_w.sh.
@@ -33,3 +35,6 @@ else echo "GW row skipped: /work/data/t34/planner-wm is not there (probes_sessio
 echo "sanity 1: $(grep -c 'replay success True' $DATA/replay.txt) of $(grep -c '' $DATA/replay.txt) demos succeed replayed"
 bash $S36/strips.sh
 T=$DATA ~/.cache/samtm/venv/bin/python $S36/g_table.py
+bash $S36/run_curve_g.sh
+bash $S36/run_curve_bc_g.sh
+T=$DATA ~/.cache/samtm/venv/bin/python $S36/curve_g.py
