@@ -13,5 +13,20 @@ evalt() {  # evalt RUN_DIR NAME: 40 episodes on the table's seeds 100000-100039
   [ -e $T/table-$2/summary.json ] || SAMTM_SERVICE_BIN=target/release/samtm-service \
     integrations/maniskill/evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 \
     --checkpoint $1 --out $T/table-$2 --max-steps 150 --no-strip > $T/table-$2.log 2>&1; }
+strip() {  # strip RUN SEED METHOD TAG: a single-episode rerun of table-RUN's episode SEED (one
+  # of the table's seeds) with its rollout strip, copied into docs/results/table1/ as
+  # rollout_TAG_METHOD_{success,failure}.png; the rerun's outcome printed beside the table's.
+  local out=$T/strip-$1-$2
+  [ -e $out/summary.json ] || SAMTM_SERVICE_BIN=target/release/samtm-service \
+    integrations/maniskill/evaluate --task PullCubeTool-v1 --episodes 1 --seed-start $2 \
+    --checkpoint $T/$1 --out $out --max-steps 150 > $out.log 2>&1
+  python3 -c "
+import json; a = json.load(open('$out/summary.json'))['successes']
+b = json.load(open('$T/table-$1/episodes/seed$2.json'))['success']
+print('strip $1 $2: rerun', bool(a), 'table', b, '' if bool(a) == b else '(differs)')"
+  for k in success failure; do
+    [ -e $out/rollout_$k.png ] && cp $out/rollout_$k.png docs/results/table1/rollout_${4}_${3}_$k.png
+  done
+}
 # The re-collected demos (the wrist view's background tracked, session 27).
 set_arg --data /work/data/t27x/demos
