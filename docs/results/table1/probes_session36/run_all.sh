@@ -15,7 +15,7 @@
 # 5. sanity 1 on these demos (replay_check.py), the rollout strips (strips.sh) and the table
 #    (g_table.py: g_table.md/.json, episodes_g/, g_success.png in docs/results/table1/);
 # 6. the data-efficiency curve (run_curve_g.sh, run_curve_bc_g.sh, curve_g.py);
-# 7. session 37: sanity 2 on these demos (probes_session37/run_sanity2_g.sh, sanity2_table.py,
+# 7. session 37: sanity 2 on these demos (probes_session37/run_sanity2_g.sh, tables.py s2g,
 #    served_vs_recorded.sh) and the scripted expert on the table's seeds (run_oracle.sh).
 # About 4 hours from nothing on 2 cores for steps 1-5, 2 more for the curve, 45 min for step 7.
 # (Session 37's 12,000-step table, run_table_12k.sh, is not part of it.)
@@ -43,6 +43,6 @@ bash $S36/run_curve_bc_g.sh
 T=$DATA ~/.cache/samtm/venv/bin/python $S36/curve_g.py
 S37=docs/results/table1/probes_session37
 bash $S37/run_sanity2_g.sh
-T=$DATA ~/.cache/samtm/venv/bin/python $S37/sanity2_table.py
+T=$DATA ~/.cache/samtm/venv/bin/python $S37/tables.py s2g
 bash $S37/served_vs_recorded.sh > $S37/served_vs_recorded.txt
 bash $S37/run_oracle.sh
