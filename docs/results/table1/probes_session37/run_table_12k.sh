@@ -3,7 +3,8 @@
 # 3,000, for all three methods; everything else as run_table_g.sh and run_atm_g.sh: probe G's
 # demos in $T, the capped labels, planner-g / planner-atm, three training seeds, the table's
 # episodes 100000-100039, horizon 150). SAMTM's seed 0 is run_steps.sh's g12k.
-# BC_ONLY=1 runs BC's three seeds (36 min of training each alone), HEADS_ONLY=1 SAMTM's and ATM's.
+# BC_ONLY=1 runs BC's three seeds (36 min of training each alone; seeds 1 and 2 side by side,
+# about 70 min), HEADS_ONLY=1 SAMTM's and ATM's.
 # Every step skipped when its output exists; a stopped training resumes.
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session36/common.sh"
 set_arg --data $T/demos
@@ -21,7 +22,7 @@ heads() {
   evalt $T/g12k g12k & evalt $T/atmg12k atmg12k; wait
   evalt $T/g12ks1 g12ks1 & evalt $T/atmg12ks1 atmg12ks1; wait
   evalt $T/g12ks2 g12ks2 & evalt $T/atmg12ks2 atmg12ks2; wait; }
-bcs() { BC_STEPS=12000; bc bcg12k 0; bc bcg12ks1 1; bc bcg12ks2 2; }
+bcs() { BC_STEPS=12000; bc bcg12k 0; bc bcg12ks1 1 & bc bcg12ks2 2; wait; }
 if [ -n "$BC_ONLY" ]; then bcs
 elif [ -n "$HEADS_ONLY" ]; then heads
 else heads & bcs; wait; fi
