@@ -10,7 +10,7 @@ for s in 100000:oracle-table 300000:oracle-dev; do
     --num 40 --seed-start ${s%:*} --max-seeds 40 --out $T/${s#*:} --grasp-offset 0.04 \
     --grasp-hold 3 --no-actions > $T/${s#*:}.log 2>&1
 done
-python3 $S37/oracle.py $T/oracle-table $(for r in g gs1 gs2 g12k g12ks1 g12ks2 g247 gw gws1 gws2 \
+python3 $S37/oracle.py $T/oracle-table $(for r in g gs1 gs2 g12k g12ks1 g12ks2 g247 g247s1 g247s2 gw gws1 gws2 \
   atmg atmgs1 atmgs2 atmg12k atmg12ks1 atmg12ks2 atmg247 bcg bcgs1 bcgs2 bcg12k bcg247; do
   [ -e $T/table-$r/summary.json ] && echo $T/table-$r; done) > $S37/oracle_table.txt
 python3 $S37/oracle.py $T/oracle-dev $(for r in g gu g12k gw; do
