@@ -30,4 +30,4 @@ train atmgs2 --head-plan-height --pseudo-labels $LAB --seed 2
 [ "$1" = --train-only ] && exit 0
 evalt $T/atmg atmg & evalt $T/atmgs1 atmgs1; wait
 evalt $T/atmgs2 atmgs2
-for r in atmg atmgs1 atmgs2; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report atmg atmgs1 atmgs2

@@ -11,4 +11,4 @@ train gws2 --head-plan-height --pseudo-labels $T/ridge-labels-capped.safetensors
 [ "$1" = --train-only ] && exit 0
 evalt $T/gw gw & evalt $T/gws1 gws1; wait
 evalt $T/gws2 gws2
-for r in gw gws1 gws2; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report gw gws1 gws2

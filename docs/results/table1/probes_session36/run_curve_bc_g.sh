@@ -7,4 +7,4 @@
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 bc bcgn10 0 10 $T/ridge-labels-capped-n10.safetensors & bc bcgn25 0 25 $T/ridge-labels-capped-n25.safetensors; wait
 bc bcgn50 0 50 $T/ridge-labels-capped-n50.safetensors
-for r in bcg bcgn10 bcgn25 bcgn50; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report bcg bcgn10 bcgn25 bcgn50

@@ -23,4 +23,4 @@ done
 evalt $T/gn10 gn10 & evalt $T/atmgn10 atmgn10; wait
 evalt $T/gn25 gn25 & evalt $T/atmgn25 atmgn25; wait
 evalt $T/gn50 gn50 & evalt $T/atmgn50 atmgn50; wait
-for r in g gn10 gn25 gn50 atmg atmgn10 atmgn25 atmgn50; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report g gn10 gn25 gn50 atmg atmgn10 atmgn25 atmgn50

@@ -20,4 +20,4 @@ samtm() {
 if [ -n "$BC_ONLY" ]; then bc bcg 0 & bc bcgs1 1; wait; bc bcgs2 2
 elif [ -n "$SAMTM_ONLY" ]; then samtm
 else samtm & bc bcg 0 & bc bcgs1 1; wait; bc bcgs2 2; fi
-for r in g gs1 gs2 bcg bcgs1 bcgs2; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report g gs1 gs2 bcg bcgs1 bcgs2

@@ -20,4 +20,4 @@ train atmg247 --head-plan-height
 bc bcg247 0 247 none &
 evalt $T/g247 g247; evalt $T/atmg247 atmg247; wait
 evalt $T/g247s1 g247s1 & evalt $T/g247s2 g247s2; wait
-for r in g g247 g247s1 g247s2 atmg atmg247 bcg bcg247; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))"; done
+report g g247 g247s1 g247s2 atmg atmg247 bcg bcg247

@@ -26,5 +26,4 @@ bcs() { BC_STEPS=12000; bc bcg12k 0; bc bcg12ks1 1 & bc bcg12ks2 2; wait; }
 if [ -n "$BC_ONLY" ]; then bcs
 elif [ -n "$HEADS_ONLY" ]; then heads
 else heads & bcs; wait; fi
-for r in g12k g12ks1 g12ks2 atmg12k atmg12ks1 atmg12ks2 bcg12k bcg12ks1 bcg12ks2; do
-  python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))" 2>/dev/null || echo "table $r not run"; done
+report g12k g12ks1 g12ks2 atmg12k atmg12ks1 atmg12ks2 bcg12k bcg12ks1 bcg12ks2
