@@ -5,6 +5,11 @@
 //! Step 0 is the query point itself in the ground truth, so its error is what the policy's
 //! head loses of the current positions by reading them through the planner.
 //!
+//! Per class it also prints how much of the true displacement the prediction carries, per image
+//! axis at steps 4 and 15: the slope of the predicted displacement from the query point on the
+//! true one (1: calibrated; below 1: the plan shrinks the motion towards none, as a regression
+//! under uncertainty does, and a head that follows it reaches short).
+//!
 //! `cargo run --release -p samtm-train --example planner_track_error -- CHECKPOINT_DIR EPISODE_DIR FIRST COUNT [train|val]`
 //!
 //! With `train` or `val`, only the episodes of FIRST..FIRST+COUNT on that side of the planner's
@@ -27,6 +32,10 @@ struct Errors {
     planner: Vec<f64>,
     still: Vec<f64>,
     weight: Vec<f64>,
+    /// Per horizon step and image axis: summed weight * predicted * true displacement, and
+    /// weight * true displacement squared (in px).
+    cross: Vec<[f64; 2]>,
+    true_sq: Vec<[f64; 2]>,
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -91,6 +100,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         planner: vec![0.0; horizon],
                         still: vec![0.0; horizon],
                         weight: vec![0.0; horizon],
+                        cross: vec![[0.0; 2]; horizon],
+                        true_sq: vec![[0.0; 2]; horizon],
                     });
                     for k in 0..horizon {
                         let o = ((i * horizon + k) * n + p) * 2;
@@ -105,6 +116,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                         entry.still[k] +=
                             weight * (((qx - gx) * sx).powi(2) + ((qy - gy) * sy).powi(2));
                         entry.weight[k] += weight;
+                        let (dg, dp) = (
+                            [(gx - qx) * sx, (gy - qy) * sy],
+                            [(px - qx) * sx, (py - qy) * sy],
+                        );
+                        for a in 0..2 {
+                            entry.cross[k][a] += weight * dp[a] * dg[a];
+                            entry.true_sq[k][a] += weight * dg[a] * dg[a];
+                        }
                     }
                 }
             }
@@ -122,6 +141,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             planner: p,
             still: s,
             weight: w,
+            cross,
+            true_sq,
         },
     ) in &acc
     {
@@ -139,6 +160,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             cell(4.min(horizon - 1)),
             cell(8.min(horizon - 1)),
             cell(horizon - 1)
+        );
+        let slope = |k: usize| {
+            let k = k.min(horizon - 1);
+            let f = |a: usize| cross[k][a] / true_sq[k][a].max(1e-9);
+            format!("x {:.2} y {:.2}", f(0), f(1))
+        };
+        println!(
+            "       {:<14} predicted / true displacement: t4 {}  t15 {}",
+            "",
+            slope(4),
+            slope(horizon - 1)
         );
     }
     Ok(())
