@@ -169,10 +169,13 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
                            r.client_us["parse"]))
             model_runs += int(r.model_ran)
             action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
-            if args.binary_gripper:
-                # The demos' gripper command is only ever open (+1) or closed (-1); an
-                # ensembled value between them half-closes the fingers.
+            # The demos' gripper command is only ever open (+1) or closed (-1); an ensembled
+            # value between them, while the chunks disagree on when to close, half-closes the
+            # fingers. "binary" executes it by its sign, "open" only opens a positive one fully.
+            if args.gripper == "binary":
                 action[-1] = 1.0 if action[-1] >= 0.0 else -1.0
+            elif args.gripper == "open" and action[-1] > 0.0:
+                action[-1] = 1.0
             trace["proprio"].append([round(float(x), 5) for x in proprio])
             trace["action"].append([round(float(x), 4) for x in action])
             for name, actor in actors.items():
@@ -210,7 +213,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "max_steps": args.max_steps,
         "period": args.period or None,
         "decay": args.decay,
-        "binary_gripper": args.binary_gripper,
+        "gripper": args.gripper,
         "error": error,
         "error_kind": error_kind,
         "model_runs": model_runs,
@@ -310,8 +313,9 @@ def parse_args(argv):
     p.add_argument("--period", type=int, default=0, help="query period s for the episodes (0: checkpoint's)")
     p.add_argument("--decay", type=float, default=None,
                    help="ensembling decay m for the episodes, -10..10 (default: the checkpoint's)")
-    p.add_argument("--binary-gripper", action="store_true",
-                   help="execute the gripper command (the last action value) as open (+1) or closed (-1) by its sign")
+    p.add_argument("--gripper", choices=["continuous", "binary", "open"], default="continuous",
+                   help="how the gripper command (the last action value) is executed: as served; "
+                        "binary: open (+1) or closed (-1) by its sign; open: a positive one fully open (+1)")
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
