@@ -11,3 +11,19 @@ mkdir -p $T
 # the wrist view), for a planner fine-tuned as planner-bg was.
 [ -e $T/sampling-protocol.json ] || python3 -c "
 import json; json.dump(json.load(open('docs/results/table1/checkpoints/pl-samtm/config.json'))['sampling'], open('$T/sampling-protocol.json', 'w'), indent=1)"
+# atm_setup: for ATM's row in $T, the table's ATM planner's grid sampling ($T/sampling-grid.json),
+# its policy dimensions with the head's flags off ($T/dims-atm.json), and the planner recipe PL
+# fine-tuning that planner (pl-atm, variant atm) instead of SAMTM's.
+atm_setup() {
+  local ATM=docs/results/table1/checkpoints/pl-atm i
+  [ -e $T/sampling-grid.json ] || python3 -c "
+import json; json.dump(json.load(open('$ATM/config.json'))['sampling'], open('$T/sampling-grid.json', 'w'), indent=1)"
+  [ -e $T/dims-atm.json ] || python3 -c "
+import json; p = json.load(open('$ATM/config.json'))['policy']
+p.update(head_plan=False, head_plan_groups=[], head_plan_height=False,
+         head_plan_without_change=False, head_plan_noise=0.0)
+json.dump(p, open('$T/dims-atm.json', 'w'), indent=1)"
+  for ((i = 0; i < ${#PL[@]}; i++)); do
+    [ "${PL[i]}" = --init ] && PL[i + 1]=$ATM
+    [ "${PL[i]}" = --variant ] && PL[i + 1]=atm
+  done; }

@@ -6,18 +6,7 @@
 # --train-only stops before the evaluations.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 export T=${DATA:-/work/data/t35g}
-ATM=docs/results/table1/checkpoints/pl-atm
-[ -e $T/sampling-grid.json ] || python3 -c "
-import json; json.dump(json.load(open('$ATM/config.json'))['sampling'], open('$T/sampling-grid.json', 'w'), indent=1)"
-[ -e $T/dims-atm.json ] || python3 -c "
-import json; p = json.load(open('$ATM/config.json'))['policy']
-p.update(head_plan=False, head_plan_groups=[], head_plan_height=False,
-         head_plan_without_change=False, head_plan_noise=0.0)
-json.dump(p, open('$T/dims-atm.json', 'w'), indent=1)"
-for ((i = 0; i < ${#PL[@]}; i++)); do
-  [ "${PL[i]}" = --init ] && PL[i + 1]=$ATM
-  [ "${PL[i]}" = --variant ] && PL[i + 1]=atm
-done
+atm_setup
 planner atm $T/demos $T/sampling-grid.json
 set_arg --data $T/demos
 set_arg --planner $T/planner-atm

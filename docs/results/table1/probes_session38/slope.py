@@ -7,19 +7,15 @@ what is left at the close. Episodes that never close are left out (their count i
     slope.py EVAL_DIR...    (evaluate's --out folders, whose episodes carry traces)"""
 import glob
 import json
+import os
 import sys
 
 import numpy as np
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../../../integrations/maniskill"))
+from scripted import _quat_to_matrix as rotation  # noqa: E402  (w, x, y, z) -> 3x3
+
 GRASP_OFFSET = 0.04  # m along the handle from its end (collect --grasp-offset of probe G)
-
-
-def rotation(q):
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
 
 for folder in sys.argv[1:]:
     need, got, episodes = [], [], 0
