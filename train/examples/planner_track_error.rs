@@ -8,7 +8,8 @@
 //! Per class it also prints how much of the true displacement the prediction carries, per image
 //! axis at steps 4 and 15: the slope of the predicted displacement from the query point on the
 //! true one (1: calibrated; below 1: the plan shrinks the motion towards none, as a regression
-//! under uncertainty does, and a head that follows it reaches short).
+//! under uncertainty does, and a head that follows it reaches short; "-" where the points move
+//! less than 0.5 px rms).
 //!
 //! `cargo run --release -p samtm-train --example planner_track_error -- CHECKPOINT_DIR EPISODE_DIR FIRST COUNT [train|val]`
 //!
@@ -163,8 +164,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         let slope = |k: usize| {
             let k = k.min(horizon - 1);
-            let f = |a: usize| cross[k][a] / true_sq[k][a].max(1e-9);
-            format!("x {:.2} y {:.2}", f(0), f(1))
+            // Points that hardly move in a view (the wrist camera's own fingers) have no slope.
+            let f = |a: usize| {
+                if true_sq[k][a] / w[k].max(1e-9) < 0.25 {
+                    "   -".to_string()
+                } else {
+                    format!("{:.2}", cross[k][a] / true_sq[k][a])
+                }
+            };
+            format!("x {} y {}", f(0), f(1))
         };
         println!(
             "       {:<14} predicted / true displacement: t4 {}  t15 {}",
