@@ -14,8 +14,10 @@ evalt() {  # evalt RUN_DIR NAME: 40 episodes on the table's seeds 100000-100039
     integrations/maniskill/evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 \
     --checkpoint $1 --out $T/table-$2 --max-steps 150 --no-strip > $T/table-$2.log 2>&1; }
 report() {  # report NAME...: "table NAME SUCCESSES EPISODES" per evalt run, "not run" if absent
-  local r
-  for r in "$@"; do python3 -c "import json; s = json.load(open('$T/table-$r/summary.json')); print('table $r', s.get('successes'), s.get('episodes'))" 2>/dev/null || echo "table $r not run"; done; }
+  # (REPORT=dev: per evalp run on the dev seeds, "dev NAME ...")
+  local r kind=${REPORT:-table} dir=table
+  [ "$kind" = dev ] && dir=eval
+  for r in "$@"; do python3 -c "import json; s = json.load(open('$T/$dir-$r/summary.json')); print('$kind $r', s.get('successes'), s.get('episodes'))" 2>/dev/null || echo "$kind $r not run"; done; }
 strip() {  # strip RUN SEED METHOD TAG: a single-episode rerun of table-RUN's episode SEED (one
   # of the table's seeds) with its rollout strip, copied into docs/results/table1/ as
   # rollout_TAG_METHOD_{success,failure}.png; the rerun's outcome printed beside the table's.

@@ -27,5 +27,5 @@ planner p $T/demos /work/data/t35/sampling-protocol.json
 set_arg --planner $T/planner-p
 train p --head-plan-height --pseudo-labels $CAPPED
 evalp p & evalt $T/p p; wait
-python3 -c "import json; s = json.load(open('$T/eval-p/summary.json')); print('dev p', s.get('successes'), s.get('episodes'))"
+REPORT=dev report p
 report p

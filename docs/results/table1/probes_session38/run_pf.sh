@@ -16,5 +16,5 @@ BASE=("${BASE[@]}")
 [ -e $T/dims-pf.json ] || cp $T/dims-samtm.json $T/dims-pf.json
 train pf --head-plan-height --pseudo-labels $T/ridge-labels-capped.safetensors
 evalp pf & evalt $T/pf pf; wait
-python3 -c "import json; s = json.load(open('$T/eval-pf/summary.json')); print('dev pf', s.get('successes'), s.get('episodes'))"
+REPORT=dev report pf
 report pf

@@ -8,11 +8,9 @@
 #   its heads atmp, atmps1, atmps2;
 # - BC: bcp, bcps1, bcps2 (probes_session36/common.sh's bc; 9 min per seed alone).
 # Every step is skipped when its output exists. PART=samtm|atm|bc runs one part.
+# common.sh sets T to DATA, the capped labels LAB and BC's dims there.
+export DATA=${DATA:-/work/data/t38p}
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session36/common.sh"
-export T=${DATA:-/work/data/t38p}
-LAB=$T/ridge-labels-capped.safetensors
-[ -e $T/dims-bc.json ] || python3 -c "
-import json; json.dump(json.load(open('$BC/config.json'))['policy'], open('$T/dims-bc.json', 'w'), indent=1)"
 samtm() {
   set_arg --data $T/demos; set_arg --planner $T/planner-p
   for r in ps1 ps2; do [ -e $T/dims-$r.json ] || cp $T/dims-samtm.json $T/dims-$r.json; done
