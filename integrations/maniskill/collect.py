@@ -1,7 +1,7 @@
 """Demonstrations with exact point tracks, written as samtm episode files.
 
     collect --task PullCubeTool-v1 --num N --out DIR [--seed-start S] [--source scripted|planner]
-            [--lift L] [--grasp-offset M] [--grasp-hold K] [--speed V] [--settle K] [--no-actions] [--max-steps K]
+            [--lift L] [--grasp-offset M] [--grasp-hold K] [--reach-hold K] [--speed V] [--settle K] [--no-actions] [--max-steps K]
             [--pushes N] [--push-size M] [--push-range NEAR,FAR] [--level-reach]
 
 With `--source scripted` (the default for PullCubeTool-v1) the demos come from scripted.py: a
@@ -254,7 +254,8 @@ def scripted_options(args) -> dict:
     """collect's flags for `scripted.solve` (also recorded in each episode's metadata)."""
     return {"lift": args.lift, "pushes": args.pushes, "push_size": args.push_size,
             "push_range": args.push_range, "level_reach": args.level_reach,
-            "grasp_offset": args.grasp_offset, "grasp_hold": args.grasp_hold}
+            "grasp_offset": args.grasp_offset, "grasp_hold": args.grasp_hold,
+            "reach_hold": args.reach_hold}
 
 
 def record(task, task_cfg, render_env, conv_env, rec, seed, args):
@@ -384,6 +385,8 @@ def main(argv=None) -> int:
                         "tool's centre of mass is 0.125 along it); the later waypoints move with it")
     p.add_argument("--grasp-hold", type=int, default=0,
                    help="scripted: steps held open at the grasp height before the fingers close")
+    p.add_argument("--reach-hold", type=int, default=0,
+                   help="scripted: steps held over the reach point (5 cm above the grasp) before the descent")
     p.add_argument("--settle", type=int, default=5,
                    help="steps kept after the task first reports success (-1: the whole plan)")
     p.add_argument("--keep-failed", action="store_true", help="also write episodes whose replay did not succeed")

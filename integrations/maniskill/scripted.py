@@ -61,10 +61,11 @@ class ScriptedPullCubeTool:
     `action()` steps towards one."""
 
     def __init__(self, env, lift: float = 0.2, max_step: float = 0.5, gain: float = 1.0, level_reach: bool = False,
-                 grasp_offset: float = GRASP_OFFSET, grasp_hold: int = 0):
+                 grasp_offset: float = GRASP_OFFSET, grasp_hold: int = 0, reach_hold: int = 0):
         self.env, self.u = env, env.unwrapped
         self.lift, self.max_step, self.gain = lift, max_step, gain
         self.level_reach, self.grasp_offset, self.grasp_hold = level_reach, grasp_offset, grasp_hold
+        self.reach_hold = reach_hold
 
     def grasp_pose(self, offset: float | None = None):
         """The grasp `offset` m (default: the controller's) along the handle from its end."""
@@ -107,7 +108,9 @@ class ScriptedPullCubeTool:
             z0 = float(u.agent.tcp.pose.raw_pose[0, 2].cpu().numpy())
             over = [Waypoint("over", [reach.p[0], reach.p[1], max(z0, reach.p[2])], q, 1.0, tol=0.01)]
         return over + [
-            Waypoint("reach", reach.p, q, 1.0, tol=0.01),
+            # reach_hold: steps held over the grasp, still centring, before the descent, so that
+            # the close comes a fixed number of steps after a correction ends (more than a chunk).
+            Waypoint("reach", reach.p, q, 1.0, tol=0.01, hold=self.reach_hold),
             # grasp_hold: steps held at the grasp height with the fingers open before they close, so
             # that the close is not the step right after the descent (a policy that averages its
             # chunks closes early, above the tool, where the two fall on the same steps).
@@ -168,18 +171,18 @@ class Pushes:
 def solve(env, seed: int, lift: float = 0.2, max_step: float = 0.5, max_total: int = 400,
           pushes: int = 0, push_size: float = 0.04, level_reach: bool = False,
           push_range: tuple[float, float] = PUSH_RANGE, grasp_offset: float = GRASP_OFFSET,
-          grasp_hold: int = 0):
+          grasp_hold: int = 0, reach_hold: int = 0):
     """Runs the scripted controller on `env` (pd_ee_delta_pose; usually a StepLog wrapper, which
     stops it once the task has succeeded long enough), with `pushes` lateral pushes of
     `push_size` m during the reach (`Pushes`, each once the distance left falls under a threshold
     drawn from `push_range`; 0: none), and with `level_reach` the reach split
     into a level move over the reach point and a vertical one down to it; the grasp
     `grasp_offset` m along the handle from its end, held `grasp_hold` steps open at the grasp
-    height before the close. Returns the waypoint names and the step
+    height before the close, and `reach_hold` steps over the reach point before the descent. Returns the waypoint names and the step
     each was reached at, or raises RuntimeError when a waypoint is not reached in time."""
     env.reset(seed=seed)
     ctl = ScriptedPullCubeTool(env, lift=lift, max_step=max_step, level_reach=level_reach,
-                               grasp_offset=grasp_offset, grasp_hold=grasp_hold)
+                               grasp_offset=grasp_offset, grasp_hold=grasp_hold, reach_hold=reach_hold)
     push = Pushes(seed, pushes, push_size, *push_range) if pushes > 0 else None
     reached, total = [], 0
     for wp in ctl.plan():

@@ -90,6 +90,26 @@ def test_grasp_offset_moves_the_grasp_along_the_handle_and_the_hold_waits_before
     env.close()
 
 
+def test_reach_hold_keeps_the_gripper_over_the_reach_point_that_many_steps_more():
+    pytest.importorskip("mani_skill")
+    import collect
+    import scene
+
+    env = scene.make_env("PullCubeTool-v1", "pd_ee_delta_pose", render=False)
+    env.reset(seed=0)
+    reach = next(wp.p for wp in scripted.ScriptedPullCubeTool(env).plan() if wp.name == "reach")
+    near = []
+    for hold in (0, 4):
+        rec = collect.StepLog(env, 5, states=False)
+        watch = _Watch(rec.env)
+        with pytest.raises(collect.Solved):
+            scripted.solve(watch, 0, lift=0.2, grasp_hold=3, reach_hold=hold)
+        # Steps that start within the reach's 1 cm tolerance of the reach point.
+        near.append(sum(np.linalg.norm(tcp - reach) < 0.01 for _a, tcp, *_rest in watch.log))
+    assert near[1] - near[0] in (3, 4, 5), near
+    env.close()
+
+
 def test_push_range_bounds_the_thresholds_and_the_flag_refuses_bad_ranges():
     push = scripted.Pushes(seed=3, count=50, size=0.02, near=0.01, far=0.04)
     assert all(0.01 <= t <= 0.04 for t in push.thresholds)
