@@ -33,6 +33,7 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, MANISKILL)
 
 import rollout_strip  # noqa: E402
+from gripper import MODES as GRIPPER_MODES, GripperExecutor  # noqa: E402
 from wilson import wilson_interval  # noqa: E402
 
 DEFAULT_SEED_START = 100_000
@@ -144,6 +145,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     model_runs, success, steps, error, error_kind = 0, False, 0, None, None
     frames: list = []
     last_tracks = None
+    gripper = GripperExecutor(args.gripper, args.latch_threshold)
     # Per-step trace for closed-loop diagnosis (e.g. where the gripper closed relative to the
     # tool): proprio sent, action applied, and the task's actors' poses before the step
     # (positions; orientations as w, x, y, z quaternions: a held tool that tilts in the grasp).
@@ -169,13 +171,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
                            r.client_us["parse"]))
             model_runs += int(r.model_ran)
             action = np.clip(r.action, -1.0, 1.0).astype(np.float32)  # copy out of shared memory
-            # The demos' gripper command is only ever open (+1) or closed (-1); an ensembled
-            # value between them, while the chunks disagree on when to close, half-closes the
-            # fingers. "binary" executes it by its sign, "open" only opens a positive one fully.
-            if args.gripper == "binary":
-                action[-1] = 1.0 if action[-1] >= 0.0 else -1.0
-            elif args.gripper == "open" and action[-1] > 0.0:
-                action[-1] = 1.0
+            action[-1] = gripper(float(action[-1]))  # as served unless --gripper says otherwise
             trace["proprio"].append([round(float(x), 5) for x in proprio])
             trace["action"].append([round(float(x), 4) for x in action])
             for name, actor in actors.items():
@@ -213,7 +209,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "max_steps": args.max_steps,
         "period": args.period or None,
         "decay": args.decay,
-        "gripper": args.gripper,
+        "gripper": args.gripper + (f" {args.latch_threshold}" if args.gripper == "latch" else ""),
         "error": error,
         "error_kind": error_kind,
         "model_runs": model_runs,
@@ -313,9 +309,13 @@ def parse_args(argv):
     p.add_argument("--period", type=int, default=0, help="query period s for the episodes (0: checkpoint's)")
     p.add_argument("--decay", type=float, default=None,
                    help="ensembling decay m for the episodes, -10..10 (default: the checkpoint's)")
-    p.add_argument("--gripper", choices=["continuous", "binary", "open"], default="continuous",
+    p.add_argument("--gripper", choices=GRIPPER_MODES, default="continuous",
                    help="how the gripper command (the last action value) is executed: as served; "
-                        "binary: open (+1) or closed (-1) by its sign; open: a positive one fully open (+1)")
+                        "binary: open (+1) or closed (-1) by its sign; open: a positive one fully open (+1); "
+                        "latch: closed once it falls under -T, open once it rises over +T, else as before "
+                        "(eval/gripper.py)")
+    p.add_argument("--latch-threshold", type=float, default=0.5, metavar="T",
+                   help="--gripper latch's dead band half-width, in [0, 1)")
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
@@ -330,6 +330,8 @@ def parse_args(argv):
         args.client = "native" if samtm.native.library_path() is not None else "python"
     if args.episodes < 1 or args.strip_every < 1:
         p.error("--episodes and --strip-every must be >= 1")
+    if not 0.0 <= args.latch_threshold < 1.0:
+        p.error(f"--latch-threshold must be in [0, 1), not {args.latch_threshold}")
     if args.seed_start < DEFAULT_SEED_START:
         log(f"warning: seeds from {args.seed_start} may overlap the collection seeds (0 upward)")
     return args

@@ -1,0 +1,43 @@
+"""How the evaluator executes the served gripper command (the action's last value).
+
+The demos' gripper command is only ever open (+1) or closed (-1); an ensembled value between
+them, while the chunks disagree on when to close (or, after a close, on whether it happened),
+half-closes the fingers or loosens the grip. The modes:
+- continuous: as served;
+- binary: open (+1) or closed (-1) by its sign;
+- open: a positive command fully open (+1), a negative one as served;
+- latch: a relay with a dead band: the fingers close (-1) once the command falls under
+  -threshold and open (+1) once it rises over +threshold; in between they stay as they are
+  (an episode starts open).
+"""
+
+MODES = ("continuous", "binary", "open", "latch")
+
+
+class GripperExecutor:
+    """One episode's gripper execution in `mode` (MODES); `reset()` at each episode's start."""
+
+    def __init__(self, mode: str = "continuous", threshold: float = 0.5):
+        if mode not in MODES:
+            raise ValueError(f"unknown gripper mode {mode!r} (one of {', '.join(MODES)})")
+        if not 0.0 <= threshold < 1.0:
+            raise ValueError(f"the latch threshold must be in [0, 1), not {threshold}")
+        self.mode, self.threshold = mode, threshold
+        self.closed = False
+
+    def reset(self):
+        self.closed = False
+
+    def __call__(self, command: float) -> float:
+        """The value to execute for the served `command` (in [-1, 1])."""
+        if self.mode == "binary":
+            return 1.0 if command >= 0.0 else -1.0
+        if self.mode == "open":
+            return 1.0 if command > 0.0 else command
+        if self.mode == "latch":
+            if command < -self.threshold:
+                self.closed = True
+            elif command > self.threshold:
+                self.closed = False
+            return -1.0 if self.closed else 1.0
+        return command
