@@ -1,0 +1,42 @@
+"""How firmly the gripper holds after its first close, per evaluation: for the episodes that
+close (an executed command < 0), split into successes and failures, the p50 over episodes of
+the executed gripper command averaged over 5-step bins after the first close (-1 is the firmest
+grip), and of the held tool's tilt from upright in the same bins (degrees).
+
+    grip.py EVAL_DIR..."""
+import glob
+import json
+import sys
+
+import numpy as np
+
+BINS = 8  # 8 bins of 5 steps: the 40 steps after the close
+
+
+def tilt_deg(quats):
+    _w, x, y, _z = np.asarray(quats).T
+    return np.degrees(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1)))
+
+
+def binned(values, start):
+    return [values[start + 5 * i: start + 5 * i + 5].mean() if start + 5 * i + 5 <= len(values)
+            else np.nan for i in range(BINS)]
+
+
+for folder in sys.argv[1:]:
+    rows = {True: [], False: []}
+    for f in sorted(glob.glob(folder + "/episodes/*.json")):
+        j = json.load(open(f))
+        grip = np.array(j["trace"]["action"])[:, 6]
+        closing = np.nonzero(grip < 0)[0]
+        if len(closing):
+            c = int(closing[0])
+            tilt = tilt_deg(j["trace"]["actor_quats"]["l_shape_tool"])
+            rows[bool(j["success"])].append(binned(grip, c) + binned(tilt, c))
+    name = "/".join(folder.rstrip("/").split("/")[-2:])
+    for ok, r in rows.items():
+        if not r:
+            continue
+        m = np.nanmedian(np.array(r), 0)
+        print(f"{name} {'successes' if ok else 'failures'} ({len(r)} closed): command per 5 steps "
+              f"{' '.join(f'{v:+.2f}' for v in m[:BINS])} | tilt {' '.join(f'{v:.0f}' for v in m[BINS:])}")
