@@ -33,7 +33,7 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, MANISKILL)
 
 import rollout_strip  # noqa: E402
-from gripper import MODES as GRIPPER_MODES, GripperExecutor  # noqa: E402
+from gripper import MODES as GRIPPER_MODES, GripperExecutor, latch_thresholds  # noqa: E402
 from wilson import wilson_interval  # noqa: E402
 
 DEFAULT_SEED_START = 100_000
@@ -145,7 +145,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
     model_runs, success, steps, error, error_kind = 0, False, 0, None, None
     frames: list = []
     last_tracks = None
-    gripper = GripperExecutor(args.gripper, args.latch_threshold)
+    gripper = GripperExecutor(args.gripper, *args.latch)
     # Per-step trace for closed-loop diagnosis (e.g. where the gripper closed relative to the
     # tool): proprio sent, action applied, and the task's actors' poses before the step
     # (positions; orientations as w, x, y, z quaternions: a held tool that tilts in the grasp).
@@ -209,7 +209,7 @@ def run_episode(env, observer: Observer, conn: Connection, seed: int, args, stri
         "max_steps": args.max_steps,
         "period": args.period or None,
         "decay": args.decay,
-        "gripper": args.gripper + (f" {args.latch_threshold}" if args.gripper == "latch" else ""),
+        "gripper": args.gripper + (" %g,%g" % args.latch if args.gripper == "latch" else ""),
         "error": error,
         "error_kind": error_kind,
         "model_runs": model_runs,
@@ -279,6 +279,13 @@ def summarise(args, records: list[dict]) -> dict:
     }
 
 
+def latch_arg(text: str) -> tuple[float, float]:
+    try:
+        return latch_thresholds(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="PullCubeTool-v1")
@@ -312,10 +319,11 @@ def parse_args(argv):
     p.add_argument("--gripper", choices=GRIPPER_MODES, default="continuous",
                    help="how the gripper command (the last action value) is executed: as served; "
                         "binary: open (+1) or closed (-1) by its sign; open: a positive one fully open (+1); "
-                        "latch: closed once it falls under -T, open once it rises over +T, else as before "
-                        "(eval/gripper.py)")
-    p.add_argument("--latch-threshold", type=float, default=0.5, metavar="T",
-                   help="--gripper latch's dead band half-width, in [0, 1)")
+                        "latch: closed once it falls under CLOSE, open once it rises over OPEN, else as "
+                        "before (--latch; eval/gripper.py)")
+    p.add_argument("--latch", type=latch_arg, default=(-0.5, 0.5), metavar="CLOSE,OPEN",
+                   help="--gripper latch's thresholds, -1 < CLOSE <= OPEN < 1 (default -0.5,0.5; "
+                        "write --latch=-0.2,0.5: a value starting with - needs the =)")
     p.add_argument("--strip-every", type=int, default=8, help="steps between rollout-strip frames")
     p.add_argument("--strip-frames", type=int, default=10)
     p.add_argument("--no-strip", action="store_true")
@@ -330,8 +338,6 @@ def parse_args(argv):
         args.client = "native" if samtm.native.library_path() is not None else "python"
     if args.episodes < 1 or args.strip_every < 1:
         p.error("--episodes and --strip-every must be >= 1")
-    if not 0.0 <= args.latch_threshold < 1.0:
-        p.error(f"--latch-threshold must be in [0, 1), not {args.latch_threshold}")
     if args.seed_start < DEFAULT_SEED_START:
         log(f"warning: seeds from {args.seed_start} may overlap the collection seeds (0 upward)")
     return args

@@ -7,8 +7,8 @@ half-closes the fingers or loosens the grip. The modes:
 - binary: open (+1) or closed (-1) by its sign;
 - open: a positive command fully open (+1), a negative one as served;
 - latch: a relay with a dead band: the fingers close (-1) once the command falls under
-  -threshold and open (+1) once it rises over +threshold; in between they stay as they are
-  (an episode starts open).
+  `close` and open (+1) once it rises over `open`; in between they stay as they are (an
+  episode starts open).
 """
 
 MODES = ("continuous", "binary", "open", "latch")
@@ -17,12 +17,12 @@ MODES = ("continuous", "binary", "open", "latch")
 class GripperExecutor:
     """One episode's gripper execution in `mode` (MODES); `reset()` at each episode's start."""
 
-    def __init__(self, mode: str = "continuous", threshold: float = 0.5):
+    def __init__(self, mode: str = "continuous", close: float = -0.5, open: float = 0.5):
         if mode not in MODES:
             raise ValueError(f"unknown gripper mode {mode!r} (one of {', '.join(MODES)})")
-        if not 0.0 <= threshold < 1.0:
-            raise ValueError(f"the latch threshold must be in [0, 1), not {threshold}")
-        self.mode, self.threshold = mode, threshold
+        if not -1.0 < close <= open < 1.0:
+            raise ValueError(f"the latch needs -1 < close <= open < 1, not close {close}, open {open}")
+        self.mode, self.close, self.open = mode, close, open
         self.closed = False
 
     def reset(self):
@@ -35,9 +35,19 @@ class GripperExecutor:
         if self.mode == "open":
             return 1.0 if command > 0.0 else command
         if self.mode == "latch":
-            if command < -self.threshold:
+            if command < self.close:
                 self.closed = True
-            elif command > self.threshold:
+            elif command > self.open:
                 self.closed = False
             return -1.0 if self.closed else 1.0
         return command
+
+
+def latch_thresholds(text: str) -> tuple[float, float]:
+    """`CLOSE,OPEN` (e.g. "-0.5,0.5") as two floats with -1 < CLOSE <= OPEN < 1."""
+    try:
+        close, open_ = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"expected CLOSE,OPEN (two numbers), not {text!r}") from None
+    GripperExecutor("latch", close, open_)  # checks the range
+    return close, open_
