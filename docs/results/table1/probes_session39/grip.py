@@ -1,7 +1,9 @@
 """How firmly the gripper holds after its first close, per evaluation: for the episodes that
-close (an executed command < 0), split into successes and failures, the p50 over episodes of
-the executed gripper command averaged over 5-step bins after the first close (-1 is the firmest
-grip), and of the held tool's tilt from upright in the same bins (degrees).
+close (an executed command < 0), split into successes, failures that hold the handle (the
+fingers more than 30 mm apart 8 steps after the close: the 50 mm handle between them) and
+failures that missed it, the p50 over episodes of the executed gripper command averaged over
+5-step bins after the first close (-1 is the firmest grip), and of the held tool's tilt from
+upright in the same bins (degrees).
 
     grip.py EVAL_DIR..."""
 import glob
@@ -11,6 +13,7 @@ import sys
 import numpy as np
 
 BINS = 8  # 8 bins of 5 steps: the 40 steps after the close
+HELD_MM = 30.0
 
 
 def tilt_deg(quats):
@@ -24,7 +27,7 @@ def binned(values, start):
 
 
 for folder in sys.argv[1:]:
-    rows = {True: [], False: []}
+    rows = {"successes": [], "failures holding": [], "failures missed": []}
     for f in sorted(glob.glob(folder + "/episodes/*.json")):
         j = json.load(open(f))
         grip = np.array(j["trace"]["action"])[:, 6]
@@ -32,11 +35,14 @@ for folder in sys.argv[1:]:
         if len(closing):
             c = int(closing[0])
             tilt = tilt_deg(j["trace"]["actor_quats"]["l_shape_tool"])
-            rows[bool(j["success"])].append(binned(grip, c) + binned(tilt, c))
+            fingers = np.array(j["trace"]["proprio"])[:, 7:9].sum(1) * 1000
+            held = fingers[min(c + 8, len(fingers) - 1)] > HELD_MM
+            kind = "successes" if j["success"] else "failures holding" if held else "failures missed"
+            rows[kind].append(binned(grip, c) + binned(tilt, c))
     name = "/".join(folder.rstrip("/").split("/")[-2:])
-    for ok, r in rows.items():
+    for kind, r in rows.items():
         if not r:
             continue
         m = np.nanmedian(np.array(r), 0)
-        print(f"{name} {'successes' if ok else 'failures'} ({len(r)} closed): command per 5 steps "
+        print(f"{name} {kind} ({len(r)}): command per 5 steps "
               f"{' '.join(f'{v:+.2f}' for v in m[:BINS])} | tilt {' '.join(f'{v:.0f}' for v in m[BINS:])}")
