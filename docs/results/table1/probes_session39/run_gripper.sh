@@ -17,7 +17,16 @@ ev $G/g $G/tablel-g 100000 --gripper latch
 # against the served command's eval-p / eval-g.
 ev $Q/p $Q/evall2-p 300000 --gripper latch --latch=-0.2,0.5 &
 ev $G/g $G/evall2-g 300000 --gripper latch --latch=-0.2,0.5; wait
+# That latch on the table's episodes, probe Q's three seeds (dev: Q 29/40 against 26, G 18 against 18).
+ev $Q/p $Q/tablel2-p 100000 --gripper latch --latch=-0.2,0.5 &
+ev $Q/ps1 $Q/tablel2-ps1 100000 --gripper latch --latch=-0.2,0.5 &
+ev $Q/ps2 $Q/tablel2-ps2 100000 --gripper latch --latch=-0.2,0.5; wait
+# And on the table's own heads (probe G's demos, seeds 0-2).
+ev $G/g $G/tablel2-g 100000 --gripper latch --latch=-0.2,0.5 &
+ev $G/gs1 $G/tablel2-gs1 100000 --gripper latch --latch=-0.2,0.5 &
+ev $G/gs2 $G/tablel2-gs2 100000 --gripper latch --latch=-0.2,0.5; wait
 for d in $Q/table-p $Q/table-ps1 $Q/table-ps2 $Q/tableb-p $Q/tableb-ps1 $Q/tableb-ps2 $Q/tablel-p \
-    $G/table-g $G/tablel-g $Q/eval-p $Q/evall2-p $G/eval-g $G/evall2-g; do
+    $Q/tablel2-p $Q/tablel2-ps1 $Q/tablel2-ps2 $G/tablel2-g $G/tablel2-gs1 $G/tablel2-gs2 $G/table-g $G/tablel-g $Q/eval-p $Q/evall2-p \
+    $G/eval-g $G/evall2-g; do
   python3 -c "import json; s = json.load(open('$d/summary.json')); print('$d', s['successes'], s['episodes'])" 2>/dev/null || echo "$d not run"
 done
