@@ -7,25 +7,23 @@ half-closes the fingers or loosens the grip. The modes:
 - binary: open (+1) or closed (-1) by its sign;
 - open: a positive command fully open (+1), a negative one as served;
 - latch: a relay with a dead band: the fingers close (-1) once the command falls under
-  `close` and open (+1) once it rises over `open`; in between they stay as they are (an
-  episode starts open).
+  `close_below` and open (+1) once it rises over `open_above`; in between they stay as they
+  are (an episode starts open).
 """
 
 MODES = ("continuous", "binary", "open", "latch")
 
 
 class GripperExecutor:
-    """One episode's gripper execution in `mode` (MODES); `reset()` at each episode's start."""
+    """One episode's gripper execution in `mode` (MODES): a new one per episode (the latch's
+    state starts open)."""
 
-    def __init__(self, mode: str = "continuous", close: float = -0.5, open: float = 0.5):
+    def __init__(self, mode: str = "continuous", close_below: float = -0.5, open_above: float = 0.5):
         if mode not in MODES:
             raise ValueError(f"unknown gripper mode {mode!r} (one of {', '.join(MODES)})")
-        if not -1.0 < close <= open < 1.0:
-            raise ValueError(f"the latch needs -1 < close <= open < 1, not close {close}, open {open}")
-        self.mode, self.close, self.open = mode, close, open
-        self.closed = False
-
-    def reset(self):
+        if not -1.0 < close_below <= open_above < 1.0:
+            raise ValueError(f"the latch needs -1 < close <= open < 1, not close {close_below}, open {open_above}")
+        self.mode, self.close_below, self.open_above = mode, close_below, open_above
         self.closed = False
 
     def __call__(self, command: float) -> float:
@@ -35,9 +33,9 @@ class GripperExecutor:
         if self.mode == "open":
             return 1.0 if command > 0.0 else command
         if self.mode == "latch":
-            if command < self.close:
+            if command < self.close_below:
                 self.closed = True
-            elif command > self.open:
+            elif command > self.open_above:
                 self.closed = False
             return -1.0 if self.closed else 1.0
         return command

@@ -17,15 +17,13 @@ def test_continuous_binary_and_open_are_stateless_maps_of_the_command():
 
 
 def test_latch_switches_only_past_the_threshold_and_holds_in_between():
-    g = GripperExecutor("latch", close=-0.5, open=0.5)
+    g = GripperExecutor("latch", close_below=-0.5, open_above=0.5)
     # Stays open through the dip to -0.2, closes at -0.6, stays closed through -0.3 .. 0.4,
     # opens at 0.7 and stays open at -0.1.
     assert [g(c) for c in COMMANDS] == [1, 1, 1, 1, -1, -1, -1, -1, 1, 1]
-    g(-0.9)
-    g.reset()
-    assert g(0.0) == 1.0  # a new episode starts open
+    assert GripperExecutor("latch")(0.0) == 1.0  # a new episode's executor starts open
     # An asymmetric band: closes on the dip to -0.2, opens only at 0.7 (and -0.1 is not under -0.1).
-    g = GripperExecutor("latch", close=-0.1, open=0.5)
+    g = GripperExecutor("latch", close_below=-0.1, open_above=0.5)
     assert [g(c) for c in COMMANDS] == [1, 1, 1, -1, -1, -1, -1, -1, 1, 1]
 
 

@@ -1,7 +1,7 @@
 #!/bin/bash
 # Session 39: SAMTM heads evaluated with other gripper executions (`evaluate --gripper`,
-# eval/gripper.py): probe Q's heads (run_q.sh, /work/data/t39q) and the table's probe G seed 0
-# (/work/data/t35g/g). Every run is skipped when its summary exists.
+# eval/gripper.py): probe Q's heads (run_q.sh, /work/data/t39q) and the table's heads on probe G's
+# demos (/work/data/t35g: g, gs1, gs2). Every run is skipped when its summary exists.
 #   bash docs/results/table1/probes_session39/run_gripper.sh
 Q=${DATA:-/work/data/t39q} G=/work/data/t35g
 ev() {  # ev CKPT OUT SEED_START [evaluate flags...]: 40 episodes, horizon 150
