@@ -8,17 +8,21 @@ upright in the same bins (degrees).
     grip.py EVAL_DIR..."""
 import glob
 import json
+import os
 import sys
 
 import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../../../integrations/maniskill"))
+from scripted import _quat_to_matrix  # noqa: E402  (w, x, y, z) -> 3x3, as slope.py uses it
 
 BINS = 8  # 8 bins of 5 steps: the 40 steps after the close
 HELD_MM = 30.0
 
 
 def tilt_deg(quats):
-    _w, x, y, _z = np.asarray(quats).T
-    return np.degrees(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1)))
+    """Per pose, the angle of the body's z axis from the world's (its rotation's zz entry)."""
+    return np.degrees(np.arccos(np.clip([_quat_to_matrix(np.asarray(q, float))[2, 2] for q in quats], -1, 1)))
 
 
 def binned(values, start):
