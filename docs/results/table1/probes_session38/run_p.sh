@@ -13,13 +13,14 @@
 # recipe (p); evaluated on the dev seeds and the table's episodes.
 #
 #   bash docs/results/table1/probes_session38/run_p.sh        # DATA: /work/data/t38p
-# COLLECT_EXTRA adds collect flags (session 39's probe Q: --reach-hold).
+# COLLECT_EXTRA adds collect flags (session 39's probe Q: --reach-hold); PUSH_FLAGS replaces the
+# pushes' flags (session 40's probe H: empty, no pushes).
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session35/common.sh"
 export T=${DATA:-/work/data/t38p}
 mkdir -p $T
 [ -e $T/dims-samtm.json ] || cp $S34/dims-samtm.json $T/
 collect_labelled --points-per-body 1024 --grasp-offset 0.04 --grasp-hold 3 \
-  --pushes 2 --push-size 0.1 --push-range 0.01,0.03 $COLLECT_EXTRA
+  ${PUSH_FLAGS---pushes 2 --push-size 0.1 --push-range 0.01,0.03} $COLLECT_EXTRA
 CAPPED=$T/ridge-labels-capped.safetensors
 [ -e $CAPPED ] || ~/.cache/samtm/venv/bin/python integrations/maniskill/ridge_labels.py \
   --demos $T/demos --out $CAPPED --score 245 --cap-translation > $T/ridge-labels-capped.log 2>&1
