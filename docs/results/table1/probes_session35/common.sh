@@ -15,7 +15,7 @@ import json; json.dump(json.load(open('docs/results/table1/checkpoints/pl-samtm/
 # its policy dimensions with the head's flags off ($T/dims-atm.json), and the planner recipe PL
 # fine-tuning that planner (pl-atm, variant atm) instead of SAMTM's.
 atm_setup() {
-  local ATM=docs/results/table1/checkpoints/pl-atm i
+  local ATM=docs/results/table1/checkpoints/pl-atm
   [ -e $T/sampling-grid.json ] || python3 -c "
 import json; json.dump(json.load(open('$ATM/config.json'))['sampling'], open('$T/sampling-grid.json', 'w'), indent=1)"
   [ -e $T/dims-atm.json ] || python3 -c "
@@ -23,7 +23,4 @@ import json; p = json.load(open('$ATM/config.json'))['policy']
 p.update(head_plan=False, head_plan_groups=[], head_plan_height=False,
          head_plan_without_change=False, head_plan_noise=0.0)
 json.dump(p, open('$T/dims-atm.json', 'w'), indent=1)"
-  for ((i = 0; i < ${#PL[@]}; i++)); do
-    [ "${PL[i]}" = --init ] && PL[i + 1]=$ATM
-    [ "${PL[i]}" = --variant ] && PL[i + 1]=atm
-  done; }
+  set_pl --init $ATM; set_pl --variant atm; }

@@ -7,7 +7,7 @@
 # the capped labels (gw). Dev seeds.
 source "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 export T=${DATA:-/work/data/t35g}
-for ((i = 0; i < ${#PL[@]}; i++)); do [ "${PL[i]}" = --init ] && PL[i + 1]=$S34/planner-wm; done
+set_pl --init $S34/planner-wm
 set_arg --data $T/demos
 planner gw $T/demos docs/results/table1/probes_session34/sampling_wrist_masks.json
 [ -e $T/dims-gw.json ] || cp $T/dims-samtm.json $T/dims-gw.json

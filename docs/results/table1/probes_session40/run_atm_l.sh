@@ -8,10 +8,7 @@
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session35/common.sh"
 export T=${DATA:-/work/data/t35g}
 atm_setup
-for ((i = 0; i < ${#PL[@]}; i++)); do
-  [ "${PL[i]}" = --init ] && PL[i + 1]=$T/planner-atm
-  [ "${PL[i]}" = --steps ] && PL[i + 1]=${PLANNER_STEPS:-6000}
-done
+set_pl --init $T/planner-atm; set_pl --steps ${PLANNER_STEPS:-6000}
 planner atml $T/demos $T/sampling-grid.json
 grep "motion predicted" $T/planner-atml.log
 set_arg --data $T/demos

@@ -9,10 +9,7 @@
 # Every step is skipped when its output exists:
 #   bash docs/results/table1/probes_session40/run_l.sh
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session36/common.sh"
-for ((i = 0; i < ${#PL[@]}; i++)); do
-  [ "${PL[i]}" = --init ] && PL[i + 1]=$T/planner-g
-  [ "${PL[i]}" = --steps ] && PL[i + 1]=${PLANNER_STEPS:-6000}
-done
+set_pl --init $T/planner-g; set_pl --steps ${PLANNER_STEPS:-6000}
 planner gl $T/demos /work/data/t35/sampling-protocol.json
 grep "motion predicted" $T/planner-gl.log
 set_arg --data $T/demos
