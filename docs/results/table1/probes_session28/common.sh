@@ -3,12 +3,14 @@
 # SAMTM flags (BASE), with runs in $T, plus a flag setter and an evaluation on the table's seeds.
 export T=/work/data/t28
 source "$(dirname "${BASH_SOURCE[0]}")/../probes_session26/common.sh"
-set_arg() {  # set_arg KEY VALUE: BASE with KEY's value replaced
+set_flag() {  # set_flag ARRAY KEY VALUE: the flag array ARRAY with KEY's value replaced
+  local -n flags=$1
   local i
-  for ((i = 0; i < ${#BASE[@]}; i++)); do
-    [ "${BASE[i]}" = "$1" ] && BASE[i + 1]=$2
+  for ((i = 0; i < ${#flags[@]}; i++)); do
+    [ "${flags[i]}" = "$2" ] && flags[i + 1]=$3
   done
 }
+set_arg() { set_flag BASE "$@"; }  # set_arg KEY VALUE: in BASE, the policy flags
 evalt() {  # evalt RUN_DIR NAME: 40 episodes on the table's seeds 100000-100039
   [ -e $T/table-$2/summary.json ] || SAMTM_SERVICE_BIN=target/release/samtm-service \
     integrations/maniskill/evaluate --task PullCubeTool-v1 --episodes 40 --seed-start 100000 \

@@ -39,9 +39,7 @@ json.dump(p, open('$T/dims-samtm.json', 'w'), indent=1)"
 PL=(--preset samtm-small --variant samtm --dims docs/results/table1/planner_wide_noreg.json
   --no-augment --init docs/results/table1/checkpoints/pl-samtm --steps 3000 --batch 32 --lr 5e-4 --warmup 100
   --val-every 500 --checkpoint-every 100 --max-val-samples 256 --quiet)
-set_pl() {  # set_pl KEY VALUE: PL with KEY's value replaced
-  local i
-  for ((i = 0; i < ${#PL[@]}; i++)); do [ "${PL[i]}" = "$1" ] && PL[i + 1]=$2; done; }
+set_pl() { set_flag PL "$@"; }  # set_pl KEY VALUE: in PL, the planner recipe's flags
 planner() { name=$1 data=$2 sampling=$3; out=$T/planner-$name
   [ -e $out/planner.safetensors ] && grep -qs "^wrote" $T/planner-$name.log && return
   args=("${PL[@]}" --sampling $sampling); [ -d $out/training ] && args+=(--resume)
