@@ -87,3 +87,51 @@ def test_cap_translation_bounds_the_labels_by_the_fitted_demos_largest_move():
     assert np.allclose(a[slow], b[slow])
     cos = (a[~slow, :3] * b[~slow, :3]).sum(1) / (na[~slow] * nb[~slow])
     assert np.allclose(cos, 1, atol=1e-5) and np.allclose(a[:, 3:], b[:, 3:])
+
+
+def camera_episode(rng, with_actions):
+    """A wrist camera over a textured plane, moving in x, y and height (0.3-1.2 of its start):
+    the plane's points move in the image by the camera's move over its height, and their spread
+    is one over the height. The action's translation is the camera's next move in the world."""
+    ground = rng.uniform(-1, 1, (64, 2))
+    height = 0.75 + 0.45 * np.sin(np.linspace(0, 3, T) + rng.uniform(0, 6))
+    xy = np.cumsum(rng.normal(0, 0.03, (T, 2)), 0)
+    cam = np.concatenate([xy, height[:, None]], 1)
+    wrist = 0.5 + 0.2 * (ground[None] - xy[:, None]) / height[:, None, None]
+    nxt = np.minimum(np.arange(T) + 1, T - 1)
+    move = (cam[nxt] - cam) * 10
+    actions = np.concatenate([move, np.zeros((T, 3)), np.ones((T, 1))], 1)
+    ep = {
+        "proprio": np.concatenate([cam, rng.normal(0, 0.02, (T, 6))], 1).astype(np.float32),
+        "tracks/base_camera/points": rng.uniform(0, 1, (1, 4, 2)).repeat(T, 0).astype(np.float32),
+        "tracks/base_camera/class": np.array([1, 1, 2, 3], np.uint8),
+        "tracks/hand_camera/points": wrist.astype(np.float32),
+        "tracks/hand_camera/class": np.zeros(64, np.uint8),
+    }
+    if with_actions:
+        ep["actions"] = actions.astype(np.float32)
+    return ep, actions
+
+
+def test_perspective_features_recover_a_move_whose_image_motion_shrinks_with_depth():
+    rng = np.random.default_rng(2)
+    demos = [camera_episode(rng, True)[0] for _ in range(5)]
+    tests = [camera_episode(rng, False) for _ in range(5)]
+    err = {}
+    for kind in rl.FEATURES:
+        label, _ = rl.fit(demos, 1e-3, kind=kind)
+        err[kind] = np.mean([((label(ep)[:, :3] - np.clip(a[:, :3], -1, 1)) ** 2).mean() for ep, a in tests])
+    var = np.concatenate([a[:, :3] for _, a in tests]).var()
+    # (not exact: the height changes within a step too)
+    assert err["perspective"] < 0.1 * var, (err, var)
+    assert err["perspective"] < 0.5 * err["centroid"], err
+
+
+def test_unknown_features_are_a_clear_error():
+    demos = [episode(np.random.default_rng(3), True)[0] for _ in range(5)]
+    try:
+        rl.fit(demos, 1e-3, kind="optical-flow")
+    except ValueError as e:
+        assert "optical-flow" in str(e) and "perspective" in str(e)
+    else:
+        raise AssertionError("no error")
