@@ -131,12 +131,18 @@ def fit(demos, ridge, cap=False, kind="centroid"):
     """The labeller fitted on `demos` (`kind`: one of FEATURES) and the actions' (mean, std)."""
     if kind not in FEATURES:
         raise ValueError(f"features {kind!r}: expected one of {', '.join(FEATURES)}")
-    acts = np.concatenate([d["actions"] for d in demos])
-    mean, std = action_stats(acts)
     if kind == "perspective":
         views = [lambda ep, h=h: features(ep, horizons=h, perspective=True) for h in PERSPECTIVE_HORIZONS]
     else:
         views = [features]
+    return fit_views(demos, ridge, views, cap)
+
+
+def fit_views(demos, ridge, views, cap=False):
+    """One ridge per feature function in `views` (episode -> (T, F)) fitted on `demos`, their
+    labels averaged, and the actions' (mean, std)."""
+    acts = np.concatenate([d["actions"] for d in demos])
+    mean, std = action_stats(acts)
     models = [(f, Ridge(np.concatenate([f(d) for d in demos]), (acts - mean) / std, ridge)) for f in views]
     top = float(np.linalg.norm(acts[:, :3], axis=1).max())
 

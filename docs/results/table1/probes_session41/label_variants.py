@@ -44,14 +44,6 @@ def phases(actions):
     return ph
 
 
-def labeller(demos, feats):
-    """A one-model ridge labeller on FEATS (rl.fit's recipe for a custom feature function)."""
-    acts = np.concatenate([d["actions"] for d in demos])
-    mean, std = rl.action_stats(acts)
-    m = rl.Ridge(np.concatenate([feats(d) for d in demos]), (acts - mean) / std, 1e-3)
-    return lambda ep: np.clip(m(feats(ep)) * std + mean, -1, 1)
-
-
 def load_small(path):
     """rl.load_episode with each view's points of a class replaced by two with the same
     centroid and spread (all that rl.group_features reads): 250 episodes fit in memory."""
@@ -78,9 +70,9 @@ def main():
     std = rl.action_stats(np.concatenate([d["actions"] for d in demos]))[1]
     variants = {
         "centroid (ridge_labels.py's default)": rl.fit(demos, 1e-3, kind="centroid")[0],
-        "oracle: the TCP's true displacements": labeller(demos, oracle),
-        "perspective, horizons -1 1 2 3 7 15 only": labeller(
-            demos, lambda ep: rl.features(ep, perspective=True)),
+        "oracle: the TCP's true displacements": rl.fit_views(demos, 1e-3, [oracle])[0],
+        "perspective, horizons -1 1 2 3 7 15 only": rl.fit_views(
+            demos, 1e-3, [lambda ep: rl.features(ep, perspective=True)])[0],
         "perspective (--features perspective)": rl.fit(demos, 1e-3, kind="perspective")[0],
     }
     print(f"{sys.argv[1]}: fitted on 5, scored on {len(others)} episodes (normalised MSE)")
