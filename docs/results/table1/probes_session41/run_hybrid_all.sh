@@ -16,3 +16,8 @@ train ra --head-plan-height --pseudo-labels $ALAB &
 train ras1 --head-plan-height --pseudo-labels $ALAB --seed 1; wait
 evalt $T/ra ra & evalt $T/ras1 ras1; wait
 report r rs1 rt rts1 p247 p247s1 ra ras1
+# Training seed 2 as well (ras2, against p247s2 and rs2).
+[ -e $T/dims-ras2.json ] || cp $T/dims-samtm.json $T/dims-ras2.json
+train ras2 --head-plan-height --pseudo-labels $ALAB --seed 2
+evalt $T/ras2 ras2
+report rs2 p247s2 ras2
