@@ -62,6 +62,15 @@ def load_episode(path):
         return {k: f.get_tensor(k) for k in keys}
 
 
+def change(x, h):
+    """Per step t, x's change over horizon h: x[t + h] - x[t] for h > 0, x[t] - x[t + h] for
+    h < 0, the indices clamped to the episode."""
+    steps = len(x)
+    a = np.clip(np.arange(steps) + min(h, 0), 0, steps - 1)
+    b = np.clip(np.arange(steps) + max(h, 0), 0, steps - 1)
+    return x[b] - x[a]
+
+
 def group_features(ep, view, cls, horizons=HORIZONS, with_position=True, perspective=False):
     """(T, F) per-step motion features of one group of tracked points; with `perspective`, the
     motion also divided by the group's spread (its inverse depth)."""
@@ -74,10 +83,8 @@ def group_features(ep, view, cls, horizons=HORIZONS, with_position=True, perspec
     spread = np.sqrt(((pts - centre[:, None]) ** 2).sum(-1).mean(1))
     out = []
     for h in horizons:
-        a = np.clip(np.arange(steps) + min(h, 0), 0, steps - 1)
-        b = np.clip(np.arange(steps) + max(h, 0), 0, steps - 1)
-        d = centre[b] - centre[a]
-        grow = (spread[b] - spread[a])[:, None]
+        d = change(centre, h)
+        grow = change(spread, h)[:, None]
         out += [d, grow]
         if with_position:
             out += [d * centre[:, :1], d * centre[:, 1:]]

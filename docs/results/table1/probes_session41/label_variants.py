@@ -21,16 +21,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../
 import ridge_labels as rl  # noqa: E402
 
 
-def shift(x, h):
-    n = len(x)
-    a = np.clip(np.arange(n) + min(h, 0), 0, n - 1)
-    b = np.clip(np.arange(n) + max(h, 0), 0, n - 1)
-    return x[b] - x[a]
-
-
 def oracle(ep):
     p = ep["proprio"]
-    return np.concatenate([shift(p[:, :3], h) for h in rl.HORIZONS] + [p[:, 3:]], 1).astype(np.float64)
+    return np.concatenate([rl.change(p[:, :3], h) for h in rl.HORIZONS] + [p[:, 3:]], 1).astype(np.float64)
 
 
 def phases(actions):
